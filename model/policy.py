@@ -1,0 +1,121 @@
+"""The policy: observation encoder + action head (diffusion or flow matching)."""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from .config import PolicyConfig
+from .encoder import ObservationEncoder
+from .normalizer import Normalizer
+from .samplers import DiffusionSampler, FlowMatchingSampler
+from .unet import ConditionalUnet1D
+
+PRIOR_EPS = 1e-8
+
+
+class FocusPoolPolicy(nn.Module):
+    """Observations are dicts: ``{"images": {cam: (B, To, 3, H, W) in [0, 1]},
+    "state": (B, To, state_dim)}`` with raw (unnormalised) state; actions are raw
+    absolute actions (B, horizon, action_dim). Normalisation happens inside, with the
+    statistics set by :meth:`set_normalizer` and saved in the state dict."""
+
+    def __init__(self, cfg: PolicyConfig = PolicyConfig()) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.state_normalizer = Normalizer(cfg.state_dim)
+        self.action_normalizer = Normalizer(cfg.action_dim)
+        self.encoder = ObservationEncoder(cfg.encoder, cfg.state_dim)
+        h = cfg.head
+        self.denoiser = ConditionalUnet1D(
+            cfg.action_dim,
+            cfg.n_obs_steps * self.encoder.feature_dim,
+            h.down_dims,
+            h.kernel_size,
+            h.n_groups,
+            h.step_embed_dim,
+            h.cond_predict_scale,
+        )
+        if cfg.horizon % self.denoiser.downsample_factor:
+            raise ValueError(f"horizon {cfg.horizon} must be divisible by {self.denoiser.downsample_factor}")
+        self.sampler = (
+            FlowMatchingSampler() if h.kind == "flow" else DiffusionSampler(h.num_train_timesteps, h.clip_sample)
+        )
+
+    def set_normalizer(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
+        """``stats = {"state": {"min", "max", "identity"}, "action": {...}}``."""
+        for key, norm in (("state", self.state_normalizer), ("action", self.action_normalizer)):
+            s = stats[key]
+            norm.fit(s["min"], s["max"], s.get("identity"))
+
+    def global_condition(self, obs: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor | None]:
+        state = self.state_normalizer.normalize(obs["state"])
+        enc = self.encoder.encode_sequence(obs["images"], state)
+        return enc.features.flatten(1), enc.attention, enc.aux_loss
+
+    def condition_from_features(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, To, F) per-frame features -> the denoiser's global condition."""
+        return features.flatten(1)
+
+    def sample_normalized(
+        self, cond: torch.Tensor, noise: torch.Tensor, step_noise: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        h = self.cfg.head
+        if isinstance(self.sampler, FlowMatchingSampler):
+            return self.sampler.sample(self.denoiser, cond, noise, h.inference_steps)
+        return self.sampler.sample(self.denoiser, cond, noise, h.sampler, h.inference_steps, step_noise)
+
+    def compute_loss(self, batch: Mapping[str, Any], prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
+        """Returns ``loss`` (what to minimise) and its parts. The attention prior needs
+        ``batch["attn_target"]`` {cam: (B, To, h, w)} and ``batch["attn_valid"]``
+        {cam: (B, To)}; it is computed whenever targets are present so it can be logged."""
+        cond, attention, aux = self.global_condition(batch["obs"])
+        action = self.action_normalizer.normalize(batch["action"])
+        action_loss = self.sampler.training_loss(self.denoiser, action, cond)
+        losses = {"action_loss": action_loss}
+        loss = action_loss
+        if "attn_target" in batch and attention:
+            prior = self.prior_loss(attention, batch["attn_target"], batch["attn_valid"])
+            losses["prior_loss"] = prior
+            loss = loss + prior_weight * prior
+        if aux is not None:
+            losses["aux_loss"] = aux
+            loss = loss + self.cfg.rcp_aux_weight * aux
+        losses["loss"] = loss
+        return losses
+
+    def prior_loss(
+        self,
+        attention: Mapping[str, torch.Tensor],
+        target: Mapping[str, torch.Tensor],
+        valid: Mapping[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """Soft cross-entropy -sum G log(A + eps), averaged over valid (sample, step, view)
+        entries; each sample's term is kept with probability ``prior_keep_prob``."""
+        total, count = 0.0, 0.0
+        for cam, attn in attention.items():
+            ce = -(target[cam] * torch.log(attn + PRIOR_EPS)).sum(dim=(-1, -2))  # (B, To)
+            mask = valid[cam].to(ce.dtype)
+            if self.training and self.cfg.prior_keep_prob < 1.0:
+                keep = torch.rand(mask.shape[0], 1, device=mask.device) < self.cfg.prior_keep_prob
+                mask = mask * keep.to(mask.dtype)
+            total = total + (ce * mask).sum()
+            count = count + mask.sum()
+        if not isinstance(count, torch.Tensor):
+            return torch.zeros(())
+        return total / count.clamp_min(1.0)
+
+    @torch.no_grad()
+    def predict_action(
+        self, obs: Mapping[str, Any], noise: torch.Tensor | None = None, step_noise: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Returns the raw action sequence (B, horizon, action_dim) and attention maps
+        {cam: (B, To, h, w)}. The steps to execute are ``[To - 1, To - 1 + n_action_steps)``."""
+        cond, attention, _ = self.global_condition(obs)
+        if noise is None:
+            shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
+            noise = torch.randn(shape, device=cond.device, dtype=cond.dtype)
+        action = self.action_normalizer.unnormalize(self.sample_normalized(cond, noise, step_noise))
+        return action, attention

@@ -1,0 +1,208 @@
+"""Pooling methods that turn a (B, C, H, W) feature map into one feature vector.
+
+Every method has the same call: ``pool(features, cond) -> PoolOutput`` where
+``cond`` is the normalised conditioning state (eef position and gripper opening).
+Methods without a spatial attention return ``attention=None``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class PoolOutput(NamedTuple):
+    feature: torch.Tensor  # (B, out_dim)
+    attention: torch.Tensor | None  # (B, H, W), non-negative, sums to 1 over space
+    aux_loss: torch.Tensor | None  # scalar, a method's own auxiliary objective
+
+
+def grid_coordinates(h: int, w: int, device: torch.device | None = None) -> torch.Tensor:
+    """(H*W, 2) coordinates (x, y) of cell centres, normalised to [-1, 1]."""
+    ys = torch.linspace(-1.0, 1.0, h, device=device) if h > 1 else torch.zeros(1, device=device)
+    xs = torch.linspace(-1.0, 1.0, w, device=device) if w > 1 else torch.zeros(1, device=device)
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack((xx.reshape(-1), yy.reshape(-1)), dim=-1)
+
+
+class FourierFeatures(nn.Module):
+    """[sin x, sin y, cos x, cos y] at log-spaced frequencies (no pi factor)."""
+
+    def __init__(self, bands: int = 32, min_freq: float = 1.0, max_freq: float = 16.0) -> None:
+        super().__init__()
+        freqs = torch.logspace(math.log10(min_freq), math.log10(max_freq), bands)
+        self.register_buffer("freqs", freqs, persistent=False)
+        self.out_dim = 4 * bands
+
+    def forward(self, coords: torch.Tensor) -> torch.Tensor:
+        scaled = coords[..., None] * self.freqs  # (N, 2, bands)
+        x, y = scaled[..., 0, :], scaled[..., 1, :]
+        per_band = torch.stack((x.sin(), y.sin(), x.cos(), y.cos()), dim=-1)  # (N, bands, 4)
+        return per_band.reshape(coords.shape[0], self.out_dim)
+
+
+def _tokens(features: torch.Tensor, fourier: FourierFeatures) -> torch.Tensor:
+    """Flatten to (B, N, C + fourier) tokens with position features concatenated."""
+    b, c, h, w = features.shape
+    flat = features.flatten(2).transpose(1, 2)
+    pos = fourier(grid_coordinates(h, w, features.device)).to(features.dtype)
+    return torch.cat((flat, pos.expand(b, -1, -1)), dim=-1)
+
+
+def _film_mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, out_dim), nn.Tanh())
+
+
+def init_weights(module: nn.Module) -> None:
+    """Linear N(0, 0.02) with zero bias; LayerNorm weight 1 and bias 0."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
+class FocusPool(nn.Module):
+    """State-conditioned, iteratively refined cross-attention pooling.
+
+    With ``state_conditioning=False`` and ``refine_steps=1`` it is AFA: learned
+    query tokens attending once to the feature map.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        heads: int = 4,
+        head_dim: int = 128,
+        fourier_bands: int = 32,
+        fourier_max_freq: float = 16.0,
+        cond_dim: int = 4,
+        state_hidden: int = 256,
+        refine_steps: int = 3,
+        refine_hidden: int = 1024,
+        state_conditioning: bool = True,
+        out_dim: int = 128,
+        cond_noise_std: float = 0.01,
+    ) -> None:
+        super().__init__()
+        if refine_steps < 1:
+            raise ValueError("refine_steps must be at least 1")
+        self.heads, self.head_dim = heads, head_dim
+        self.refine_steps = refine_steps
+        self.state_conditioning = state_conditioning
+        self.cond_noise_std = cond_noise_std
+        model_dim = heads * head_dim
+        self.fourier = FourierFeatures(fourier_bands, 1.0, fourier_max_freq)
+        token_dim = in_channels + self.fourier.out_dim
+        self.key = nn.Sequential(nn.Linear(token_dim, model_dim), nn.LayerNorm(model_dim))
+        self.value = nn.Linear(token_dim, model_dim)
+        self.query_tokens = nn.Parameter(torch.empty(heads, head_dim))
+        self.state_film = _film_mlp(cond_dim, state_hidden, 2 * head_dim) if state_conditioning else None
+        self.query_norm = nn.LayerNorm(model_dim)
+        self.query_proj = nn.Linear(model_dim, model_dim)
+        self.refine_norm = nn.LayerNorm(head_dim) if refine_steps > 1 else None
+        self.refine_film = _film_mlp(head_dim, refine_hidden, 2 * model_dim) if refine_steps > 1 else None
+        self.out = nn.Linear(head_dim, out_dim)
+        init_weights(self)
+        nn.init.normal_(self.query_tokens, std=0.02)
+
+    def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
+        b, _, h, w = features.shape
+        tokens = _tokens(features, self.fourier)
+        keys = self.key(tokens).view(b, h * w, self.heads, self.head_dim).transpose(1, 2)
+        values = self.value(tokens).view(b, h * w, self.heads, self.head_dim).transpose(1, 2)
+
+        query = self.query_tokens.expand(b, -1, -1)  # (B, heads, head_dim)
+        if self.state_film is not None:
+            if self.training and self.cond_noise_std > 0:
+                cond = cond + torch.randn_like(cond) * self.cond_noise_std
+            gamma, beta = self.state_film(cond).chunk(2, dim=-1)
+            query = (1 + gamma[:, None]) * query + beta[:, None]
+        query = query.reshape(b, -1)
+
+        scale = 1.0 / math.sqrt(self.head_dim)
+        for step in range(self.refine_steps):
+            q = self.query_proj(self.query_norm(query)).view(b, self.heads, 1, self.head_dim)
+            attn = torch.softmax((q @ keys.transpose(-1, -2)) * scale, dim=-1)  # (B, heads, 1, N)
+            context = (attn @ values).mean(dim=(1, 2))  # (B, head_dim)
+            if step + 1 < self.refine_steps:
+                gamma, beta = self.refine_film(self.refine_norm(context)).chunk(2, dim=-1)
+                query = (1 + gamma) * query + beta
+        attention = attn.mean(dim=(1, 2)).view(b, h, w)
+        return PoolOutput(self.out(context), attention, None)
+
+
+class AvgPool(nn.Module):
+    def __init__(self, in_channels: int, out_dim: int = 128) -> None:
+        super().__init__()
+        self.out = nn.Linear(in_channels, out_dim)
+
+    def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
+        return PoolOutput(self.out(features.mean(dim=(2, 3))), None, None)
+
+
+class SpatialSoftmax(nn.Module):
+    """robomimic-style keypoints: 1x1 conv to K maps, softmax over space, expected (x, y)."""
+
+    def __init__(self, in_channels: int, keypoints: int = 32, out_dim: int = 128) -> None:
+        super().__init__()
+        self.keypoint_conv = nn.Conv2d(in_channels, keypoints, 1)
+        self.out = nn.Linear(2 * keypoints, out_dim)
+
+    def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
+        b, _, h, w = features.shape
+        maps = torch.softmax(self.keypoint_conv(features).flatten(2), dim=-1)  # (B, K, N)
+        expected = maps @ grid_coordinates(h, w, features.device).to(features.dtype)  # (B, K, 2)
+        return PoolOutput(self.out(expected.flatten(1)), maps.mean(1).view(b, h, w), None)
+
+
+class RobotCentricPool(nn.Module):
+    """RcP: a state-derived query picks one location (one-hot readout).
+
+    The forward pass reads the single best token; gradients flow through the
+    soft attention (straight-through). An InfoNCE term over the batch aligns the
+    query with the token it selected, MoCo style (the other samples' selections
+    are the negatives).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        embed_dim: int = 128,
+        fourier_bands: int = 32,
+        cond_dim: int = 4,
+        out_dim: int = 128,
+        temperature: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.fourier = FourierFeatures(fourier_bands)
+        token_dim = in_channels + self.fourier.out_dim
+        self.key = nn.Linear(token_dim, embed_dim)
+        self.query = nn.Sequential(nn.Linear(cond_dim, 256), nn.GELU(), nn.Linear(256, embed_dim))
+        self.out = nn.Linear(token_dim, out_dim)
+        self.temperature = temperature
+        init_weights(self)
+
+    def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
+        b, _, h, w = features.shape
+        tokens = _tokens(features, self.fourier)
+        keys = F.normalize(self.key(tokens), dim=-1)  # (B, N, E)
+        query = F.normalize(self.query(cond), dim=-1)  # (B, E)
+        logits = (keys @ query[:, :, None]).squeeze(-1) / self.temperature  # (B, N)
+        soft = torch.softmax(logits, dim=-1)
+        hard = F.one_hot(soft.argmax(-1), h * w).to(soft.dtype)
+        select = hard - soft.detach() + soft
+        picked = (select[:, None] @ tokens).squeeze(1)
+        picked_key = (select[:, None] @ keys).squeeze(1)
+        aux = None
+        if self.training and b > 1:
+            sim = query @ picked_key.t() / self.temperature
+            aux = F.cross_entropy(sim, torch.arange(b, device=sim.device))
+        return PoolOutput(self.out(picked), soft.view(b, h, w), aux)

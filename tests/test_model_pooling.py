@@ -1,0 +1,90 @@
+import pytest
+import torch
+
+from model.config import EncoderConfig, PoolingConfig
+from model.encoder import ObservationEncoder
+from model.pooling import FocusPool
+from model.resnet import STAGES
+
+METHODS = ("focuspool", "afa", "avgpool", "spatial_softmax", "rcp")
+GRID = {"l1": 19, "l2": 10, "l3": 5, "l4": 3}
+
+
+@pytest.mark.parametrize("stage", STAGES)
+@pytest.mark.parametrize("method", METHODS)
+def test_encoder_shapes_for_every_stage_and_method(stage, method):
+    cfg = EncoderConfig(stage=stage, pooling=PoolingConfig(method=method))
+    enc = ObservationEncoder(cfg, state_dim=10).eval()
+    images = {cam: torch.rand(2, 2, 3, 76, 76) for cam in cfg.cameras}
+    with torch.no_grad():
+        out = enc.encode_sequence(images, torch.randn(2, 2, 10))
+    assert out.features.shape == (2, 2, 256)
+    if method == "avgpool":
+        assert out.attention == {}
+    else:
+        g = GRID[stage]
+        assert set(out.attention) == set(cfg.cameras)
+        for attn in out.attention.values():
+            assert attn.shape == (2, 2, g, g)
+            assert (attn >= 0).all()
+            assert torch.allclose(attn.sum(dim=(-1, -2)), torch.ones(2, 2), atol=1e-5)
+
+
+def test_focuspool_parameter_count_matches_reference():
+    def core(pool):  # the reference counts everything but the final 128 -> 128 projection
+        return sum(p.numel() for p in pool.parameters()) - sum(p.numel() for p in pool.out.parameters())
+
+    assert abs(core(FocusPool(128)) - 1.78e6) < 0.01e6
+    assert abs(core(FocusPool(64)) - 1.71e6) < 0.01e6
+
+
+def _feature_map(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(3, 128, 10, 10, generator=g)
+
+
+def test_state_changes_focuspool_attention_but_not_afa():
+    torch.manual_seed(0)
+    feats = _feature_map()
+    s1, s2 = torch.zeros(3, 4), torch.ones(3, 4) * 0.8
+    fp = FocusPool(128).eval()
+    # Large enough FiLM weights that the state visibly moves the query.
+    with torch.no_grad():
+        for p in fp.state_film.parameters():
+            p.mul_(20)
+    a1, a2 = fp(feats, s1).attention, fp(feats, s2).attention
+    assert (a1 - a2).abs().max() > 1e-4
+    afa = FocusPool(128, refine_steps=1, state_conditioning=False).eval()
+    assert afa.state_film is None and afa.refine_film is None
+    assert torch.equal(afa(feats, s1).attention, afa(feats, s2).attention)
+
+
+def test_refinement_steps_change_the_context():
+    torch.manual_seed(0)
+    fp = FocusPool(128, refine_steps=3).eval()
+    with torch.no_grad():
+        for p in fp.refine_film.parameters():
+            p.mul_(20)
+    feats, cond = _feature_map(1), torch.randn(3, 4)
+    three = fp(feats, cond).feature
+    fp.refine_steps = 1
+    one = fp(feats, cond).feature
+    assert (three - one).abs().max() > 1e-5
+
+
+def test_gradients_reach_query_film_networks_and_backbone():
+    cfg = EncoderConfig(stage="l2")
+    enc = ObservationEncoder(cfg, state_dim=10).train()
+    images = {cam: torch.rand(2, 2, 3, 76, 76) for cam in cfg.cameras}
+    out = enc.encode_sequence(images, torch.randn(2, 2, 10))
+    (out.features.square().mean() + sum(a.square().sum() for a in out.attention.values())).backward()
+    for cam in cfg.cameras:
+        pool = enc.pools[cam]
+        grads = {
+            "query_tokens": pool.query_tokens.grad,
+            "state_film": pool.state_film[0].weight.grad,
+            "refine_film": pool.refine_film[0].weight.grad,
+            "backbone": enc.backbones[cam].conv1.weight.grad,
+        }
+        for name, g in grads.items():
+            assert g is not None and g.abs().sum() > 0, f"{cam}: no gradient at {name}"
