@@ -67,6 +67,10 @@ class FocusPoolPolicy(nn.Module):
             return self.sampler.sample(self.denoiser, cond, noise, h.inference_steps)
         return self.sampler.sample(self.denoiser, cond, noise, h.sampler, h.inference_steps, step_noise)
 
+    def forward(self, batch: Mapping[str, Any], prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
+        """Same as :meth:`compute_loss`; DistributedDataParallel needs the loss behind forward."""
+        return self.compute_loss(batch, prior_weight)
+
     def compute_loss(self, batch: Mapping[str, Any], prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """Returns ``loss`` (what to minimise) and its parts. The attention prior needs
         ``batch["attn_target"]`` {cam: (B, To, h, w)} and ``batch["attn_valid"]``

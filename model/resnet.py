@@ -71,8 +71,12 @@ class ResNet18Trunk(nn.Module):
             self.add_module(f"layer{name[1]}", blocks)
             in_ch = out_ch
         self.out_channels = in_ch
+        # oneDNN's CPU convolutions are several times faster on NHWC tensors (7x for a
+        # training step measured on 2 cores); the layout is invisible to callers.
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.contiguous(memory_format=torch.channels_last)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         for name in STAGES[: STAGES.index(self.stage) + 1]:
             x = getattr(self, f"layer{name[1]}")(x)

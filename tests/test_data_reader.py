@@ -1,0 +1,147 @@
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from model.rotation import quat_to_matrix
+from training.data.reader import (
+    DemoFileError,
+    delta_to_absolute,
+    demo_names,
+    policy_state,
+    read_episodes,
+)
+from training.data.synthetic import write_synthetic_file
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("reader")
+    ours, mimic = str(d / "ours.hdf5"), str(d / "mimic.hdf5")
+    info = write_synthetic_file(ours, n_demos=12, length=24, n_valid=2, seed=3)
+    write_synthetic_file(mimic, n_demos=12, length=24, n_valid=2, seed=3, robomimic=True, masks=False)
+    return ours, mimic, info
+
+
+def _rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_policy_state_hand_case():
+    # 90 degrees about z: R = [[0,-1,0],[1,0,0],[0,0,1]] -> first two rows.
+    quat = np.array([[0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)]])
+    state = policy_state(np.array([[0.1, 0.2, 0.3]]), quat, np.array([[0.03, -0.025]]))
+    assert state.dtype == np.float32 and state.shape == (1, 10)
+    np.testing.assert_allclose(state[0], [0.1, 0.2, 0.3, 0, -1, 0, 1, 0, 0, 0.055], atol=1e-6)
+
+
+def test_absolute_file_matches_raw_arrays(files):
+    ours, _, info = files
+    eps = read_episodes(ours, split="train")
+    assert [e.name for e in eps] == info["train"]
+    with h5py.File(ours, "r") as f:
+        for e in eps:
+            g = f[f"data/{e.name}"]
+            T = g["obs/robot0_eef_pos"].shape[0]
+            assert e.state.shape == (T, 10) and e.state.dtype == np.float32
+            R = info["episodes"][e.name]["rot"]
+            np.testing.assert_allclose(e.state[:, :3], g["obs/robot0_eef_pos"][()], atol=1e-6)
+            np.testing.assert_allclose(e.state[:, 3:9], R[:, :2, :].reshape(T, 6), atol=1e-6)
+            np.testing.assert_allclose(e.state[:, 9], np.abs(g["obs/robot0_gripper_qpos"][()]).sum(1), atol=1e-6)
+            np.testing.assert_allclose(e.action, g["actions"][()], atol=1e-6)
+            np.testing.assert_array_equal(e.gripper_cmd, g["actions"][:, 9])
+            assert set(e.intrinsics) == {"agentview", "robot0_eye_in_hand"}
+            assert e.extrinsics["agentview"].shape == (T, 4, 4)
+
+
+def test_split_masks_and_sorting(files, tmp_path):
+    ours, mimic, info = files
+    with h5py.File(ours, "r") as f:
+        assert demo_names(f, "valid") == ["demo_10", "demo_11"]
+        # numeric order: demo_2 before demo_10
+        assert demo_names(f, None) == [f"demo_{i}" for i in range(12)]
+        assert demo_names(f, "train") == [f"demo_{i}" for i in range(10)]
+    with h5py.File(mimic, "r") as f:
+        with pytest.raises(DemoFileError, match="mask/train"):
+            demo_names(f, "train")
+        assert len(demo_names(f, "all")) == 12
+
+
+def test_delta_to_absolute_hand_case():
+    R_now = _rx(np.pi / 2)
+    quat = torch.tensor([[np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]], dtype=torch.float64)
+    assert np.allclose(quat_to_matrix(quat).numpy()[0], R_now)
+    delta = np.array([[1.0, -0.5, 2.0, 0.0, 0.0, 1.0, 0.7]])  # dz=2 is clipped to 1
+    out = delta_to_absolute(delta, np.array([[0.1, 0.2, 0.3]]), quat.numpy())
+    np.testing.assert_allclose(out[0, :3], [0.15, 0.175, 0.35])
+    R_target = _rz(0.5) @ R_now  # world-frame (left) application of 0.5 rad about z
+    np.testing.assert_allclose(out[0, 3:9], R_target[:2].reshape(6), atol=1e-12)
+    assert not np.allclose(out[0, 3:9], (R_now @ _rz(0.5))[:2].reshape(6), atol=1e-3)
+    assert out[0, 9] == 0.7
+    out = delta_to_absolute(np.array([[0, 0, 0, 0, 0, 0, 3.0]]), np.zeros((1, 3)), quat.numpy(), pos_scale=0.1)
+    assert out[0, 9] == 1.0
+
+
+def test_delta_file_reproduces_absolute_targets(files):
+    # The synthetic robomimic file holds dpos = (p[t+1] - p[t]) / 0.05 and the world-frame
+    # rotation to R[t+1] / 0.5 rad, so the conversion must land on the next frame's pose,
+    # which is what the absolute file (same seed) stores.
+    ours, mimic, _ = files
+    absolute = read_episodes(ours, split=None)
+    delta = read_episodes(mimic, split=None, action_mode="delta")
+    for a, d in zip(absolute, delta):
+        np.testing.assert_allclose(d.action, a.action, atol=1e-5)
+        np.testing.assert_allclose(d.state, a.state, atol=1e-6)
+        assert d.intrinsics == {} and not d.has_geometry("agentview")
+
+
+def test_errors_name_key_and_shape(files, tmp_path):
+    ours, mimic, _ = files
+    with pytest.raises(DemoFileError, match="7-d delta OSC actions: use action_mode='delta'"):
+        read_episodes(mimic, split=None)
+    with pytest.raises(DemoFileError, match=r"expected \(24, 7\) for action_mode='delta'"):
+        read_episodes(ours, split="train", action_mode="delta")
+    with pytest.raises(ValueError, match="action_mode"):
+        read_episodes(ours, action_mode="relative")
+
+    broken = str(tmp_path / "broken.hdf5")
+    write_synthetic_file(broken, n_demos=2, length=20)
+    with h5py.File(broken, "a") as f:
+        del f["data/demo_0/obs/robot0_eef_quat"]
+    with pytest.raises(DemoFileError, match="missing key '/data/demo_0/obs/robot0_eef_quat'"):
+        read_episodes(broken)
+
+    write_synthetic_file(broken, n_demos=2, length=20)
+    with h5py.File(broken, "a") as f:
+        del f["data/demo_0/obs/robot0_gripper_qpos"]
+        f["data/demo_0/obs/robot0_gripper_qpos"] = np.zeros((19, 2))
+    with pytest.raises(DemoFileError, match=r"robot0_gripper_qpos' has shape \(19, 2\), expected \(20, \*\)"):
+        read_episodes(broken)
+
+    write_synthetic_file(broken, n_demos=2, length=20)
+    with h5py.File(broken, "a") as f:
+        del f["data/demo_0/camera/robot0_eye_in_hand"]
+    with pytest.raises(DemoFileError, match="missing key '/data/demo_0/camera/robot0_eye_in_hand'"):
+        read_episodes(broken)
+    # asking only for the view that is there works
+    assert read_episodes(broken, cameras=("agentview",))[0].has_geometry("agentview")
+
+
+def test_delta_mode_refuses_declared_absolute_7d_actions(tmp_path):
+    path = str(tmp_path / "abs7.hdf5")
+    write_synthetic_file(path, n_demos=1, length=20, n_valid=0, robomimic=True, masks=False)
+    assert len(read_episodes(path, split=None, action_mode="delta")) == 1
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["env_args"] = json.dumps(
+            {"env_name": "Lift", "type": 1, "env_kwargs": {"controller_configs": {"type": "OSC_POSE", "control_delta": False}}}
+        )
+    with pytest.raises(DemoFileError, match="absolute controller"):
+        read_episodes(path, split=None, action_mode="delta")

@@ -1,0 +1,114 @@
+"""Checkpoint directories: written whole or not at all, verified on load.
+
+A checkpoint is a directory::
+
+    policy.safetensors   EMA policy weights (what evaluation and export use)
+    train_state.pt       optional: raw weights, optimiser, scheduler, step, RNG
+                         (tensors and plain containers only, read with weights_only=True)
+    meta.json            policy config, training config, step, provenance and the
+                         sha256 of each file above; written last
+
+The directory is assembled under a temporary name and renamed into place, so a
+crash never leaves a half-written checkpoint under the real name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from model.config import PolicyConfig
+from model.policy import FocusPoolPolicy
+
+POLICY_FILE = "policy.safetensors"
+STATE_FILE = "train_state.pt"
+META_FILE = "meta.json"
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_checkpoint(
+    directory: str | Path,
+    policy: FocusPoolPolicy,
+    meta: dict[str, Any],
+    train_state: dict[str, Any] | None = None,
+) -> Path:
+    directory = Path(directory)
+    tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    weights = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
+    save_file(weights, tmp / POLICY_FILE)
+    files = [POLICY_FILE]
+    if train_state is not None:
+        torch.save(train_state, tmp / STATE_FILE)
+        files.append(STATE_FILE)
+    full_meta = {
+        **meta,
+        "policy_config": policy.cfg.model_dump(mode="json"),
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "files": {name: sha256_file(tmp / name) for name in files},
+    }
+    (tmp / META_FILE).write_text(json.dumps(full_meta, indent=2))
+    # Swap in: move any old checkpoint aside first so the rename itself is atomic.
+    old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
+    if directory.exists():
+        directory.rename(old)
+    tmp.rename(directory)
+    shutil.rmtree(old, ignore_errors=True)
+    return directory
+
+
+def read_meta(directory: str | Path) -> dict[str, Any]:
+    directory = Path(directory)
+    meta_path = directory / META_FILE
+    if not meta_path.is_file():
+        raise CheckpointError(f"{directory} is not a checkpoint: {META_FILE} is missing")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{meta_path} is corrupt: {exc}") from exc
+    for name, digest in meta.get("files", {}).items():
+        path = directory / name
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint {directory} is incomplete: {name} is missing")
+        if sha256_file(path) != digest:
+            raise CheckpointError(f"checkpoint {directory} is corrupt: {name} does not match its sha256 in {META_FILE}")
+    return meta
+
+
+def load_policy(directory: str | Path) -> tuple[FocusPoolPolicy, dict[str, Any]]:
+    """The EMA policy of a checkpoint, in eval mode, and its metadata."""
+    meta = read_meta(directory)
+    policy = FocusPoolPolicy(PolicyConfig.model_validate(meta["policy_config"]))
+    weights = load_file(str(Path(directory) / POLICY_FILE))
+    missing, unexpected = policy.load_state_dict(weights, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint {directory} does not fit its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    return policy.eval(), meta
+
+
+def load_train_state(directory: str | Path) -> dict[str, Any]:
+    read_meta(directory)
+    path = Path(directory) / STATE_FILE
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {directory} has no training state to resume from")
+    return torch.load(path, map_location="cpu", weights_only=True)

@@ -1,0 +1,142 @@
+"""Typed training configuration, presets, and file + command-line overrides."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from model.config import PolicyConfig
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class OptimConfig(_Strict):
+    lr: float = Field(1e-4, gt=0)
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = Field(1e-6, ge=0)
+    warmup_steps: int = Field(500, ge=0)
+
+
+class EMAConfig(_Strict):
+    enabled: bool = True
+    power: float = 0.75
+    max_decay: float = 0.9999
+
+
+class PriorConfig(_Strict):
+    weight: float = Field(2e-4, ge=0, description="initial weight of the attention-prior loss")
+    decay_steps: int = Field(5000, ge=1, description="steps over which the weight falls linearly to 0")
+    sigma: float = Field(1.3, gt=0, description="Gaussian target width in pooling-grid cells")
+    apply_to_afa: bool = Field(False, description="also regularise AFA's attention (the paper's ablation)")
+
+
+class EvalConfig(_Strict):
+    task: str = "lift"
+    robot: str = "Panda"
+    every_epochs: int = Field(10, ge=0, description="0 disables evaluation during training")
+    episodes: int = Field(50, ge=1)
+    workers: int = Field(1, ge=1)
+    seed_start: int = 100_000
+    max_steps: int | None = Field(None, description="per episode; default is the task's")
+
+
+class TrainConfig(_Strict):
+    data: str = Field("data/lift_panda.hdf5", description="demonstration HDF5 file")
+    out: str = Field("runs/default", description="run directory")
+    preset: Literal["paper", "cpu", "smoke", "custom"] = "custom"
+    policy: PolicyConfig = PolicyConfig()
+    optim: OptimConfig = OptimConfig()
+    ema: EMAConfig = EMAConfig()
+    prior: PriorConfig = PriorConfig()
+    eval: EvalConfig = EvalConfig()
+    batch_size: int = Field(128, ge=1)
+    epochs: int = Field(500, ge=1)
+    max_steps: int | None = Field(None, ge=1, description="stop after this many optimiser steps")
+    num_workers: int = Field(2, ge=0, description="DataLoader worker processes")
+    seed: int = 0
+    device: str = "cpu"
+    checkpoint_every_steps: int = Field(500, ge=1, description="how often 'latest' is rewritten")
+    log_every_steps: int = Field(10, ge=1)
+    pretrained: str | None = Field(None, description="local torchvision resnet18 state-dict file")
+    action_mode: Literal["absolute", "delta"] = "absolute"
+    cache_dir: str | None = Field(None, description="where to keep a memory-mapped image cache")
+    progress: bool = True
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+# Each preset is a set of overrides on the reference defaults above.
+PRESETS: dict[str, dict[str, Any]] = {
+    # The reference recipe exactly: the release samples with all 100 DDPM steps.
+    "paper": {"policy": {"head": {"sampler": "ddpm", "inference_steps": 100}}},
+    # Sized for 2 CPU cores and about 2 hours on 100 Lift demos (~5,000 windows):
+    # a 64/128/256 UNet (25x fewer FLOPs than the paper's), batch 64 at ~45 samples/s
+    # -> ~110 s an epoch, 40 epochs ~ 75 min plus evaluation. The warm-up and the
+    # prior's decay are shrunk in proportion to the ~3,100 optimiser steps, and the
+    # learning rate is raised because the run is 10x shorter than the paper's.
+    "cpu": {
+        "policy": {"head": {"down_dims": [64, 128, 256], "inference_steps": 10}},
+        "optim": {"lr": 3e-4, "warmup_steps": 200},
+        "prior": {"decay_steps": 1500},
+        "batch_size": 64,
+        "epochs": 40,
+        "checkpoint_every_steps": 200,
+        "eval": {"every_epochs": 10, "episodes": 20},
+    },
+    # Seconds, for tests: tiny UNet, a few steps, no evaluation.
+    "smoke": {
+        "policy": {"head": {"down_dims": [16, 32, 64], "inference_steps": 2}},
+        "optim": {"warmup_steps": 2, "lr": 1e-3},
+        "prior": {"decay_steps": 10},
+        "batch_size": 8,
+        "epochs": 1,
+        "max_steps": 6,
+        "num_workers": 0,
+        "checkpoint_every_steps": 3,
+        "log_every_steps": 1,
+        "eval": {"every_epochs": 0},
+        "progress": False,
+    },
+}
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``a.b.c=value`` -> {"a": {"b": {"c": value}}}; the value is parsed as YAML."""
+    if "=" not in text:
+        raise ValueError(f"override {text!r} must look like key.path=value")
+    key, raw = text.split("=", 1)
+    value: Any = yaml.safe_load(raw)
+    for part in reversed(key.strip().split(".")):
+        value = {part: value}
+    return value
+
+
+def build_config(
+    preset: str = "custom",
+    file: str | Path | None = None,
+    overrides: list[dict[str, Any]] | None = None,
+) -> TrainConfig:
+    data: dict[str, Any] = {}
+    if preset != "custom":
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)} or 'custom'")
+        data = _merge(data, PRESETS[preset])
+    if file is not None:
+        text = Path(file).read_text()
+        loaded = json.loads(text) if str(file).endswith(".json") else yaml.safe_load(text)
+        data = _merge(data, loaded or {})
+    for o in overrides or []:
+        data = _merge(data, o)
+    data["preset"] = preset
+    return TrainConfig.model_validate(data)

@@ -1,0 +1,290 @@
+"""Read demonstration HDF5 files into per-episode numpy arrays.
+
+Two flavours of file are understood (the layout is in docs/architecture.md):
+
+* focuspool files (written by training/collect.py): 10-d absolute actions
+  ``pos | rot6d | gripper`` and a ``camera/<cam>`` group per demo with the
+  intrinsics and the per-frame world -> camera extrinsics;
+* robomimic / MimicGen files: the same ``obs`` keys, 7-d delta OSC actions
+  ``dpos | daxisangle | gripper`` in [-1, 1], and no ``camera`` group.
+  ``action_mode="delta"`` turns those actions into absolute 10-d targets (see
+  :func:`delta_to_absolute`); without camera geometry no attention target can be
+  built, so every target of such a file is marked invalid.
+
+Images are not read here: they are large and go through :mod:`training.data.cache`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import h5py
+import numpy as np
+import torch
+
+from model.rotation import axis_angle_to_matrix, matrix_to_rot6d, quat_to_matrix
+
+DEFAULT_CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+ACTION_MODES = ("absolute", "delta")
+STATE_DIM = 10
+ACTION_DIM = 10
+DELTA_ACTION_DIM = 7
+# robosuite OSC_POSE defaults: input in [-1, 1] maps to +-0.05 m and +-0.5 rad.
+DEFAULT_POS_SCALE = 0.05
+DEFAULT_ROT_SCALE = 0.5
+ROT6D_SLICE = slice(3, 9)
+
+
+class DemoFileError(ValueError):
+    """A demo file does not follow the documented layout."""
+
+
+@dataclass
+class Episode:
+    """One demonstration, every per-frame array has T rows."""
+
+    name: str
+    state: np.ndarray  # (T, 10) float32: eef_pos | rot6d | gripper opening
+    action: np.ndarray  # (T, 10) float32: absolute pos | rot6d | gripper command
+    eef_pos: np.ndarray  # (T, 3) float64, world frame
+    gripper_cmd: np.ndarray  # (T,) float64: the action's gripper column (-1 open, +1 closed)
+    joint_vel: np.ndarray  # (T, J) float64
+    intrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> (3, 3)
+    extrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> (T, 4, 4)
+
+    @property
+    def length(self) -> int:
+        return int(self.state.shape[0])
+
+    def has_geometry(self, cam: str) -> bool:
+        return cam in self.intrinsics and cam in self.extrinsics
+
+
+def file_sha256(path: str, chunk_bytes: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes, read in chunks (files can be many GB)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk_bytes)
+            if not block:
+                break
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _demo_sort_key(name: str) -> tuple[int, str]:
+    match = re.search(r"(\d+)$", name)
+    return (int(match.group(1)) if match else -1, name)
+
+
+def demo_names(f: h5py.File, split: str | None = "train") -> list[str]:
+    """Demo names of a split, sorted by their number (demo_2 before demo_10).
+
+    ``split`` names a dataset under ``mask/`` (``"train"``, ``"valid"``, or any
+    other mask a robomimic file carries); ``None`` or ``"all"`` takes every demo.
+    """
+    if "data" not in f:
+        raise DemoFileError(f"{f.filename}: missing group 'data'")
+    present = set(f["data"].keys())
+    if split is None or split == "all":
+        names = list(present)
+    else:
+        key = f"mask/{split}"
+        if key not in f:
+            available = sorted(f["mask"].keys()) if "mask" in f else []
+            raise DemoFileError(
+                f"{f.filename}: missing key '{key}' (masks present: {available}); "
+                "pass split=None to use every demo"
+            )
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f[key][()]]
+        missing = [n for n in names if n not in present]
+        if missing:
+            raise DemoFileError(f"{f.filename}: '{key}' names demos not under 'data': {missing[:5]}")
+    return sorted(names, key=_demo_sort_key)
+
+
+def _read(group: h5py.Group, key: str, shape: tuple, dtype=None) -> np.ndarray:
+    """Read ``group[key]`` and check its shape; ``None`` in ``shape`` matches anything."""
+    if key not in group:
+        raise DemoFileError(f"missing key '{group.name}/{key}'")
+    arr = group[key][()]
+    ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+    if not ok:
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise DemoFileError(f"'{group.name}/{key}' has shape {arr.shape}, expected {want}")
+    if dtype is not None:
+        arr = arr.astype(dtype, copy=False)
+    return arr
+
+
+def quat_to_rot6d_np(quat: np.ndarray) -> np.ndarray:
+    """(T, 4) xyzw quaternions -> (T, 6) rot6d (first two rows of R), float64."""
+    q = torch.as_tensor(np.asarray(quat, dtype=np.float64))
+    return matrix_to_rot6d(quat_to_matrix(q)).numpy()
+
+
+def policy_state(eef_pos: np.ndarray, eef_quat: np.ndarray, gripper_qpos: np.ndarray) -> np.ndarray:
+    """The 10-d policy state ``eef_pos | rot6d(eef_quat) | sum(|gripper_qpos|)``, float32."""
+    opening = np.abs(gripper_qpos).sum(axis=-1, keepdims=True)
+    return np.concatenate([eef_pos, quat_to_rot6d_np(eef_quat), opening], axis=-1).astype(np.float32)
+
+
+def delta_to_absolute(
+    delta: np.ndarray,
+    eef_pos: np.ndarray,
+    eef_quat: np.ndarray,
+    pos_scale: float = DEFAULT_POS_SCALE,
+    rot_scale: float = DEFAULT_ROT_SCALE,
+) -> np.ndarray:
+    """Turn 7-d delta OSC actions into absolute 10-d ``pos | rot6d | gripper`` targets.
+
+    Mirrors what robosuite's OSC_POSE controller does with a delta command at the
+    step it is given, using only frame t (no look at frame t+1): the input is
+    clipped to [-1, 1], scaled by ``pos_scale`` / ``rot_scale``, then
+    ``target_pos = eef_pos_t + dpos`` and ``R_target = R(daxisangle) @ R_t``
+    (the rotation is applied in the world frame, on the left). The gripper
+    command is clipped to [-1, 1] and kept.
+    """
+    delta = np.asarray(delta, dtype=np.float64)
+    clipped = np.clip(delta, -1.0, 1.0)
+    target_pos = eef_pos + clipped[:, 0:3] * pos_scale
+    r_now = quat_to_matrix(torch.as_tensor(np.asarray(eef_quat, dtype=np.float64)))
+    r_delta = axis_angle_to_matrix(torch.as_tensor(clipped[:, 3:6] * rot_scale))
+    rot6d = matrix_to_rot6d(r_delta @ r_now).numpy()
+    return np.concatenate([target_pos, rot6d, clipped[:, 6:7]], axis=-1)
+
+
+def _declared_absolute(f: h5py.File) -> bool:
+    """Whether ``data.attrs["env_args"]`` says the controller took absolute commands
+    (robosuite <= 1.4 ``control_delta: false``, 1.5 ``input_type: "absolute"``), as in
+    Diffusion Policy's converted ``*_abs.hdf5`` files: 7-d but not deltas."""
+    raw = f["data"].attrs.get("env_args") if "data" in f else None
+    if raw is None:
+        return False
+    try:
+        env_args = json.loads(raw if isinstance(raw, str) else bytes(raw).decode())
+        ctrl = env_args.get("env_kwargs", {}).get("controller_configs", {})
+    except (ValueError, AttributeError, TypeError):
+        return False
+    if not isinstance(ctrl, dict):
+        return False
+    if ctrl.get("control_delta") is False:
+        return True
+    parts = ctrl.get("body_parts", {})
+    right = parts.get("right", {}) if isinstance(parts, dict) else {}
+    return isinstance(right, dict) and right.get("input_type") == "absolute"
+
+
+def read_episode(
+    f: h5py.File,
+    name: str,
+    action_mode: str = "absolute",
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    pos_scale: float = DEFAULT_POS_SCALE,
+    rot_scale: float = DEFAULT_ROT_SCALE,
+) -> Episode:
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
+    key = f"data/{name}"
+    if key not in f:
+        raise DemoFileError(f"missing key '/{key}'")
+    demo = f[key]
+    if "obs" not in demo:
+        raise DemoFileError(f"missing key '{demo.name}/obs'")
+    obs = demo["obs"]
+    eef_pos = _read(obs, "robot0_eef_pos", (None, 3), np.float64)
+    T = eef_pos.shape[0]
+    if T == 0:
+        raise DemoFileError(f"'{demo.name}' has no frames")
+    eef_quat = _read(obs, "robot0_eef_quat", (T, 4), np.float64)
+    gripper_qpos = _read(obs, "robot0_gripper_qpos", (T, None), np.float64)
+    joint_vel = _read(obs, "robot0_joint_vel", (T, None), np.float64)
+    if "num_samples" in demo.attrs and int(demo.attrs["num_samples"]) != T:
+        raise DemoFileError(
+            f"'{demo.name}' attr num_samples={int(demo.attrs['num_samples'])} but obs have {T} frames"
+        )
+
+    if "actions" not in demo:
+        raise DemoFileError(f"missing key '{demo.name}/actions'")
+    raw = demo["actions"][()]
+    if action_mode == "absolute":
+        if raw.shape != (T, ACTION_DIM):
+            hint = " (7-d delta OSC actions: use action_mode='delta')" if raw.shape == (T, DELTA_ACTION_DIM) else ""
+            raise DemoFileError(f"'{demo.name}/actions' has shape {raw.shape}, expected ({T}, {ACTION_DIM}){hint}")
+        action = raw.astype(np.float64)
+    else:
+        if raw.shape != (T, DELTA_ACTION_DIM):
+            raise DemoFileError(
+                f"'{demo.name}/actions' has shape {raw.shape}, expected ({T}, {DELTA_ACTION_DIM}) for action_mode='delta'"
+            )
+        if _declared_absolute(f):
+            raise DemoFileError(
+                f"{f.filename}: env_args declares an absolute controller, so the 7-d '{demo.name}/actions' "
+                "are absolute pos | axis-angle | gripper, not deltas; that form is not supported"
+            )
+        action = delta_to_absolute(raw, eef_pos, eef_quat, pos_scale, rot_scale)
+
+    intrinsics: dict[str, np.ndarray] = {}
+    extrinsics: dict[str, np.ndarray] = {}
+    if "camera" in demo:  # robomimic / MimicGen files have no camera group
+        for cam in cameras:
+            if cam not in demo["camera"]:
+                raise DemoFileError(f"missing key '{demo.name}/camera/{cam}'")
+            g = demo["camera"][cam]
+            intrinsics[cam] = _read(g, "intrinsics", (3, 3), np.float64)
+            extrinsics[cam] = _read(g, "extrinsics", (T, 4, 4), np.float64)
+
+    return Episode(
+        name=name,
+        state=policy_state(eef_pos, eef_quat, gripper_qpos),
+        action=action.astype(np.float32),
+        eef_pos=eef_pos,
+        gripper_cmd=action[:, 9].copy(),
+        joint_vel=joint_vel,
+        intrinsics=intrinsics,
+        extrinsics=extrinsics,
+    )
+
+
+def read_episodes(
+    path: str,
+    split: str | None = "train",
+    action_mode: str = "absolute",
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    pos_scale: float = DEFAULT_POS_SCALE,
+    rot_scale: float = DEFAULT_ROT_SCALE,
+) -> list[Episode]:
+    """Every episode of ``split`` (see :func:`demo_names`), images excluded."""
+    with h5py.File(path, "r") as f:
+        return [
+            read_episode(f, name, action_mode, cameras, pos_scale, rot_scale) for name in demo_names(f, split)
+        ]
+
+
+def check_images(f: h5py.File, names: Sequence[str], cam: str, min_hw: int = 0) -> tuple[int, int]:
+    """Check ``obs/<cam>_image`` of every demo: (T, H, W, 3) uint8 with one (H, W)."""
+    hw = None
+    for name in names:
+        obs = f[f"data/{name}/obs"]
+        key = f"{cam}_image"
+        if key not in obs:
+            raise DemoFileError(f"missing key '{obs.name}/{key}'")
+        ds = obs[key]
+        T = obs["robot0_eef_pos"].shape[0]
+        if ds.ndim != 4 or ds.shape[0] != T or ds.shape[3] != 3:
+            raise DemoFileError(f"'{ds.name}' has shape {ds.shape}, expected ({T}, H, W, 3)")
+        if ds.dtype != np.uint8:
+            raise DemoFileError(f"'{ds.name}' has dtype {ds.dtype}, expected uint8")
+        if hw is None:
+            hw = (int(ds.shape[1]), int(ds.shape[2]))
+        elif hw != (ds.shape[1], ds.shape[2]):
+            raise DemoFileError(f"'{ds.name}' is {ds.shape[1:3]}, other demos are {hw}")
+        if min(hw) < min_hw:
+            raise DemoFileError(f"'{ds.name}' is {hw}, smaller than the crop {min_hw}")
+    if hw is None:
+        raise DemoFileError("no demos to read images from")
+    return hw

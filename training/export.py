@@ -1,0 +1,242 @@
+"""Export a checkpoint's EMA policy as a self-describing ONNX bundle (docs/bundle.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from model.config import PolicyConfig
+from model.policy import FocusPoolPolicy
+
+from .checkpoint import load_policy, sha256_file
+
+FORMAT_VERSION = 1
+STATE_LAYOUT = [{"key": "eef_pos", "dim": 3}, {"key": "eef_rot6d", "dim": 6}, {"key": "gripper", "dim": 1}]
+ACTION_LAYOUT = [{"key": "pos", "dim": 3}, {"key": "rot6d", "dim": 6}, {"key": "gripper", "dim": 1}]
+
+
+class EncoderGraph(nn.Module):
+    """One observation frame -> (features, attention per camera)."""
+
+    def __init__(self, policy: FocusPoolPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+        self.cameras = policy.cfg.encoder.cameras
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        images = dict(zip(self.cameras, inputs[:-1]))
+        enc = self.policy.encoder(images, self.policy.state_normalizer.normalize(inputs[-1]))
+        return (enc.features, *[enc.attention[c] for c in self.cameras if c in enc.attention])
+
+
+class SamplerGraph(nn.Module):
+    """(features of To frames, initial noise) -> raw action sequence; the loop is unrolled."""
+
+    def __init__(self, policy: FocusPoolPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, features: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        cond = self.policy.condition_from_features(features)
+        return self.policy.action_normalizer.unnormalize(self.policy.sample_normalized(cond, noise))
+
+
+def with_sampler(policy: FocusPoolPolicy, sampler: str | None, steps: int | None) -> FocusPoolPolicy:
+    """Switch the inference sampler; DDPM is not exportable because it draws fresh noise at
+    every step (serve the same model with DDIM instead)."""
+    head = policy.cfg.head
+    sampler = sampler or head.sampler
+    if sampler == "ddpm":
+        raise ValueError("DDPM sampling draws new noise every step and cannot be exported; use --sampler ddim")
+    if (sampler == "flow") != (head.kind == "flow"):
+        raise ValueError(f"sampler {sampler!r} does not fit a {head.kind} head")
+    new_head = head.model_copy(update={"sampler": sampler, "inference_steps": steps or head.inference_steps})
+    policy.cfg = PolicyConfig.model_validate({**policy.cfg.model_dump(), "head": new_head.model_dump()})
+    return policy
+
+
+def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str]) -> None:
+    batch = torch.export.Dim("batch", min=1, max=64)
+    shapes: tuple = tuple({0: batch} for _ in args)
+    if isinstance(module, EncoderGraph):  # its forward takes *inputs: one nested spec
+        shapes = (shapes,)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            input_names=inputs,
+            output_names=outputs,
+            dynamic_shapes=shapes,
+            dynamo=True,
+            external_data=True,
+            verbose=False,
+        )
+
+
+def _graph_io(path: Path) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    import onnx
+
+    graph = onnx.load(str(path), load_external_data=False).graph
+
+    def dims(v: Any) -> list[int]:
+        return [d.dim_value if d.HasField("dim_value") else -1 for d in v.type.tensor_type.shape.dim]
+
+    return {v.name: dims(v) for v in graph.input}, {v.name: dims(v) for v in graph.output}
+
+
+def export_bundle(
+    policy: FocusPoolPolicy,
+    out: str | Path,
+    *,
+    name: str,
+    trained: bool,
+    image_hw: tuple[int, int] = (84, 84),
+    provenance: dict[str, Any] | None = None,
+    normalizer_stats: dict[str, Any] | None = None,
+) -> Path:
+    """Writes the bundle under a temporary name, checks onnxruntime against torch on a
+    random frame, then renames it into place."""
+    policy = policy.eval()
+    cfg = policy.cfg
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    cams = cfg.encoder.cameras
+    crop_h, crop_w = cfg.encoder.image_hw
+    g = torch.Generator().manual_seed(0)
+    frame = tuple(torch.rand(1, 3, crop_h, crop_w, generator=g) for _ in cams) + (torch.randn(1, cfg.state_dim, generator=g),)
+    encoder = EncoderGraph(policy)
+    with torch.no_grad():
+        enc_out = encoder(*frame)
+    attn_cams = [c for c in cams if c in policy.encoder(dict(zip(cams, frame[:-1])), frame[-1]).attention] if len(enc_out) > 1 else []
+    enc_inputs = [f"image_{c}" for c in cams] + ["state"]
+    enc_outputs = ["features"] + [f"attention_{c}" for c in attn_cams]
+    _export(encoder, frame, tmp / "encoder.onnx", enc_inputs, enc_outputs)
+
+    sampler = SamplerGraph(policy)
+    feats = torch.randn(1, cfg.n_obs_steps, policy.encoder.feature_dim, generator=g)
+    noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=g)
+    _export(sampler, (feats, noise), tmp / "sampler.onnx", ["features", "noise"], ["action"])
+
+    parity = _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise)
+    files = sorted(p.name for p in tmp.iterdir())
+    graphs = {}
+    for key in ("encoder", "sampler"):
+        ins, outs = _graph_io(tmp / f"{key}.onnx")
+        graphs[key] = {"file": f"{key}.onnx", "inputs": ins, "outputs": outs}
+    attention_hw = list(enc_out[1].shape[-2:]) if attn_cams else None
+    manifest = {
+        "format": "focuspool-bundle",
+        "format_version": FORMAT_VERSION,
+        "name": name,
+        "trained": trained,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "cameras": [{"name": c, "image_hw": list(image_hw), "crop_hw": [crop_h, crop_w]} for c in cams],
+        "state": STATE_LAYOUT,
+        "n_obs_steps": cfg.n_obs_steps,
+        "horizon": cfg.horizon,
+        "n_action_steps": cfg.n_action_steps,
+        "action": {"dim": cfg.action_dim, "layout": ACTION_LAYOUT, "frame": "world", "gripper": "-1 open, +1 closed"},
+        "sampler": {"kind": cfg.head.sampler, "steps": cfg.head.inference_steps},
+        "model": {
+            "pooling": cfg.encoder.pooling.method,
+            "stage": cfg.encoder.stage,
+            "feature_dim": policy.encoder.feature_dim,
+            "attention_hw": attention_hw,
+            "policy_config": cfg.model_dump(mode="json"),
+        },
+        "normalizer": {**_normalizer_stats(policy, normalizer_stats), "folded_into_graphs": True},
+        "graphs": graphs,
+        "provenance": {**(provenance or {}), "export_parity_max_abs": parity},
+        "files": {f: sha256_file(tmp / f) for f in files},
+    }
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out
+
+
+def _normalizer_stats(policy: FocusPoolPolicy, given: dict[str, Any] | None) -> dict[str, Any]:
+    if given is not None:
+        return {k: {kk: np.asarray(vv).tolist() for kk, vv in v.items()} for k, v in given.items()}
+
+    def from_buffers(norm: torch.nn.Module) -> dict[str, list]:
+        scale, offset = norm.scale.numpy(), norm.offset.numpy()
+        return {"scale": scale.tolist(), "offset": offset.tolist()}
+
+    return {"state": from_buffers(policy.state_normalizer), "action": from_buffers(policy.action_normalizer)}
+
+
+def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise) -> float:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    enc = ort.InferenceSession(str(tmp / "encoder.onnx"), opts, providers=["CPUExecutionProvider"])
+    smp = ort.InferenceSession(str(tmp / "sampler.onnx"), opts, providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        want_enc = encoder(*frame)
+        want_act = sampler(feats, noise)
+    got_enc = enc.run(enc_outputs, {n: t.numpy() for n, t in zip(enc_inputs, frame)})
+    got_act = smp.run(["action"], {"features": feats.numpy(), "noise": noise.numpy()})[0]
+    diffs = [float(np.abs(g - w.numpy()).max()) for g, w in zip(got_enc, want_enc)]
+    diffs.append(float(np.abs(got_act - want_act.numpy()).max()))
+    worst = max(diffs)
+    if worst > 1e-3:
+        raise RuntimeError(f"exported graphs disagree with torch by {worst:.2e}; refusing to write the bundle")
+    return worst
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="focuspool-export",
+        description="Export a training checkpoint's EMA policy as an ONNX bundle that the torch-free server loads.",
+    )
+    parser.add_argument("--ckpt", required=True, help="checkpoint directory (e.g. runs/NAME/best)")
+    parser.add_argument("--out", required=True, help="bundle directory to write (replaced if it exists)")
+    parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's)")
+    parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the checkpoint's)")
+    parser.add_argument("--name", help="bundle name (default: the output directory's name)")
+    args = parser.parse_args(argv)
+    try:
+        policy, meta = load_policy(args.ckpt)
+        policy = with_sampler(policy, args.sampler, args.steps)
+        out = export_bundle(
+            policy,
+            args.out,
+            name=args.name or Path(args.out).name,
+            trained=int(meta.get("step", 0)) > 0,
+            image_hw=tuple(meta.get("image_hw", (84, 84))),
+            provenance={
+                "checkpoint": str(args.ckpt),
+                "dataset_sha256": meta.get("dataset_sha256"),
+                "training_config": meta.get("train_config"),
+                "step": meta.get("step"),
+                "evaluation": meta.get("evaluation"),
+            },
+            normalizer_stats=meta.get("normalizer_stats"),
+        )
+    except Exception as exc:  # the CLI reports one clear line instead of a traceback
+        print(f"focuspool-export: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote bundle {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

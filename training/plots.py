@@ -1,0 +1,50 @@
+"""PNG plots of a run's metrics.jsonl."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def plot_metrics(metrics_path: str | Path, out_dir: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+    steps = [r for r in records if "loss" in r and "event" not in r]
+    evals = [r for r in records if r.get("event") == "eval"]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    panels = [
+        ("loss.png", "training loss", [("loss", "total"), ("action_loss", "action")]),
+        ("prior.png", "attention prior", [("prior_loss", "prior loss"), ("prior_weight", "weight")]),
+        ("lr.png", "learning rate", [("lr", "lr")]),
+    ]
+    written = []
+    for name, title, series in panels:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for key, label in series:
+            pts = [(r["step"], r[key]) for r in steps if key in r]
+            if pts:
+                ax.plot(*zip(*pts), label=label)
+        ax.set_xlabel("step")
+        ax.set_title(title)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out_dir / name)
+        plt.close(fig)
+        written.append(out_dir / name)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    if evals:
+        ax.plot([r["epoch"] for r in evals], [r["success_rate"] for r in evals], marker="o")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.set_title("evaluation")
+    fig.tight_layout()
+    fig.savefig(out_dir / "eval.png")
+    plt.close(fig)
+    written.append(out_dir / "eval.png")
+    return written
