@@ -118,7 +118,7 @@ def export_bundle(
     cams = cfg.encoder.cameras
     crop_h, crop_w = cfg.encoder.image_hw
     g = torch.Generator().manual_seed(0)
-    frame = tuple(torch.rand(1, 3, crop_h, crop_w, generator=g) for _ in cams) + (torch.randn(1, cfg.state_dim, generator=g),)
+    frame = tuple(torch.rand(2, 3, crop_h, crop_w, generator=g) for _ in cams) + (torch.randn(2, cfg.state_dim, generator=g),)
     encoder = EncoderGraph(policy)
     with torch.no_grad():
         enc_out = encoder(*frame)
@@ -128,8 +128,8 @@ def export_bundle(
     _export(encoder, frame, tmp / "encoder.onnx", enc_inputs, enc_outputs)
 
     sampler = SamplerGraph(policy)
-    feats = torch.randn(1, cfg.n_obs_steps, policy.encoder.feature_dim, generator=g)
-    noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=g)
+    feats = torch.randn(2, cfg.n_obs_steps, policy.encoder.feature_dim, generator=g)
+    noise = torch.randn(2, cfg.horizon, cfg.action_dim, generator=g)
     _export(sampler, (feats, noise), tmp / "sampler.onnx", ["features", "noise"], ["action"])
 
     parity = _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise)

@@ -234,8 +234,11 @@ class Trainer:
             f.write(json.dumps({"time": time.time(), **record}) + "\n")
 
     # -- the loop --------------------------------------------------------------------
-    def fit(self) -> dict[str, Any]:
+    def fit(self, until_step: int | None = None) -> dict[str, Any]:
+        """Train to the end of the schedule, or only up to ``until_step`` (the schedule
+        stays that of the whole run, so a later ``--resume`` continues the same curve)."""
         cfg = self.cfg
+        stop_at = self.total_steps if until_step is None else min(until_step, self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             (self.out / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
@@ -253,7 +256,7 @@ class Trainer:
             progress = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True)
         samples_seen, wait_time, step_time, window_start = 0, 0.0, 0.0, time.perf_counter()
         last = {}
-        while self.step < self.total_steps:
+        while self.step < stop_at:
             epoch, in_epoch = divmod(self.step, per_epoch)
             self.order.epoch, self.order.start = epoch, in_epoch
             loader = DataLoader(
@@ -305,15 +308,15 @@ class Trainer:
                     progress.update(1)
                 if self.step % cfg.checkpoint_every_steps == 0:
                     self.save("latest")
-                if self.step >= self.total_steps:
+                if self.step >= stop_at:
                     break
                 fetch_start = time.perf_counter()
             if self.step % per_epoch == 0 or self.step >= self.total_steps:
-                self._end_of_epoch(self.step // per_epoch)
+                self._end_of_epoch(-(-self.step // per_epoch))
         if progress is not None:
             progress.close()
         self.save("latest")
-        if self.rank == 0:
+        if self.rank == 0 and self.step >= self.total_steps:
             if not (self.out / "best").exists():
                 self.save("best", with_state=False)
             self._plot()

@@ -1,0 +1,105 @@
+"""Checkpoint -> ONNX bundle -> torch-free runtime, checked against torch."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
+from model.policy import FocusPoolPolicy
+from service.runtime import PolicyRuntime
+from training.checkpoint import save_checkpoint
+from training.export import export_bundle
+
+REPO = Path(__file__).resolve().parents[1]
+IDENTITY = [False] * 3 + [True] * 6 + [False]
+
+
+def make_policy(pooling: str, stage: str, head: str) -> FocusPoolPolicy:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(
+        encoder=EncoderConfig(stage=stage, pooling=PoolingConfig(method=pooling)),
+        head=HeadConfig(kind=head, sampler="flow" if head == "flow" else "ddim", down_dims=(32, 64, 128), inference_steps=4),
+    )
+    policy = FocusPoolPolicy(cfg)
+    policy.set_normalizer(
+        {
+            "state": {"min": [-0.3, -0.3, 0.8] + [-1] * 6 + [0.0], "max": [0.3, 0.3, 1.2] + [1] * 6 + [0.08], "identity": IDENTITY},
+            "action": {"min": [-0.3, -0.3, 0.8] + [-1] * 6 + [-1.0], "max": [0.3, 0.3, 1.2] + [1] * 6 + [1.0], "identity": IDENTITY},
+        }
+    )
+    return policy.eval()
+
+
+def frames(n=2, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        images = {c: rng.integers(0, 256, (84, 84, 3), dtype=np.uint8) for c in ("agentview", "robot0_eye_in_hand")}
+        state = np.concatenate([rng.uniform(-0.2, 0.2, 3) + [0, 0, 1.0], rng.uniform(-1, 1, 6), rng.uniform(0, 0.08, 1)])
+        out.append((images, state.astype(np.float32)))
+    return out
+
+
+def torch_obs(seq):
+    def crop(img):
+        return torch.from_numpy(img[4:80, 4:80].transpose(2, 0, 1).astype(np.float32) / 255.0)
+
+    cams = seq[0][0].keys()
+    return {
+        "images": {c: torch.stack([crop(f[0][c]) for f in seq])[None] for c in cams},
+        "state": torch.from_numpy(np.stack([f[1] for f in seq]))[None],
+    }
+
+
+@pytest.mark.parametrize(
+    "pooling,stage,head",
+    [("focuspool", "l2", "diffusion"), ("focuspool", "l1", "flow"), ("spatial_softmax", "l4", "diffusion")],
+)
+def test_runtime_matches_torch_predict_action(tmp_path, pooling, stage, head):
+    policy = make_policy(pooling, stage, head)
+    bundle = export_bundle(policy, tmp_path / "bundle", name="parity", trained=False)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    assert manifest["model"]["pooling"] == pooling and manifest["model"]["stage"] == stage
+    assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 4}
+    assert set(manifest["files"]) >= {"encoder.onnx", "sampler.onnx"}
+
+    runtime = PolicyRuntime(bundle)
+    seq = frames(2)
+    noise = np.random.default_rng(1).standard_normal((16, 10)).astype(np.float32)
+    runtime.act("s", seq[0][0], seq[0][1], noise=noise, frame_id=0)
+    got = runtime.act("s", seq[1][0], seq[1][1], noise=noise, frame_id=1)
+    want, attention = policy.predict_action(torch_obs(seq), torch.from_numpy(noise)[None])
+
+    norm = policy.action_normalizer.normalize
+    diff = (norm(torch.from_numpy(got.action)) - norm(want[0])).abs().max().item()
+    assert diff < 1e-4, diff
+    for cam, attn in attention.items():
+        assert np.abs(got.attention[cam] - attn[0, -1].numpy()).max() < 1e-4
+    assert got.action_sim7.shape == (16, 7)
+
+
+def test_export_cli_from_checkpoint(tmp_path):
+    policy = make_policy("focuspool", "l2", "diffusion")
+    ckpt = save_checkpoint(tmp_path / "ckpt", policy, {"step": 12, "dataset_sha256": "ab" * 32, "image_hw": [84, 84]})
+    out = tmp_path / "bundle"
+    proc = subprocess.run(
+        [sys.executable, "-m", "training.export", "--ckpt", str(ckpt), "--out", str(out), "--sampler", "ddim", "--steps", "2"],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["trained"] is True and manifest["provenance"]["step"] == 12
+    assert manifest["provenance"]["dataset_sha256"] == "ab" * 32
+    assert manifest["sampler"] == {"kind": "ddim", "steps": 2}
+    assert manifest["provenance"]["export_parity_max_abs"] < 1e-4
+    bad = subprocess.run(
+        [sys.executable, "-m", "training.export", "--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--sampler", "flow"],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )
+    assert bad.returncode == 1 and "does not fit" in bad.stderr
+    assert not (tmp_path / "b2").exists()

@@ -1,0 +1,122 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from training.checkpoint import CheckpointError, load_policy, read_meta
+from training.config import build_config, parse_override
+from training.data.synthetic import write_synthetic_file
+from training.train import Trainer, prior_weight
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "syn.hdf5"
+    write_synthetic_file(str(path), n_demos=4, length=40)
+    return path
+
+
+def smoke_cfg(data, out, **extra):
+    overrides = [{"data": str(data), "out": str(out)}] + [parse_override(f"{k}={v}") for k, v in extra.items()]
+    return build_config("smoke", overrides=overrides)
+
+
+def test_prior_weight_schedule():
+    cfg = build_config("paper")
+    assert prior_weight(cfg, 0) == pytest.approx(2e-4)
+    assert prior_weight(cfg, 2500) == pytest.approx(1e-4)
+    assert prior_weight(cfg, 5000) == 0.0 and prior_weight(cfg, 9000) == 0.0
+    avg = build_config("paper", overrides=[parse_override("policy.encoder.pooling.method=avgpool")])
+    assert prior_weight(avg, 0) == 0.0
+    afa = build_config("paper", overrides=[parse_override("policy.encoder.pooling.method=afa")])
+    assert prior_weight(afa, 0) == 0.0
+    afa_on = build_config("paper", overrides=[parse_override("policy.encoder.pooling.method=afa"), parse_override("prior.apply_to_afa=true")])
+    assert prior_weight(afa_on, 0) == pytest.approx(2e-4)
+
+
+def test_presets_match_the_reference_recipe():
+    paper = build_config("paper")
+    assert paper.policy.head.down_dims == (512, 1024, 2048)
+    assert paper.batch_size == 128 and paper.epochs == 500
+    assert paper.policy.head.sampler == "ddpm" and paper.policy.head.inference_steps == 100
+    assert paper.optim.lr == 1e-4 and paper.optim.betas == (0.95, 0.999) and paper.optim.warmup_steps == 500
+    assert paper.prior.weight == 2e-4 and paper.prior.decay_steps == 5000 and paper.prior.sigma == 1.3
+    with pytest.raises(Exception, match="batch_size"):
+        build_config("cpu", overrides=[{"batch_size": 0}])
+
+
+def _params(policy):
+    return {k: v.clone() for k, v in policy.state_dict().items()}
+
+
+def test_resumed_run_matches_uninterrupted_run(demo_file, tmp_path):
+    straight = Trainer(smoke_cfg(demo_file, tmp_path / "a"))
+    straight.fit()
+    interrupted = Trainer(smoke_cfg(demo_file, tmp_path / "b"))
+    interrupted.fit(until_step=3)
+    assert read_meta(tmp_path / "b" / "latest")["step"] == 3
+    resumed = Trainer(smoke_cfg(demo_file, tmp_path / "b"), resume=True)
+    assert resumed.step == 3
+    resumed.fit()
+    a, b = _params(straight.policy), _params(resumed.policy)
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6), k
+    ea, eb = load_file(str(tmp_path / "a/latest/policy.safetensors")), load_file(str(tmp_path / "b/latest/policy.safetensors"))
+    for k in ea:
+        assert torch.allclose(ea[k], eb[k], atol=1e-6), k
+    # The run changed the weights, so the equality above is not trivial.
+    fresh = Trainer(smoke_cfg(demo_file, tmp_path / "c"))
+    assert any(not torch.allclose(a[k], v) for k, v in fresh.policy.state_dict().items() if v.is_floating_point())
+    records = [json.loads(x) for x in (tmp_path / "a/metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4, 5, 6]
+    assert all(0 <= r["data_wait_frac"] <= 1 and r["samples_per_s"] > 0 for r in records if "loss" in r)
+    assert (tmp_path / "a/plots/loss.png").stat().st_size > 1000
+
+
+def test_corrupt_or_truncated_checkpoint_is_refused(demo_file, tmp_path):
+    Trainer(smoke_cfg(demo_file, tmp_path / "r", max_steps=1)).fit()
+    ckpt = tmp_path / "r" / "latest"
+    policy, meta = load_policy(ckpt)
+    assert meta["step"] == 1
+    weights = ckpt / "policy.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="policy.safetensors"):
+        load_policy(ckpt)
+    with pytest.raises(CheckpointError, match="corrupt"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "r", max_steps=1), resume=True)
+    (ckpt / "meta.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="meta.json"):
+        load_policy(ckpt)
+
+
+def test_ddp_two_gloo_processes_run_two_steps(demo_file, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
+        "-m", "training.train", "--preset", "smoke", "--data", str(demo_file), "--out", str(out),
+        "--set", "max_steps=2", "--batch-size", "4",
+    ]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    steps = [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines() if '"loss"' in x]
+    assert steps == [1, 2]
+    assert read_meta(out / "latest")["step"] == 2
+
+
+def test_cli_reports_bad_config_naming_the_field(demo_file, tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "training.train", "--preset", "smoke", "--data", str(demo_file),
+         "--out", str(tmp_path / "x"), "--set", "optim.lr=-1"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "optim.lr" in proc.stderr and "greater than 0" in proc.stderr

@@ -1,0 +1,443 @@
+"""The one simulator environment factory: collection, evaluation and the simulator
+client all build their robosuite environments through :func:`make_env`.
+
+Control is robosuite's BASIC composite controller with the right arm's OSC set to
+absolute world-frame targets, so the 7-d robosuite action is
+``pos (3) | axis-angle (3) | gripper (1)`` in the world frame. The policy speaks the
+project's 10-d action ``pos (3) | rot6d (6) | gripper (1)`` (docs/architecture.md);
+:meth:`SimEnv.step` converts with ``model.rotation``.
+
+Observations are exactly the ``obs`` keys of the demonstration file. Images are
+rendered by this module (not by robosuite's camera observables) right after the
+state they show has been computed, so an image, ``robot0_eef_*`` and
+:meth:`SimEnv.camera_geometry` always describe the same instant.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import copy  # noqa: E402
+import json  # noqa: E402
+from typing import Any  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import robosuite  # noqa: E402
+import robosuite.macros as macros  # noqa: E402
+import torch  # noqa: E402
+from robosuite.controllers import load_composite_controller_config  # noqa: E402
+from robosuite.models.grippers import XArm7Gripper  # noqa: E402
+from robosuite.utils import camera_utils  # noqa: E402
+from robosuite.utils import transform_utils as T  # noqa: E402
+
+from model import rotation  # noqa: E402
+from training.sim import tasks as _tasks  # noqa: E402,F401  (registers StackThree with robosuite)
+
+# Upright images for anything that still uses robosuite's own camera observables
+# (e.g. the simulator client); this module flips its own renders explicitly.
+macros.IMAGE_CONVENTION = "opencv"
+
+#: project task name -> robosuite environment name
+TASKS: dict[str, str] = {
+    "lift": "Lift",
+    "stack": "Stack",
+    "pickplacecan": "PickPlaceCan",
+    "square": "NutAssemblySquare",
+    "stack_three": "StackThree",
+}
+ROBOTS: tuple[str, ...] = ("Panda", "XArm7")
+CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+#: steps at 20 Hz; generous for the scripted experts, which finish well inside them
+DEFAULT_HORIZONS: dict[str, int] = {
+    "lift": 200,
+    "stack": 400,
+    "pickplacecan": 400,
+    "square": 400,
+    "stack_three": 600,
+}
+CONTROL_FREQ = 20
+#: seed used when the robosuite model is built (fixes model-level randomness such
+#: as Lift's cube size); the per-episode scene comes from ``reset(seed)``
+MODEL_SEED = 0
+
+OBS_STATE_KEYS: tuple[str, ...] = (
+    "robot0_eef_pos",
+    "robot0_eef_quat",
+    "robot0_gripper_qpos",
+    "robot0_joint_pos",
+    "robot0_joint_vel",
+    "object",
+)
+IMAGE_KEYS: tuple[str, ...] = tuple(f"{cam}_image" for cam in CAMERAS)
+
+
+# --------------------------------------------------------------------- names
+def canonical_task(task: str) -> str:
+    """Project task key for a case-insensitive project or robosuite task name."""
+    key = task.strip().lower().replace("-", "_")
+    if key in TASKS:
+        return key
+    for name, env_name in TASKS.items():
+        if key in (env_name.lower(), name.replace("_", "")):
+            return name
+    raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+
+
+def canonical_robot(robot: str) -> str:
+    for name in ROBOTS:
+        if robot.strip().lower() == name.lower():
+            return name
+    raise ValueError(f"unknown robot {robot!r}; choose one of {', '.join(ROBOTS)}")
+
+
+# ------------------------------------------------------------- controllers
+def controller_config(robot: str) -> dict:
+    """BASIC composite controller, right arm OSC with absolute world-frame input."""
+    cfg = load_composite_controller_config(controller="BASIC", robot=canonical_robot(robot))
+    # Single-arm fixed-base robots only use the right arm; dropping the other parts
+    # keeps robosuite from warning about each of them on every construction.
+    cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}
+    arm = cfg["body_parts"]["right"]
+    arm["input_type"] = "absolute"
+    arm["input_ref_frame"] = "world"
+    return cfg
+
+
+# ------------------------------------------------------ action conversions
+def _as_tensor(x) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=np.float64))
+
+
+def action10_to_raw7(action10) -> np.ndarray:
+    """``pos | rot6d | gripper`` (..., 10) -> ``pos | axis-angle | gripper`` (..., 7)."""
+    a = _as_tensor(action10)
+    if a.shape[-1] != 10:
+        raise ValueError(f"expected a 10-d action, got shape {tuple(a.shape)}")
+    axis_angle = rotation.rot6d_to_axis_angle(a[..., 3:9])
+    return torch.cat((a[..., :3], axis_angle, a[..., 9:10]), dim=-1).numpy()
+
+
+def raw7_to_action10(raw7) -> np.ndarray:
+    """``pos | axis-angle | gripper`` (..., 7) -> ``pos | rot6d | gripper`` (..., 10)."""
+    a = _as_tensor(raw7)
+    if a.shape[-1] != 7:
+        raise ValueError(f"expected a 7-d action, got shape {tuple(a.shape)}")
+    rot6d = rotation.matrix_to_rot6d(rotation.axis_angle_to_matrix(a[..., 3:6]))
+    return torch.cat((a[..., :3], rot6d, a[..., 6:7]), dim=-1).numpy()
+
+
+def pose_to_action10(pos, rot_matrix, gripper: float) -> np.ndarray:
+    """Absolute world-frame target (position, 3x3 rotation, gripper -1..1) as a 10-d action."""
+    rot6d = rotation.matrix_to_rot6d(_as_tensor(rot_matrix)).numpy()
+    return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d, [float(gripper)]])
+
+
+def policy_state(obs: dict) -> np.ndarray:
+    """The policy's 10-d state: ``eef_pos | rot6d(eef_quat) | gripper`` as float32."""
+    rot6d = rotation.quat_to_rot6d(_as_tensor(obs["robot0_eef_quat"])).numpy()
+    gripper = np.abs(np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64)).sum(axis=-1, keepdims=True)
+    return np.concatenate([np.asarray(obs["robot0_eef_pos"], dtype=np.float64), rot6d, gripper], axis=-1).astype(
+        np.float32
+    )
+
+
+# ------------------------------------------------------------ XArm7 fix-up
+class _XArm7GripperWithPads(XArm7Gripper):
+    """robosuite 1.5.2's XArm7 gripper names finger-pad geoms that its XML does not
+    have, so ``_check_grasp`` is always False with it (Stack would then count a cube
+    still held above the other as stacked). Same gripper, real pad geom names."""
+
+    @property
+    def _important_geoms(self):
+        return {
+            "left_fingerpad": ["left_finger_pad_1", "left_finger_pad_2"],
+            "right_fingerpad": ["right_finger_pad_1", "right_finger_pad_2"],
+        }
+
+
+def _fix_xarm7_grasp_geoms(env) -> None:
+    for gripper in env.robots[0].gripper.values():
+        if type(gripper) is XArm7Gripper:
+            gripper.__class__ = _XArm7GripperWithPads
+            names = set(env.sim.model.geom_names)
+            missing = [g for group in gripper.important_geoms.values() for g in group if g not in names]
+            if missing:  # a different robosuite: leave its gripper as it was
+                gripper.__class__ = XArm7Gripper
+
+
+# ------------------------------------------------------------- environment
+class SimEnv:
+    """A robosuite task behind the project's observation and action conventions.
+
+    Use :func:`make_env` to build one. ``raw`` is the underlying robosuite env.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        robot: str = "Panda",
+        *,
+        render: bool = True,
+        image_size: int = 84,
+        fast_render: bool = True,
+        horizon: int | None = None,
+    ):
+        self.task = canonical_task(task)
+        self.robot = canonical_robot(robot)
+        self.render = bool(render)
+        self.image_size = int(image_size)
+        self.fast_render = bool(fast_render)
+        self.horizon = int(horizon) if horizon else DEFAULT_HORIZONS[self.task]
+        self.env_name = TASKS[self.task]
+        self.robosuite_kwargs = dict(
+            env_name=self.env_name,
+            robots=self.robot,
+            controller_configs=controller_config(self.robot),
+            has_renderer=False,
+            has_offscreen_renderer=self.render,
+            use_camera_obs=False,  # this class renders the cameras itself
+            use_object_obs=True,
+            reward_shaping=False,
+            control_freq=CONTROL_FREQ,
+            horizon=self.horizon,
+            ignore_done=True,  # this class counts steps against the horizon
+            hard_reset=False,  # keep one model and render context: resets take ms, not seconds
+            camera_names=list(CAMERAS),
+            camera_heights=self.image_size,
+            camera_widths=self.image_size,
+            renderer="mujoco",
+            seed=MODEL_SEED,
+        )
+        self.raw = robosuite.make(**copy.deepcopy(self.robosuite_kwargs))
+        _fix_xarm7_grasp_geoms(self.raw)
+        self._eef_site = self.raw.robots[0].eef_site_id["right"]
+        if self.render:
+            self._setup_rendering()
+        self.t = 0
+        self.seed: int | None = None
+
+    # -------------------------------------------------------------- render
+    def _setup_rendering(self) -> None:
+        ctx = self.raw.sim._render_context_offscreen
+        if not self.fast_render:
+            return  # robosuite's defaults: 640x480 buffer, 4x MSAA, shadows, reflections
+        model = self.raw.sim.model
+        # Buffer no larger than the image and no multisampling: with a software
+        # rasteriser (llvmpipe) these dominate the cost of an 84x84 render.
+        model.vis.quality.offsamples = 0
+        ctx.gl_ctx.make_current()
+        ctx.con.free()
+        model.vis.global_.offwidth = self.image_size
+        model.vis.global_.offheight = self.image_size
+        ctx._set_mujoco_context_and_buffers()
+        ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    def _render(self, camera: str) -> np.ndarray:
+        img = self.raw.sim.render(width=self.image_size, height=self.image_size, camera_name=camera)
+        return np.ascontiguousarray(img[::-1])  # OpenGL rows run bottom-up; store upright
+
+    def render_segmentation(self, camera: str) -> np.ndarray:
+        """(S, S) int array: MuJoCo geom id per pixel (upright), -1 where no geom."""
+        if not self.render:
+            raise RuntimeError("render_segmentation needs make_env(..., render=True)")
+        seg = self.raw.sim.render(
+            width=self.image_size, height=self.image_size, camera_name=camera, segmentation=True
+        )[::-1]
+        ids = np.where(seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 1], -1)
+        return np.ascontiguousarray(ids)
+
+    # ---------------------------------------------------------------- core
+    def reset(self, seed: int | None = None) -> dict:
+        """Start an episode. The same ``seed`` gives the same initial scene (robot
+        joint noise and object placement come from the env's seeded generator)."""
+        self.seed = None if seed is None else int(seed)
+        # Every robosuite sampler holds this very Generator, so reseed it in place.
+        self.raw.rng.bit_generator.state = np.random.default_rng(self.seed).bit_generator.state
+        self.raw.reset()
+        self.t = 0
+        return self._observe()
+
+    def step(self, action10) -> tuple[dict, float, bool, dict]:
+        """Apply the policy's absolute 10-d action ``pos | rot6d | gripper``."""
+        a = np.asarray(action10, dtype=np.float64)
+        if a.shape != (10,):
+            raise ValueError(f"expected a (10,) action, got {a.shape}")
+        return self.step_raw7(action10_to_raw7(a))
+
+    def step_raw7(self, action7) -> tuple[dict, float, bool, dict]:
+        """Apply robosuite's absolute 7-d action ``pos | axis-angle | gripper``.
+
+        Returns ``(obs, reward, done, info)``; ``done`` is True once the horizon is
+        reached; ``info["success"]`` is the task's success check."""
+        a = np.asarray(action7, dtype=np.float64)
+        if a.shape != (7,):
+            raise ValueError(f"expected a (7,) action, got {a.shape}")
+        a = a.copy()
+        a[6] = np.clip(a[6], -1.0, 1.0)
+        _, reward, _, _ = self.raw.step(a)
+        self.t += 1
+        obs = self._observe()
+        return obs, float(reward), self.t >= self.horizon, {"success": self.is_success()}
+
+    def _observe(self) -> dict:
+        sim = self.raw.sim
+        # robosuite's lite physics leaves positions one substep stale after
+        # mj_step2; recompute kinematics so state, images and cameras agree.
+        sim.forward()
+        raw = self.raw._get_observations(force_update=True)
+        obs: dict[str, np.ndarray] = {}
+        if self.render:
+            for cam in CAMERAS:
+                obs[f"{cam}_image"] = self._render(cam)
+        obs["robot0_eef_pos"] = np.array(raw["robot0_eef_pos"], dtype=np.float64)
+        # The grip-site orientation is the frame the absolute OSC controller tracks.
+        obs["robot0_eef_quat"] = np.array(raw["robot0_eef_quat_site"], dtype=np.float64)
+        obs["robot0_gripper_qpos"] = np.array(raw["robot0_gripper_qpos"], dtype=np.float64)
+        obs["robot0_joint_pos"] = np.array(raw["robot0_joint_pos"], dtype=np.float64)
+        obs["robot0_joint_vel"] = np.array(raw["robot0_joint_vel"], dtype=np.float64)
+        obs["object"] = np.array(raw["object-state"], dtype=np.float64)
+        return obs
+
+    def is_success(self) -> bool:
+        return bool(self.raw._check_success())
+
+    # ------------------------------------------------------------ geometry
+    def camera_geometry(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """``{camera: (K 3x3, E 4x4)}`` for the current frame and ``image_size``.
+
+        ``E`` maps world to camera coordinates in OpenCV axes (x right, y down, z
+        forward); ``p = K @ (E @ [X, 1])[:3]`` gives ``(col, row) = p[:2] / p[2]`` in
+        the upright image, in continuous pixel coordinates (pixel ``i`` spans
+        ``[i, i + 1)``, so its centre is at ``i + 0.5``)."""
+        sim = self.raw.sim
+        out = {}
+        for cam in CAMERAS:
+            K = camera_utils.get_camera_intrinsic_matrix(sim, cam, self.image_size, self.image_size)
+            cam_to_world = camera_utils.get_camera_extrinsic_matrix(sim, cam)
+            out[cam] = (np.array(K, dtype=np.float64), np.linalg.inv(cam_to_world))
+        return out
+
+    def sim_state(self) -> np.ndarray:
+        """Flattened MuJoCo state ``[time, qpos, qvel]``."""
+        return np.array(self.raw.sim.get_state().flatten(), dtype=np.float64)
+
+    def set_sim_state(self, state) -> dict:
+        """Restore a state from :meth:`sim_state` and return its observation."""
+        self.raw.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        return self._observe()
+
+    def eef_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Grip-site position and 3x3 rotation (world frame)."""
+        data = self.raw.sim.data
+        return np.array(data.site_xpos[self._eef_site]), np.array(data.site_xmat[self._eef_site]).reshape(3, 3)
+
+    def _body_pose(self, body_id: int) -> np.ndarray:
+        data = self.raw.sim.data
+        quat = T.convert_quat(np.array(data.body_xquat[body_id]), to="xyzw")
+        return np.concatenate([np.array(data.body_xpos[body_id]), quat])
+
+    def object_poses(self) -> dict[str, np.ndarray]:
+        """Ground-truth poses ``pos (3) | quat xyzw (4)`` of the task's objects and
+        fixed targets, for scripted experts (never a policy input).
+
+        lift: ``cube``; stack: ``cubeA``, ``cubeB``; stack_three: ``cubeA``,
+        ``cubeB``, ``cubeC``; pickplacecan: ``can``, ``target`` (centre of the can's
+        bin at the bin floor); square: ``nut``, ``handle`` (grasp site on the nut's
+        handle, with the nut's orientation), ``peg``."""
+        env, sim = self.raw, self.raw.sim
+        if self.task == "lift":
+            return {"cube": self._body_pose(env.cube_body_id)}
+        if self.task == "stack":
+            return {"cubeA": self._body_pose(env.cubeA_body_id), "cubeB": self._body_pose(env.cubeB_body_id)}
+        if self.task == "stack_three":
+            return {name: self._body_pose(i) for name, i in env.cube_body_ids.items()}
+        if self.task == "pickplacecan":
+            can = self._body_pose(env.obj_body_id["Can"])
+            target = np.concatenate([env.target_bin_placements[env.object_id], [0.0, 0.0, 0.0, 1.0]])
+            return {"can": can, "target": target}
+        if self.task == "square":
+            nut_obj = env.nuts[env.nut_id]
+            nut = self._body_pose(env.obj_body_id[nut_obj.name])
+            site = sim.model.site_name2id(nut_obj.important_sites["handle"])
+            handle = np.concatenate([np.array(sim.data.site_xpos[site]), nut[3:]])
+            peg = self._body_pose(env.peg1_body_id)
+            return {"nut": nut, "handle": handle, "peg": peg}
+        raise AssertionError(self.task)
+
+    def object_half_extents(self) -> dict[str, np.ndarray]:
+        """Half sizes (x, y, z) of the boxes the experts stack or lift."""
+        env = self.raw
+        if self.task == "lift":
+            return {"cube": np.array(env.cube.size, dtype=np.float64)}
+        if self.task == "stack":
+            return {"cubeA": np.array(env.cubeA.size), "cubeB": np.array(env.cubeB.size)}
+        if self.task == "stack_three":
+            return {n: np.full(3, h) for n, h in _tasks.CUBE_HALF_SIZES.items()}
+        return {}
+
+    # ------------------------------------------------------------ metadata
+    def env_args(self) -> dict[str, Any]:
+        """JSON-ready description (robomimic's ``env_args`` plus ``focuspool``, the
+        :func:`make_env` arguments that rebuild this environment)."""
+        kwargs = {k: v for k, v in self.robosuite_kwargs.items() if k != "env_name"}
+        return {
+            "env_name": self.env_name,
+            "type": 1,  # robomimic EnvType.ROBOSUITE_TYPE
+            "env_kwargs": json.loads(json.dumps(kwargs)),
+            "focuspool": {
+                "task": self.task,
+                "robot": self.robot,
+                "image_size": self.image_size,
+                "fast_render": self.fast_render,
+                "horizon": self.horizon,
+                "cameras": list(CAMERAS),
+                "action": "absolute world-frame pos(3) | rot6d(6) | gripper(1)",
+                "hard_reset": False,
+                "model_seed": MODEL_SEED,
+            },
+        }
+
+    def close(self) -> None:
+        if self.raw is not None:
+            self.raw.close()
+            self.raw = None
+
+    def __enter__(self) -> "SimEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def make_env(
+    task: str,
+    robot: str = "Panda",
+    *,
+    render: bool = True,
+    image_size: int = 84,
+    fast_render: bool = True,
+    horizon: int | None = None,
+) -> SimEnv:
+    """Build a :class:`SimEnv` for ``task`` (lift, stack, pickplacecan, square,
+    stack_three; case-insensitive) and ``robot`` (Panda, XArm7)."""
+    return SimEnv(task, robot, render=render, image_size=image_size, fast_render=fast_render, horizon=horizon)
+
+
+def make_env_from_args(env_args: dict | str, **overrides) -> SimEnv:
+    """Rebuild the environment described by a demo file's ``env_args``."""
+    if isinstance(env_args, str):
+        env_args = json.loads(env_args)
+    fp = env_args["focuspool"]
+    kwargs = dict(
+        task=fp["task"],
+        robot=fp["robot"],
+        image_size=fp["image_size"],
+        fast_render=fp["fast_render"],
+        horizon=fp["horizon"],
+    )
+    kwargs.update(overrides)
+    return make_env(**kwargs)
