@@ -59,13 +59,37 @@ class FocusPoolPolicy(nn.Module):
         """(B, To, F) per-frame features -> the denoiser's global condition."""
         return features.flatten(1)
 
-    def sample_normalized(
-        self, cond: torch.Tensor, noise: torch.Tensor, step_noise: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def net_timesteps(self) -> list[float]:
         h = self.cfg.head
         if isinstance(self.sampler, FlowMatchingSampler):
-            return self.sampler.sample(self.denoiser, cond, noise, h.inference_steps)
-        return self.sampler.sample(self.denoiser, cond, noise, h.sampler, h.inference_steps, step_noise)
+            return self.sampler.net_timesteps(h.inference_steps)
+        return self.sampler.net_timesteps(h.sampler, h.inference_steps)
+
+    def step_terms(self) -> list[list[torch.Tensor]]:
+        """The denoiser's FiLM terms of every inference timestep: they depend on the
+        schedule only, so an exported sampler stores them as constants."""
+        device = self.action_normalizer.scale.device
+        return [self.denoiser.step_terms(torch.full((1,), t, device=device)) for t in self.net_timesteps()]
+
+    def sample_normalized(
+        self,
+        cond: torch.Tensor,
+        noise: torch.Tensor,
+        step_noise: torch.Tensor | None = None,
+        step_terms: list[list[torch.Tensor]] | None = None,
+    ) -> torch.Tensor:
+        """Runs the inference sampler. The observation's FiLM terms are computed once per
+        chunk and each timestep's once per schedule, not at every denoising step."""
+        glob = self.denoiser.global_terms(cond)
+        terms = iter(step_terms if step_terms is not None else self.step_terms())
+
+        def net(x: torch.Tensor, t: torch.Tensor, _cond: torch.Tensor) -> torch.Tensor:
+            return self.denoiser.forward_terms(x, [g + s for g, s in zip(glob, next(terms))])
+
+        h = self.cfg.head
+        if isinstance(self.sampler, FlowMatchingSampler):
+            return self.sampler.sample(net, cond, noise, h.inference_steps)
+        return self.sampler.sample(net, cond, noise, h.sampler, h.inference_steps, step_noise)
 
     def forward(self, batch: Mapping[str, Any], prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """Same as :meth:`compute_loss`; DistributedDataParallel needs the loss behind forward."""

@@ -56,6 +56,12 @@ class DiffusionSampler:
         ratio = self.num_train_timesteps // steps
         return [i * ratio for i in reversed(range(steps))]
 
+    def net_timesteps(self, method: str, steps: int) -> list[float]:
+        """The timestep values ``sample`` feeds the net, in call order."""
+        if method == "ddim":
+            return [float(t) for t in self.ddim_timesteps(steps)]
+        return [float(t) for t in reversed(range(self.num_train_timesteps))]
+
     def _predict_x0(self, x: torch.Tensor, eps: torch.Tensor, abar: float) -> torch.Tensor:
         x0 = (x - math.sqrt(1 - abar) * eps) / math.sqrt(abar)
         return x0.clamp(-1, 1) if self.clip_sample else x0
@@ -118,10 +124,13 @@ class FlowMatchingSampler:
         xs = (1 - sv) * noise + sv * x0
         return F.mse_loss(net(xs, s * self.time_scale, cond), x0 - noise)
 
+    def net_timesteps(self, steps: int) -> list[float]:
+        return [i / steps * self.time_scale for i in range(steps)]
+
     def sample(self, net: Denoiser, cond: torch.Tensor, noise: torch.Tensor, steps: int = 10) -> torch.Tensor:
         x = noise
         dt = 1.0 / steps
         for i in range(steps):
-            s = torch.full((1,), i * dt * self.time_scale, device=x.device)
+            s = torch.full((1,), i / steps * self.time_scale, device=x.device)
             x = x + dt * net(x, s, cond)
         return x

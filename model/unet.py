@@ -34,7 +34,12 @@ class ConvBlock(nn.Module):
 
 
 class ConditionalResBlock(nn.Module):
-    """Two conv blocks; the condition scales and shifts the first block's output."""
+    """Two conv blocks; the condition scales and shifts the first block's output.
+
+    The condition is ``[step embedding | global observation feature]`` through Mish and
+    one Linear. Mish is elementwise, so that Linear splits exactly into a step part and
+    a global part: samplers compute the global part once per chunk and the step part
+    once per timestep, instead of both at every denoising step (see ``film_terms``)."""
 
     def __init__(self, in_ch: int, out_ch: int, cond_dim: int, kernel: int, groups: int, predict_scale: bool) -> None:
         super().__init__()
@@ -44,9 +49,16 @@ class ConditionalResBlock(nn.Module):
         self.cond = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, out_ch * (2 if predict_scale else 1)))
         self.residual = nn.Conv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def film_terms(self, cond_part: torch.Tensor, start: int, with_bias: bool) -> torch.Tensor:
+        """The Linear applied to the condition entries ``[start, start + width)`` only."""
+        linear: nn.Linear = self.cond[1]
+        weight = linear.weight[:, start : start + cond_part.shape[-1]]
+        out = nn.functional.mish(cond_part) @ weight.t()
+        return out + linear.bias if with_bias else out
+
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         h = self.block1(x)
-        film = self.cond(cond)[:, :, None]
+        film = film[:, :, None]
         if self.predict_scale:
             scale, bias = film.chunk(2, dim=1)
             h = scale * h + bias
@@ -99,17 +111,37 @@ class ConditionalUnet1D(nn.Module):
         )
         self.downsample_factor = 2 ** (len(down_dims) - 1)
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+    def res_blocks(self) -> list[ConditionalResBlock]:
+        """Every conditioned block, in the order ``forward_terms`` consumes FiLM terms."""
+        blocks = [b for res1, res2, _ in self.down for b in (res1, res2)]
+        blocks += list(self.mid)
+        return blocks + [b for res1, res2, _ in self.up for b in (res1, res2)]
+
+    def step_terms(self, timestep: torch.Tensor) -> list[torch.Tensor]:
+        """Per-block FiLM contribution of the diffusion step, shape (1 or B, film_dim)."""
+        emb = self.step_encoder(timestep.reshape(-1))
+        return [b.film_terms(emb, 0, with_bias=False) for b in self.res_blocks()]
+
+    def global_terms(self, global_cond: torch.Tensor) -> list[torch.Tensor]:
+        """Per-block FiLM contribution of the observation feature (bias included)."""
+        start = self.step_encoder[-1].out_features
+        return [b.film_terms(global_cond, start, with_bias=True) for b in self.res_blocks()]
+
+    def forward_terms(self, sample: torch.Tensor, films: list[torch.Tensor]) -> torch.Tensor:
         x = sample.transpose(1, 2)
-        cond = torch.cat((self.step_encoder(timestep.expand(sample.shape[0])), global_cond), dim=-1)
+        film = iter(films)
         skips = []
         for res1, res2, down in self.down:
-            x = res2(res1(x, cond), cond)
+            x = res2(res1(x, next(film)), next(film))
             skips.append(x)
             x = down(x)
         for block in self.mid:
-            x = block(x, cond)
+            x = block(x, next(film))
         for res1, res2, up in self.up:
             x = torch.cat((x, skips.pop()), dim=1)
-            x = up(res2(res1(x, cond), cond))
+            x = up(res2(res1(x, next(film)), next(film)))
         return self.final(x).transpose(1, 2)
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        steps, glob = self.step_terms(timestep), self.global_terms(global_cond)
+        return self.forward_terms(sample, [g + s for g, s in zip(glob, steps)])

@@ -46,10 +46,14 @@ class SamplerGraph(nn.Module):
     def __init__(self, policy: FocusPoolPolicy) -> None:
         super().__init__()
         self.policy = policy
+        # Computed here, outside tracing, so the graph holds them as constants.
+        with torch.no_grad():
+            self.step_terms = [[t.detach().clone() for t in step] for step in policy.step_terms()]
 
     def forward(self, features: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         cond = self.policy.condition_from_features(features)
-        return self.policy.action_normalizer.unnormalize(self.policy.sample_normalized(cond, noise))
+        sample = self.policy.sample_normalized(cond, noise, step_terms=self.step_terms)
+        return self.policy.action_normalizer.unnormalize(sample)
 
 
 def with_sampler(policy: FocusPoolPolicy, sampler: str | None, steps: int | None) -> FocusPoolPolicy:

@@ -1,0 +1,200 @@
+"""Per-chunk inference latency: torch eager against the onnxruntime bundle runtime.
+
+For each preset (the model config of `training.config.PRESETS`), batch 1, two views,
+two observation steps, DDIM with --steps steps:
+  * torch eager: `FocusPoolPolicy.predict_action` on the To-frame window (it encodes
+    both frames every call, as a torch loop would);
+  * onnxruntime: `service.runtime.PolicyRuntime.act` with a new frame each call (the
+    frame cache encodes only that frame, the sampling loop is one unrolled graph);
+  * for the record, the alternatives the bundle design was chosen over: encoding both
+    frames every call, and a one-step denoiser graph driven by a numpy loop.
+Also the multiply-accumulates per chunk (torch's FLOP counter / 2) and the GFLOP/s
+achieved, to show the distance to the machine's limit.
+
+    .venv/bin/python benchmarks/latency.py                  # cpu preset, 300 calls
+    .venv/bin/python benchmarks/latency.py --presets cpu paper --paper-calls 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from model.config import PolicyConfig  # noqa: E402
+from model.policy import FocusPoolPolicy  # noqa: E402
+from service.runtime import PolicyRuntime, make_session_options  # noqa: E402
+from training.config import build_config  # noqa: E402
+from training.export import export_bundle  # noqa: E402
+
+CAMS = ("agentview", "robot0_eye_in_hand")
+
+
+def percentiles(ms: list[float]) -> tuple[float, float]:
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+
+
+def make_policy(preset: str, steps: int) -> FocusPoolPolicy:
+    cfg = build_config(preset).policy
+    head = cfg.head.model_copy(update={"sampler": "ddim", "inference_steps": steps})
+    cfg = PolicyConfig.model_validate({**cfg.model_dump(), "head": head.model_dump()})
+    torch.manual_seed(0)
+    return FocusPoolPolicy(cfg).eval()
+
+
+def frame(rng: np.random.Generator) -> tuple[dict, np.ndarray]:
+    images = {c: rng.integers(0, 256, (84, 84, 3), dtype=np.uint8) for c in CAMS}
+    return images, rng.standard_normal(10).astype(np.float32)
+
+
+def torch_window(frames: list) -> dict:
+    def crop(img):
+        return torch.from_numpy(img[4:80, 4:80].transpose(2, 0, 1).astype(np.float32) / 255.0)
+
+    return {
+        "images": {c: torch.stack([crop(f[0][c]) for f in frames])[None] for c in CAMS},
+        "state": torch.from_numpy(np.stack([f[1] for f in frames]))[None],
+    }
+
+
+def macs_per_chunk(policy: FocusPoolPolicy) -> tuple[float, float]:
+    """(MACs of encoding one frame, MACs of the whole sampling loop)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    rng = np.random.default_rng(0)
+    obs = torch_window([frame(rng)])
+    with torch.no_grad(), FlopCounterMode(display=False) as enc_counter:
+        policy.encoder({c: obs["images"][c][:, 0] for c in CAMS}, obs["state"][:, 0])
+    cond = torch.zeros(1, policy.cfg.n_obs_steps * policy.encoder.feature_dim)
+    with torch.no_grad(), FlopCounterMode(display=False) as smp_counter:
+        policy.sample_normalized(cond, torch.zeros(1, policy.cfg.horizon, policy.cfg.action_dim))
+    return enc_counter.get_total_flops() / 2, smp_counter.get_total_flops() / 2
+
+
+def bench_torch(policy: FocusPoolPolicy, calls: int, warmup: int) -> list[float]:
+    rng = np.random.default_rng(1)
+    window = [frame(rng), frame(rng)]
+    ms = []
+    for i in range(warmup + calls):
+        window = [window[-1], frame(rng)]
+        obs = torch_window(window)
+        t0 = time.perf_counter()
+        policy.predict_action(obs)
+        if i >= warmup:
+            ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
+def bench_runtime(runtime: PolicyRuntime, calls: int, warmup: int, reencode: bool = False) -> list[float]:
+    rng = np.random.default_rng(1)
+    ms = []
+    for i in range(warmup + calls):
+        images, state = frame(rng)
+        t0 = time.perf_counter()
+        if reencode:  # what a runtime without the frame cache would do: both frames every call
+            runtime.reset("bench")
+            runtime.act("bench", images, state, frame_id=2 * i)
+        runtime.act("bench", images, state, frame_id=2 * i + 1)
+        if i >= warmup:
+            ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
+def bench_step_loop(policy: FocusPoolPolicy, workdir: Path, calls: int, threads: int) -> list[float]:
+    """The alternative to one unrolled sampler graph: export one denoiser step and loop in numpy."""
+    import onnxruntime as ort
+
+    from model.samplers import DiffusionSampler
+
+    cfg = policy.cfg
+    path = workdir / "denoiser_step.onnx"
+    cond_dim = cfg.n_obs_steps * policy.encoder.feature_dim
+    x, t, c = torch.zeros(2, cfg.horizon, cfg.action_dim), torch.tensor([10.0]), torch.zeros(2, cond_dim)
+    batch = torch.export.Dim("batch", min=1, max=64)
+    torch.onnx.export(policy.denoiser, (x, t, c), str(path), input_names=["x", "t", "cond"], output_names=["eps"],
+                      dynamic_shapes=({0: batch}, None, {0: batch}), dynamo=True, verbose=False)
+    sess = ort.InferenceSession(str(path), make_session_options(threads), providers=["CPUExecutionProvider"])
+    sampler: DiffusionSampler = policy.sampler
+    abars = sampler.alphas_cumprod.numpy()
+    ts = sampler.ddim_timesteps(cfg.head.inference_steps)
+    cond = np.zeros((1, cond_dim), np.float32)
+    ms = []
+    for i in range(calls + 5):
+        xk = np.random.standard_normal((1, cfg.horizon, cfg.action_dim)).astype(np.float32)
+        t0 = time.perf_counter()
+        for j, tt in enumerate(ts):
+            eps = sess.run(["eps"], {"x": xk, "t": np.array([tt], np.float32), "cond": cond})[0]
+            x0 = np.clip((xk - math.sqrt(1 - abars[tt]) * eps) / math.sqrt(abars[tt]), -1, 1)
+            if j + 1 < len(ts):
+                eps = (xk - math.sqrt(abars[tt]) * x0) / math.sqrt(1 - abars[tt])
+                xk = (math.sqrt(abars[ts[j + 1]]) * x0 + math.sqrt(1 - abars[ts[j + 1]]) * eps).astype(np.float32)
+        if i >= 5:
+            ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", nargs="+", default=["cpu"], choices=["cpu", "paper", "smoke"])
+    ap.add_argument("--calls", type=int, default=300, help="timed calls per measurement")
+    ap.add_argument("--paper-calls", type=int, default=30, help="timed calls for the paper preset (~1-3 s a call)")
+    ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
+    ap.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime")
+    ap.add_argument("--no-alternatives", action="store_true", help="skip the design-alternative rows")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in args.presets:
+            calls = args.paper_calls if preset == "paper" else args.calls
+            policy = make_policy(preset, args.steps)
+            enc_macs, smp_macs = macs_per_chunk(policy)
+            bundle = export_bundle(policy, Path(tmp) / preset, name=f"latency-{preset}", trained=False)
+            runtime = PolicyRuntime(bundle, intra_op_threads=args.threads, allow_spinning=False)
+            runtime.warmup(3)
+            t_ort = bench_runtime(runtime, calls, args.warmup)
+            t_torch = bench_torch(policy, calls, args.warmup)
+            chunk_macs = enc_macs + smp_macs  # one new frame encoded + the sampling loop
+            result = {"preset": preset, "calls": calls, "ort": percentiles(t_ort), "torch": percentiles(t_torch),
+                      "macs": chunk_macs, "torch_macs": 2 * enc_macs + smp_macs}
+            if not args.no_alternatives:
+                result["ort_reencode"] = percentiles(bench_runtime(runtime, max(30, calls // 5), 3, reencode=True))
+                result["step_loop"] = percentiles(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
+            runtime.close()
+            rows.append(result)
+
+    print(f"\nbatch 1, 2 views x 2 observation steps, DDIM {args.steps} steps, {args.threads} threads")
+    print(f"{'preset':<7} {'calls':>5} {'torch p50':>10} {'torch p99':>10} {'ort p50':>9} {'ort p99':>9} "
+          f"{'speed-up':>8} {'GMAC/chunk':>10} {'ort GFLOP/s':>11}")
+    for r in rows:
+        tp50, tp99 = r["torch"]
+        op50, op99 = r["ort"]
+        gflops = 2 * r["macs"] / (op50 / 1e3) / 1e9
+        print(f"{r['preset']:<7} {r['calls']:>5} {tp50:>8.1f}ms {tp99:>8.1f}ms {op50:>7.1f}ms {op99:>7.1f}ms "
+              f"{tp50 / op50:>7.2f}x {r['macs'] / 1e9:>10.3f} {gflops:>11.1f}")
+    if not args.no_alternatives:
+        print("\ndesign alternatives (onnxruntime p50 / p99 per chunk):")
+        for r in rows:
+            print(f"  {r['preset']}: bundle as shipped (new frame only, unrolled sampler) {r['ort'][0]:.1f} / {r['ort'][1]:.1f} ms; "
+                  f"re-encoding both frames {r['ort_reencode'][0]:.1f} / {r['ort_reencode'][1]:.1f} ms; "
+                  f"sampler only as a numpy loop over a 1-step graph {r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
+    for r in rows:
+        if r["preset"] == "cpu":
+            p50 = r["ort"][0]
+            ok = p50 <= 25 and r["torch"][0] / p50 >= 2
+            print(f"\ncpu preset target (ort p50 <= 25 ms and >= 2x torch): {'MET' if ok else 'NOT MET'} "
+                  f"({p50:.1f} ms, {r['torch'][0] / p50:.2f}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
