@@ -1,0 +1,42 @@
+import numpy as np
+import pytest
+
+from model.config import HeadConfig, PolicyConfig
+from model.policy import FocusPoolPolicy
+from training.evaluate import evaluate_policy, wilson_interval
+from training.visualize import overlay_attention
+
+
+def test_wilson_interval_bounds():
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+    lo, hi = wilson_interval(40, 50)
+    assert lo < 0.8 < hi and hi - lo < 0.25
+
+
+def test_overlay_marks_the_attended_cell_and_the_crop():
+    image = np.zeros((84, 84, 3), np.uint8)
+    attn = np.zeros((10, 10))
+    attn[2, 7] = 1.0
+    out = overlay_attention(image, attn, (4, 4), 76)
+    cell = out[4 + 2 * 76 // 10 + 3, 4 + 7 * 76 // 10 + 3]
+    assert cell.sum() > 200  # the attended cell is bright
+    assert out[50, 30].sum() < 100  # an unattended cell stays dark
+    assert (out[4, 10] == 255).all()  # crop outline
+
+
+def test_closed_loop_episode_with_attention_video(tmp_path):
+    policy = FocusPoolPolicy(PolicyConfig(head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2)))
+    stats = {"min": [-0.5, -0.5, 0.7] + [-1] * 6 + [-1], "max": [0.5, 0.5, 1.2] + [1] * 6 + [1],
+             "identity": [False] * 3 + [True] * 6 + [False]}
+    policy.set_normalizer({"state": stats, "action": stats})
+    result = evaluate_policy(policy, "lift", "Panda", episodes=1, seed_start=3, max_steps=16,
+                             video_dir=str(tmp_path), videos=1)
+    summary = result.summary()
+    assert summary["episodes"] == 1 and summary["per_seed"][0]["seed"] == 3
+    assert summary["per_seed"][0]["steps"] == 16 and not summary["per_seed"][0]["success"]
+    video = summary["per_seed"][0]["video"]
+    assert video is not None
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(video)
+    assert len(frames) == 16 and frames[0].shape[:2] == (252, 504)
