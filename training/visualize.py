@@ -49,7 +49,7 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) -
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".mp4":
         try:
-            imageio.mimwrite(path, list(frames), fps=fps)
+            imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
             return path
         except Exception:  # no ffmpeg backend: fall back to GIF beside it
             path = path.with_suffix(".gif")
