@@ -91,6 +91,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "prior": {"decay_steps": 1500},
         "batch_size": 64,
         "epochs": 40,
+        # Loader workers compete with torch's OpenMP threads for the 2 cores: measured
+        # 27 samples/s with none against 7 with two; in-process loading waits ~2%.
+        "num_workers": 0,
         "checkpoint_every_steps": 200,
         "eval": {"every_epochs": 10, "episodes": 20},
     },
