@@ -1,0 +1,215 @@
+"""Server settings (pydantic-settings).
+
+Precedence, highest first: command-line flags, environment variables
+``FOCUSPOOL_<FIELD>`` (e.g. ``FOCUSPOOL_HTTP_PORT=8000``), a YAML or JSON config file
+(``--config FILE`` or ``FOCUSPOOL_CONFIG``; keys are the field names), defaults.
+Lists in the environment are JSON (``["tcp/0.0.0.0:7447"]``) or comma-separated.
+A bad value stops the server at start with a message naming the field.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import json
+import os
+import socket
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    NoDecode,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+)
+
+DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "default_bundle"
+_CONFIG_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("focuspool_config_file", default=None)
+
+
+class SettingsError(ValueError):
+    """A setting is invalid; ``str(exc)`` names the field(s)."""
+
+
+class _FileSource(PydanticBaseSettingsSource):
+    """Values from the YAML/JSON config file, if one was given."""
+
+    def __init__(self, settings_cls, path: Path | None):
+        super().__init__(settings_cls)
+        self.data: dict[str, Any] = {}
+        if path is None:
+            return
+        path = Path(path)
+        if not path.is_file():
+            raise SettingsError(f"config: file {str(path)!r} does not exist")
+        text = path.read_text()
+        try:
+            if path.suffix.lower() == ".json":
+                data = json.loads(text)
+            else:
+                import yaml
+
+                data = yaml.safe_load(text)
+        except Exception as exc:
+            raise SettingsError(f"config: cannot parse {str(path)!r}: {exc}") from None
+        data = data or {}
+        if not isinstance(data, dict):
+            raise SettingsError(f"config: {str(path)!r} must hold a mapping of setting names to values")
+        fields = settings_cls.model_fields
+        unknown = sorted(k for k in data if k.replace("-", "_") not in fields)
+        if unknown:
+            raise SettingsError(f"config: unknown setting(s) {unknown} in {str(path)!r}")
+        self.data = {k.replace("-", "_"): v for k, v in data.items()}
+
+    def get_field_value(self, field, field_name):  # pragma: no cover - __call__ is used
+        return self.data.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return dict(self.data)
+
+
+def _split_list(v: Any) -> Any:
+    if isinstance(v, str):
+        s = v.strip()
+        if s.startswith("["):
+            return json.loads(s)
+        return [p.strip() for p in s.split(",") if p.strip()]
+    return v
+
+
+class ServeSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="FOCUSPOOL_", extra="forbid", validate_default=True,
+                                      case_sensitive=False)
+
+    # model
+    bundle: Path | None = Field(None, description="Bundle directory; default: the bundle shipped in "
+                                                  "service/default_bundle/")
+    intra_op_threads: int = Field(1, ge=1, le=256, description="onnxruntime intra-op threads (the inference "
+                                                               "thread budget)")
+    inter_op_threads: int = Field(1, ge=1, le=64, description="onnxruntime inter-op threads")
+    allow_spinning: bool = Field(False, description="Let onnxruntime's idle threads spin (burns CPU shared "
+                                                    "with the transports)")
+    thread_pool: Literal["per-session", "global"] = Field("per-session", description="onnxruntime thread "
+                                                          "pools: one per graph session, or one global pool")
+    warmup_runs: int = Field(3, ge=0, le=1000, description="Warm-up runs per batch size before ready")
+    seed: int | None = Field(None, description="Seed of the server's noise generator")
+
+    # inference core
+    batch_window_ms: float = Field(2.0, ge=0, le=1000, description="Longest wait for more requests "
+                                                                   "to batch with the first")
+    max_batch: int = Field(8, ge=1, le=256, description="Most requests in one inference batch")
+    max_queue: int = Field(64, ge=1, le=100000, description="Requests queued beyond this are refused "
+                                                            "(overloaded)")
+    max_sessions: int = Field(1024, ge=1, description="Session histories kept (least recently used evicted)")
+    session_ttl_s: float = Field(600.0, ge=0, description="A session idle this long is forgotten (0: never)")
+    request_timeout_s: float = Field(5.0, gt=0, le=600, description="HTTP: longest wait for a result")
+
+    # validation / security
+    max_age_s: float = Field(1.0, ge=0, description="Refuse requests whose client timestamp is older (or "
+                                                    "further in the future) than this; 0 disables")
+    max_payload_bytes: int = Field(2 * 1024 * 1024, ge=1024, description="Largest HTTP body / Zenoh payload")
+    token: SecretStr | None = Field(None, description="If set, every request needs it (HTTP bearer token, "
+                                                      "Zenoh attachment)")
+    metrics_require_token: bool = Field(False, description="Also require the token on /metrics")
+
+    # HTTP
+    http_enabled: bool = Field(True, description="Serve HTTP")
+    http_host: str = Field("127.0.0.1", description="HTTP bind address")
+    http_port: int = Field(8000, ge=0, le=65535, description="HTTP port")
+
+    # Zenoh
+    zenoh_enabled: bool = Field(True, description="Serve Zenoh")
+    zenoh_mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode")
+    zenoh_listen: Annotated[list[str], NoDecode] = Field(["tcp/127.0.0.1:7447"],
+                                                          description="Zenoh listen endpoints")
+    zenoh_connect: Annotated[list[str], NoDecode] = Field([], description="Zenoh endpoints to connect to "
+                                                                            "(e.g. a router)")
+    zenoh_multicast_scouting: bool = Field(False, description="Zenoh multicast scouting")
+    zenoh_config_file: Path | None = Field(None, description="A Zenoh JSON5 config to start from "
+                                                             "(TLS, ACL, ...)")
+    namespace: str = Field("default", pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="Key-expression "
+                                                                                      "namespace")
+    server_id: str = Field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}"[:64],
+                           pattern=r"^[A-Za-z0-9_.:-]{1,64}$", description="Liveliness token id")
+
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level")
+
+    @field_validator("zenoh_listen", "zenoh_connect", mode="before")
+    @classmethod
+    def _lists(cls, v: Any) -> Any:
+        return _split_list(v)
+
+    @field_validator("zenoh_listen", "zenoh_connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for e in v:
+            if "/" not in e:
+                raise ValueError(f"{e!r} is not a Zenoh endpoint (like tcp/127.0.0.1:7447)")
+        return v
+
+    @field_validator("token")
+    @classmethod
+    def _token(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is not None:
+            t = v.get_secret_value()
+            if not t or t != t.strip() or any(c.isspace() for c in t):
+                raise ValueError("must be a non-empty string without whitespace")
+        return v
+
+    @field_validator("server_id", mode="before")
+    @classmethod
+    def _clean_id(cls, v: Any) -> Any:
+        if isinstance(v, str) and v and not v.isascii():
+            raise ValueError("must be ASCII")
+        return v
+
+    @model_validator(mode="after")
+    def _something_served(self):
+        if not self.http_enabled and not self.zenoh_enabled:
+            raise ValueError("http_enabled and zenoh_enabled are both false: nothing would be served")
+        return self
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        return (init_settings, env_settings, _FileSource(settings_cls, _CONFIG_FILE.get()))
+
+    # ------------------------------------------------------------------------------
+    @property
+    def bundle_dir(self) -> Path:
+        return self.bundle if self.bundle is not None else DEFAULT_BUNDLE_DIR
+
+    @property
+    def token_value(self) -> str | None:
+        return None if self.token is None else self.token.get_secret_value()
+
+    def public_dict(self) -> dict:
+        d = self.model_dump(mode="json")
+        d["token"] = "***" if self.token else None
+        return d
+
+
+def load_settings(overrides: dict[str, Any] | None = None, config_file: str | os.PathLike | None = None
+                  ) -> ServeSettings:
+    """Build settings from flags (``overrides``), environment and config file. Raises
+    ``SettingsError`` naming every bad field."""
+    if config_file is None:
+        env_cfg = os.environ.get("FOCUSPOOL_CONFIG")
+        config_file = env_cfg or None
+    token = _CONFIG_FILE.set(Path(config_file) if config_file else None)
+    try:
+        return ServeSettings(**(overrides or {}))
+    except ValidationError as exc:
+        parts = []
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err["loc"]) or "settings"
+            if loc == "settings":
+                parts.append(err["msg"])
+            elif loc == "token":
+                parts.append(f"{loc}: {err['msg']}")  # never echo a secret
+            else:
+                parts.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+        raise SettingsError("invalid setting " + "; ".join(parts)) from None
+    finally:
+        _CONFIG_FILE.reset(token)

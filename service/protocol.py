@@ -1,0 +1,586 @@
+"""The wire protocol (docs/protocol.md), shared by the server and its clients.
+
+Bodies are msgpack (robots) or JSON (convenience): the same map, except that tensor
+bytes are msgpack ``bin`` in one and standard base64 strings in the other.
+
+Client side::
+
+    from service import protocol as P
+    body = P.encode_request(P.ActRequest(session_id="robot-1", images=imgs, state=state), "msgpack")
+    ... POST body to /v1/act with Content-Type: application/msgpack, or Zenoh-get it on
+        P.act_key(ns) with attachment P.auth_attachment(token) ...
+    resp = P.decode_response(reply_bytes, "msgpack")   # raises the server's ServiceError
+    resp.action   # (horizon, 10) float32
+
+``HttpPolicyClient`` and ``ZenohPolicyClient`` wrap that for Python clients.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import json
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import msgpack
+import numpy as np
+
+from . import PROTOCOL_VERSION
+from .errors import BadRequest, InvalidField, ServiceError, Timeout, UnsupportedVersion, error_from_dict
+MSGPACK = "application/msgpack"
+JSON = "application/json"
+MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float16", "float32", "float64", "bool")
+SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
+NAMESPACE_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+IMAGE_FORMATS = ("raw", "png", "jpeg")
+
+
+def media_type(content_type: str | None) -> str | None:
+    """'msgpack', 'json' or None for a Content-Type / Accept header value (for an
+    Accept list, the first of its types that is one of ours)."""
+    if not content_type:
+        return None
+    for part in content_type.split(","):
+        base = part.split(";")[0].strip().lower()
+        if base in MSGPACK_TYPES:
+            return "msgpack"
+        if base == JSON or base.endswith("+json"):
+            return "json"
+    return None
+
+
+# ---------------------------------------------------------------------------------------
+# Zenoh key expressions and attachments
+# ---------------------------------------------------------------------------------------
+
+
+def act_key(ns: str) -> str:
+    return f"focuspool/{ns}/act"
+
+
+def model_key(ns: str) -> str:
+    return f"focuspool/{ns}/model"
+
+
+def obs_key(ns: str, robot_id: str) -> str:
+    return f"focuspool/{ns}/robots/{robot_id}/obs"
+
+
+def action_key(ns: str, robot_id: str) -> str:
+    return f"focuspool/{ns}/robots/{robot_id}/action"
+
+
+def error_key(ns: str, robot_id: str) -> str:
+    return f"focuspool/{ns}/robots/{robot_id}/error"
+
+
+def server_token_key(ns: str, server_id: str) -> str:
+    return f"focuspool/{ns}/servers/{server_id}"
+
+
+def robot_id_from_key(key: str) -> str | None:
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == "focuspool" and parts[2] == "robots" and parts[4] == "obs":
+        return parts[3]
+    return None
+
+
+def auth_attachment(token: str | None) -> bytes | None:
+    """The Zenoh attachment carrying the token: a msgpack map ``{"token": <str>}``."""
+    return None if token is None else msgpack.packb({"token": token})
+
+
+def token_from_attachment(att: bytes | None) -> str | None:
+    if not att:
+        return None
+    try:
+        obj = msgpack.unpackb(att, raw=False)
+    except Exception:
+        return None
+    tok = obj.get("token") if isinstance(obj, dict) else None
+    return tok if isinstance(tok, str) else None
+
+
+# ---------------------------------------------------------------------------------------
+# tensors
+# ---------------------------------------------------------------------------------------
+
+
+def encode_tensor(array: np.ndarray, fmt: str = "msgpack") -> dict:
+    """``{"dtype", "shape", "data"}``: C order, little-endian; ``data`` is bytes (msgpack)
+    or a base64 string (JSON)."""
+    a = np.asarray(array)
+    if a.dtype.name not in DTYPES:
+        raise ValueError(f"dtype {a.dtype} is not part of the protocol")
+    raw = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
+    data: Any = raw if fmt == "msgpack" else base64.b64encode(raw).decode("ascii")
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": data}
+
+
+def _bytes_field(value: Any, fmt: str, fld: str) -> bytes:
+    if fmt == "msgpack":
+        if isinstance(value, (bytes, bytearray, memoryview)):
+            return bytes(value)
+        raise BadRequest("must be binary (msgpack bin)", fld)
+    if not isinstance(value, str):
+        raise BadRequest("must be a base64 string", fld)
+    try:
+        return base64.b64decode(value, validate=True)
+    except Exception:
+        raise BadRequest("is not valid base64", fld) from None
+
+
+def decode_tensor(obj: Any, fmt: str, fld: str, *, image: bool = False) -> np.ndarray:
+    """Inverse of ``encode_tensor``; images may also be ``{"format": "png"|"jpeg", "data"}``."""
+    if not isinstance(obj, Mapping):
+        raise BadRequest("must be a tensor map {dtype, shape, data}", fld)
+    form = obj.get("format", "raw")
+    if image and form != "raw":
+        if form not in IMAGE_FORMATS:
+            raise InvalidField(f"image format must be one of {list(IMAGE_FORMATS)}, got {form!r}", f"{fld}.format")
+        return _decode_image_file(_bytes_field(obj.get("data"), fmt, f"{fld}.data"), fld)
+    dtype, shape = obj.get("dtype"), obj.get("shape")
+    if dtype not in DTYPES:
+        raise InvalidField(f"dtype must be one of {list(DTYPES)}, got {dtype!r}", f"{fld}.dtype")
+    if (not isinstance(shape, (list, tuple)) or len(shape) > 8
+            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+        raise InvalidField(f"shape must be a list of non-negative integers, got {shape!r}", f"{fld}.shape")
+    raw = _bytes_field(obj.get("data"), fmt, f"{fld}.data")
+    dt = np.dtype(dtype).newbyteorder("<")
+    need = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if len(raw) != need:
+        raise InvalidField(f"{len(raw)} bytes of data, but shape {list(shape)} of {dtype} needs {need}", f"{fld}.data")
+    arr = np.frombuffer(raw, dtype=dt).reshape(shape)
+    return arr if dt.isnative else arr.astype(dt.newbyteorder("="))
+
+
+def _decode_image_file(data: bytes, fld: str) -> np.ndarray:
+    import cv2  # opencv-python-headless, imported only when a client sends PNG/JPEG
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InvalidField("cannot decode the PNG/JPEG data", f"{fld}.data")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def encode_image_file(image: np.ndarray, form: str = "png", quality: int = 95) -> dict:
+    """Client helper: an RGB uint8 image as a PNG (lossless) or JPEG image map."""
+    import cv2
+
+    bgr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
+    ext, params = (".png", []) if form == "png" else (".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(ext, bgr, params)
+    if not ok:
+        raise ValueError("image encoding failed")
+    return {"format": form, "data": buf.tobytes()}
+
+
+# ---------------------------------------------------------------------------------------
+# request
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class ActRequest:
+    """One observation of one session. ``images``: camera -> uint8 (H, W, 3) RGB array
+    (or a pre-encoded image map from ``encode_image_file``); ``state``: key -> values,
+    or a flat (state_dim,) vector; ``timestamp``: client wall clock (unix seconds) when
+    the observation was taken."""
+
+    session_id: str | None
+    images: dict[str, Any]
+    state: Any
+    timestamp: float = field(default_factory=time.time)
+    frame_id: int | None = None
+    reset: bool = False
+    noise: np.ndarray | None = None
+    attention: bool = True
+    sim7: bool = True
+
+
+def encode_request(req: ActRequest, fmt: str = "msgpack") -> bytes:
+    images = {}
+    for cam, img in req.images.items():
+        if isinstance(img, Mapping):  # already a tensor / image-file map
+            m = dict(img)
+            if fmt == "json" and isinstance(m.get("data"), (bytes, bytearray)):
+                m["data"] = base64.b64encode(m["data"]).decode("ascii")
+            images[cam] = m
+        else:
+            images[cam] = encode_tensor(np.asarray(img), fmt)
+    if isinstance(req.state, Mapping):
+        state: Any = {k: np.asarray(v, dtype=np.float64).reshape(-1).tolist() for k, v in req.state.items()}
+    else:
+        state = np.asarray(req.state, dtype=np.float64).reshape(-1).tolist()
+    body: dict[str, Any] = {"v": PROTOCOL_VERSION, "timestamp": float(req.timestamp), "images": images, "state": state}
+    if req.session_id is not None:
+        body["session_id"] = req.session_id
+    if req.frame_id is not None:
+        body["frame_id"] = int(req.frame_id)
+    if req.reset:
+        body["reset"] = True
+    if req.noise is not None:
+        body["noise"] = encode_tensor(np.asarray(req.noise, np.float32), fmt)
+    if not req.attention:
+        body["attention"] = False
+    if not req.sim7:
+        body["sim7"] = False
+    return _dump(body, fmt)
+
+
+def _dump(obj: Any, fmt: str) -> bytes:
+    if fmt == "msgpack":
+        return msgpack.packb(obj, use_bin_type=True)
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _load(body: bytes, fmt: str) -> Any:
+    if fmt == "msgpack":
+        try:
+            return msgpack.unpackb(body, raw=False, strict_map_key=True)
+        except Exception as exc:
+            raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
+    try:
+        return json.loads(body)
+    except Exception as exc:
+        raise BadRequest(f"body is not valid JSON: {exc}") from None
+
+
+def _check_version(obj: Mapping) -> None:
+    v = obj.get("v", PROTOCOL_VERSION)
+    if v != PROTOCOL_VERSION or isinstance(v, bool):
+        raise UnsupportedVersion(f"protocol version {v!r} is not supported (this server speaks {PROTOCOL_VERSION})",
+                                 "v")
+
+
+def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool = True) -> ActRequest:
+    """Parse and type-check a request body. Model-specific checks (camera set, image
+    sizes, state keys and dims) are the runtime's (``PolicyRuntime.prepare``)."""
+    obj = _load(body, fmt)
+    if not isinstance(obj, dict):
+        raise BadRequest("body must be a map")
+    _check_version(obj)
+    known = {"v", "session_id", "timestamp", "frame_id", "reset", "images", "state", "noise", "attention", "sim7"}
+    unknown = sorted(set(obj) - known)
+    if unknown:
+        raise InvalidField(f"unknown field(s) {unknown}", unknown[0])
+    sid = obj.get("session_id")
+    if sid is None:
+        if require_session:
+            raise InvalidField("session_id is required", "session_id")
+    elif not isinstance(sid, str) or not SESSION_ID_RE.match(sid):
+        raise InvalidField("session_id must be 1-128 characters of A-Z a-z 0-9 _ . : -", "session_id")
+    ts = obj.get("timestamp")
+    if ts is None:
+        raise InvalidField("timestamp (client wall clock, unix seconds) is required", "timestamp")
+    if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not np.isfinite(ts):
+        raise InvalidField("timestamp must be a finite number (unix seconds)", "timestamp")
+    fid = obj.get("frame_id")
+    if fid is not None and (isinstance(fid, bool) or not isinstance(fid, int)):
+        raise InvalidField("frame_id must be an integer", "frame_id")
+    for flag in ("reset", "attention", "sim7"):
+        if flag in obj and not isinstance(obj[flag], bool):
+            raise InvalidField(f"{flag} must be true or false", flag)
+    images = obj.get("images")
+    if not isinstance(images, dict) or not images:
+        raise InvalidField("images must be a non-empty map camera -> image", "images")
+    decoded = {}
+    for cam, img in images.items():
+        if not isinstance(cam, str):
+            raise InvalidField("camera names must be strings", "images")
+        decoded[cam] = decode_tensor(img, fmt, f"images.{cam}", image=True)
+    state = obj.get("state")
+    if state is None:
+        raise InvalidField("state is required", "state")
+    if isinstance(state, dict):
+        st: Any = {}
+        for k, v in state.items():
+            st[k] = decode_tensor(v, fmt, f"state.{k}") if isinstance(v, dict) else _number_list(v, f"state.{k}")
+    elif isinstance(state, list):
+        st = _number_list(state, "state")
+    else:
+        st = decode_tensor(state, fmt, "state")
+    noise = obj.get("noise")
+    if noise is not None:
+        noise = decode_tensor(noise, fmt, "noise")
+    return ActRequest(session_id=sid, images=decoded, state=st, timestamp=float(ts), frame_id=fid,
+                      reset=bool(obj.get("reset", False)), noise=noise,
+                      attention=bool(obj.get("attention", True)), sim7=bool(obj.get("sim7", True)))
+
+
+def _number_list(value: Any, fld: str) -> np.ndarray:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+        raise InvalidField("must be a list of numbers (or a tensor map)", fld)
+    return np.asarray(value, dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------
+# response
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class ActResponse:
+    session_id: str
+    frame_id: int | None
+    timestamp: float  # the request's client timestamp, echoed
+    action: np.ndarray  # (horizon, action_dim) float32
+    action_sim7: np.ndarray | None
+    attention: dict[str, np.ndarray]
+    n_action_steps: int
+    action_start: int
+    model: dict
+    timing: dict
+    encoded: bool = True
+    history_started: bool = False
+
+    @property
+    def executable(self) -> np.ndarray:
+        """The rows a client executes: ``action[action_start : action_start + n_action_steps]``."""
+        return self.action[self.action_start:self.action_start + self.n_action_steps]
+
+
+def response_dict(resp: ActResponse, fmt: str = "msgpack") -> dict:
+    out: dict[str, Any] = {
+        "v": PROTOCOL_VERSION,
+        "session_id": resp.session_id,
+        "frame_id": resp.frame_id,
+        "timestamp": resp.timestamp,
+        "model": resp.model,
+        "action": encode_tensor(np.asarray(resp.action, np.float32), fmt),
+        "n_action_steps": resp.n_action_steps,
+        "action_start": resp.action_start,
+        "encoded": resp.encoded,
+        "history_started": resp.history_started,
+        "timing": resp.timing,
+    }
+    if resp.action_sim7 is not None:
+        out["action_sim7"] = encode_tensor(np.asarray(resp.action_sim7, np.float32), fmt)
+    if resp.attention:
+        out["attention"] = {c: encode_tensor(np.asarray(a, np.float32), fmt) for c, a in resp.attention.items()}
+    return out
+
+
+def encode_response(resp: ActResponse, fmt: str = "msgpack") -> bytes:
+    return _dump(response_dict(resp, fmt), fmt)
+
+
+def error_dict(exc: ServiceError) -> dict:
+    return {"v": PROTOCOL_VERSION, "error": exc.to_dict()}
+
+
+def encode_error(exc: ServiceError, fmt: str = "json") -> bytes:
+    return _dump(error_dict(exc), fmt)
+
+
+def decode_error(body: bytes, fmt: str = "json") -> ServiceError:
+    obj = _load(body, fmt)
+    if isinstance(obj, dict) and isinstance(obj.get("error"), dict):
+        return error_from_dict(obj["error"])
+    return ServiceError(f"unrecognised error body: {obj!r}"[:500])
+
+
+def decode_response(body: bytes, fmt: str = "msgpack") -> ActResponse:
+    """Parse a response; an error body raises the server's error as a ``ServiceError``."""
+    obj = _load(body, fmt)
+    if not isinstance(obj, dict):
+        raise BadRequest("response must be a map")
+    if "error" in obj:
+        raise error_from_dict(obj["error"])
+    att = {c: decode_tensor(t, fmt, f"attention.{c}") for c, t in (obj.get("attention") or {}).items()}
+    sim7 = obj.get("action_sim7")
+    return ActResponse(
+        session_id=obj["session_id"], frame_id=obj.get("frame_id"), timestamp=obj.get("timestamp"),
+        action=decode_tensor(obj["action"], fmt, "action"),
+        action_sim7=None if sim7 is None else decode_tensor(sim7, fmt, "action_sim7"),
+        attention=att, n_action_steps=obj["n_action_steps"], action_start=obj["action_start"],
+        model=obj.get("model", {}), timing=obj.get("timing", {}), encoded=obj.get("encoded", True),
+        history_started=obj.get("history_started", False),
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Python clients (standard library HTTP; zenoh)
+# ---------------------------------------------------------------------------------------
+
+
+class HttpPolicyClient:
+    """Keep-alive HTTP client on ``http.client`` (no extra dependency).
+
+    Not thread-safe: use one per thread / robot."""
+
+    def __init__(self, url: str, token: str | None = None, fmt: str = "msgpack", timeout: float = 5.0):
+        from urllib.parse import urlsplit
+
+        u = urlsplit(url)
+        if u.scheme not in ("http", "https"):
+            raise ValueError(f"unsupported URL {url!r}")
+        self.scheme, self.host, self.port = u.scheme, u.hostname, u.port or (443 if u.scheme == "https" else 80)
+        self.token, self.fmt, self.timeout = token, fmt, timeout
+        self._conn = None
+
+    def _connection(self):
+        import http.client
+
+        if self._conn is None:
+            cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
+            self._conn = cls(self.host, self.port, timeout=self.timeout)
+        return self._conn
+
+    def request(self, method: str, path: str, body: bytes | None = None, content_type: str | None = None,
+                retry: bool = True) -> tuple[int, str, bytes]:
+        headers = {}
+        if content_type:
+            headers["Content-Type"] = content_type
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        try:
+            conn = self._connection()
+            conn.request(method, path, body=body, headers=headers)
+            r = conn.getresponse()
+            return r.status, r.getheader("Content-Type", ""), r.read()
+        except (ConnectionError, OSError) as exc:
+            self.close()
+            if retry and not isinstance(exc, TimeoutError):
+                return self.request(method, path, body, content_type, retry=False)
+            raise
+
+    def act(self, req: ActRequest) -> ActResponse:
+        ctype = MSGPACK if self.fmt == "msgpack" else JSON
+        status, rtype, data = self.request("POST", "/v1/act", encode_request(req, self.fmt), ctype)
+        fmt = media_type(rtype) or "json"
+        if status != 200:
+            raise decode_error(data, fmt)
+        return decode_response(data, fmt)
+
+    def model(self) -> dict:
+        status, _, data = self.request("GET", "/v1/model")
+        if status != 200:
+            raise decode_error(data, "json")
+        return json.loads(data)
+
+    def reset(self, session_id: str) -> dict:
+        status, _, data = self.request("POST", f"/v1/sessions/{session_id}/reset")
+        if status != 200:
+            raise decode_error(data, "json")
+        return json.loads(data)
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+
+def zenoh_client_config(connect: list[str], mode: str = "peer", multicast_scouting: bool = False,
+                        listen: list[str] | None = None):
+    """A Zenoh config for a robot: peer mode, connecting to the server's endpoint(s),
+    listening nowhere, no multicast scouting. Peers reconnect by themselves when the
+    server restarts; the retry period here (0.2 s growing to 1 s) brings them back
+    within about a second of the server (Zenoh's default backoff took ~1.5 s longer)."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 1.5}")
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    return cfg
+
+
+class ZenohPolicyClient:
+    """Request/reply (``act``) and streaming (``publish`` + ``on_action``) over Zenoh."""
+
+    def __init__(self, connect: list[str] | None = None, namespace: str = "default", token: str | None = None,
+                 session=None, timeout: float = 5.0, config=None):
+        import zenoh
+
+        self._zenoh = zenoh
+        self.ns, self.token, self.timeout = namespace, token, timeout
+        self._own = session is None
+        self.session = session or zenoh.open(config or zenoh_client_config(connect or ["tcp/127.0.0.1:7447"]))
+        self._att = auth_attachment(token)
+        # A declared querier, no reply consolidation: the reply is handed over on arrival.
+        self._querier = self.session.declare_querier(
+            act_key(self.ns), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
+            priority=zenoh.Priority.REAL_TIME, express=True)
+        self._publishers: dict[str, Any] = {}
+        self._subs: list[Any] = []
+        self._lock = threading.Lock()
+
+    def act(self, req: ActRequest, timeout: float | None = None) -> ActResponse:
+        body = encode_request(req, "msgpack")
+        if timeout is None or timeout == self.timeout:
+            replies = self._querier.get(payload=body, encoding=MSGPACK, attachment=self._att)
+        else:
+            z = self._zenoh
+            replies = self.session.get(act_key(self.ns), payload=body, encoding=MSGPACK, attachment=self._att,
+                                       timeout=timeout, consolidation=z.ConsolidationMode.NONE,
+                                       priority=z.Priority.REAL_TIME, express=True)
+        last_err: ServiceError | None = None
+        for reply in replies:
+            if reply.ok is not None:
+                return decode_response(reply.ok.payload.to_bytes(), "msgpack")
+            last_err = decode_error_zenoh(reply.err.payload.to_bytes())
+        raise last_err or Timeout(f"no reply within {timeout or self.timeout} s (is a policy server running on "
+                                  f"namespace {self.ns!r}?)")
+
+    def model(self, timeout: float | None = None) -> dict:
+        for reply in self.session.get(model_key(self.ns), attachment=self._att, timeout=timeout or self.timeout):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            raise decode_error_zenoh(reply.err.payload.to_bytes())
+        raise ServiceError("no reply")
+
+    def publish(self, robot_id: str, req: ActRequest) -> None:
+        """Stream mode: publish an observation; the chunk arrives on ``on_action``."""
+        with self._lock:
+            pub = self._publishers.get(robot_id)
+            if pub is None:
+                z = self._zenoh
+                pub = self.session.declare_publisher(obs_key(self.ns, robot_id), encoding=MSGPACK,
+                                                     congestion_control=z.CongestionControl.DROP,
+                                                     priority=z.Priority.REAL_TIME, express=True)
+                self._publishers[robot_id] = pub
+        pub.put(encode_request(dataclasses.replace(req, session_id=None), "msgpack"), attachment=self._att)
+
+    def on_action(self, robot_id: str, callback: Callable[[ActResponse | None, ServiceError | None], None]) -> None:
+        """Subscribe to a robot's chunks and errors: ``callback(response, None)`` or
+        ``callback(None, error)``, on a Zenoh thread."""
+
+        def on_chunk(sample):
+            try:
+                callback(decode_response(sample.payload.to_bytes(), "msgpack"), None)
+            except ServiceError as exc:
+                callback(None, exc)
+
+        def on_error(sample):
+            callback(None, decode_error_zenoh(sample.payload.to_bytes()))
+
+        self._subs.append(self.session.declare_subscriber(action_key(self.ns, robot_id), on_chunk))
+        self._subs.append(self.session.declare_subscriber(error_key(self.ns, robot_id), on_error))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._querier.undeclare()
+        for p in self._publishers.values():
+            p.undeclare()
+        self._subs, self._publishers = [], {}
+        if self._own:
+            self.session.close()
+
+
+def decode_error_zenoh(payload: bytes) -> ServiceError:
+    """Zenoh error replies / stream errors carry the JSON error object."""
+    try:
+        return decode_error(payload, "json")
+    except ServiceError as exc:
+        return exc

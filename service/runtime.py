@@ -1,0 +1,515 @@
+"""The torch-free inference runtime: a bundle's two graphs on onnxruntime, with each
+session's observation history.
+
+    rt = PolicyRuntime("bundles/lift", intra_op_threads=1)
+    res = rt.act("robot-1", {"agentview": img0, "robot0_eye_in_hand": img1}, state)
+    res.action        # (horizon, 10) float32: pos | rot6d | gripper, absolute, world frame
+    res.action_sim7   # (horizon, 7): pos | axis-angle | gripper (robosuite OSC form)
+    res.attention     # {camera: (grid_h, grid_w)} when the model has attention
+    res.timing        # preprocess_ms, encode_ms, sample_ms, postprocess_ms, inference_ms
+
+Observation history: the sampler sees the last ``n_obs_steps`` (To) frames' features,
+oldest first. The runtime keeps, per session id, the last To feature vectors and the
+last frame's attention, so each new frame goes through the encoder exactly once. The
+first request of a session (or the first after ``reset``) fills the history by
+repeating its frame. A request whose ``frame_id`` equals the session's last one (a
+client retry) is not encoded again and does not advance the history.
+
+Preprocessing is training's: centre crop ``crop_hw`` out of ``image_hw`` (top-left
+corner at ``((H - h) // 2, (W - w) // 2)``), ``/ 255`` in float32, HWC -> CHW. ImageNet
+normalisation and the state normaliser live inside the graphs.
+
+Threads. onnxruntime's Python API can share one global thread pool between sessions
+(``onnxruntime.set_global_thread_pool_sizes`` before the first session, then
+``use_per_session_threads = False``), but that pool always spins (spinning cannot be
+turned off from Python) and, once created, no session of the process may have its
+own pool. Measured on the 2-core machine (4 sessions, calls 5 ms apart): per-session
+pools with spinning off used 0.35 CPU-seconds per wall second, the global pool 1.24.
+So the default is ``thread_pool="per-session"`` with spinning off, and every
+runtime of the process runs its graphs under one process-wide lock: the encoder and
+sampler of one or several runtimes (e.g. old and new model during a hot reload)
+never compute at the same time, so ``intra_op_threads`` is the whole inference
+thread budget. ``thread_pool="global"`` is available for machines with cores to spare.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .bundle import Bundle, Manifest, load_bundle
+from .errors import InvalidField
+from .rotation import action10_to_sim7
+
+log = logging.getLogger(__name__)
+
+#: Serialises graph execution of every runtime in the process (see module docstring).
+PROCESS_RUN_LOCK = threading.Lock()
+
+_GLOBAL_POOL: dict[str, Any] = {"sizes": None}
+_GLOBAL_POOL_LOCK = threading.Lock()
+
+
+def _ensure_global_pool(intra: int, inter: int) -> tuple[int, int]:
+    """Create onnxruntime's process-wide pools once; later calls reuse them."""
+    import onnxruntime as ort
+
+    with _GLOBAL_POOL_LOCK:
+        if _GLOBAL_POOL["sizes"] is None:
+            ort.set_global_thread_pool_sizes(intra, inter)
+            _GLOBAL_POOL["sizes"] = (intra, inter)
+        elif _GLOBAL_POOL["sizes"] != (intra, inter):
+            log.warning("onnxruntime's global thread pool already exists with %s threads; %s ignored",
+                        _GLOBAL_POOL["sizes"], (intra, inter))
+        return _GLOBAL_POOL["sizes"]
+
+
+def make_session_options(intra_op_threads: int = 1, inter_op_threads: int = 1, allow_spinning: bool = False,
+                         thread_pool: str = "per-session"):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.log_severity_level = 3
+    if thread_pool == "global":
+        _ensure_global_pool(intra_op_threads, inter_op_threads)
+        so.use_per_session_threads = False
+    elif thread_pool == "per-session":
+        if _GLOBAL_POOL["sizes"] is not None:
+            raise RuntimeError("onnxruntime's global thread pool exists in this process; "
+                               "per-session pools are no longer possible (use thread_pool='global')")
+        so.intra_op_num_threads = int(intra_op_threads)
+        so.inter_op_num_threads = int(inter_op_threads)
+    else:
+        raise ValueError(f"thread_pool must be 'per-session' or 'global', not {thread_pool!r}")
+    flag = "1" if allow_spinning else "0"
+    so.add_session_config_entry("session.intra_op.allow_spinning", flag)
+    so.add_session_config_entry("session.inter_op.allow_spinning", flag)
+    return so
+
+
+# ---------------------------------------------------------------------------------------
+# data passed in and out
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class Observation:
+    """One validated, preprocessed request of one session (see ``PolicyRuntime.prepare``)."""
+
+    session_id: str
+    images: dict[str, np.ndarray]  # camera -> (3, crop_h, crop_w) float32
+    state: np.ndarray  # (state_dim,) float32
+    frame_id: int | None = None
+    noise: np.ndarray | None = None  # (horizon, action_dim) float32
+    reset: bool = False
+    preprocess_ms: float = 0.0
+    runtime_id: int = 0
+
+
+@dataclass
+class ActResult:
+    session_id: str
+    frame_id: int | None
+    action: np.ndarray  # (horizon, action_dim) float32
+    action_sim7: np.ndarray | None  # (horizon, 7) float32, for pos|rot6d|gripper actions
+    attention: dict[str, np.ndarray]  # camera -> (grid_h, grid_w) float32
+    timing: dict[str, float]
+    batch_size: int
+    encoded: bool  # False when the frame was a repeat (same frame_id) and not re-encoded
+    history_started: bool  # True when this request (re)started the session's history
+    model_version: str
+
+
+@dataclass
+class RuntimeStats:
+    encoder_calls: int = 0
+    encoder_frames: int = 0
+    sampler_calls: int = 0
+    sampler_items: int = 0
+    repeated_frames: int = 0
+    sessions_started: int = 0
+    sessions_evicted: int = 0
+
+
+@dataclass
+class _History:
+    features: deque
+    attention: dict[str, np.ndarray]
+    frame_id: int | None
+    last_used: float
+    frames: int = 1
+
+
+# ---------------------------------------------------------------------------------------
+# runtime
+# ---------------------------------------------------------------------------------------
+
+
+class PolicyRuntime:
+    """A loaded, verified bundle plus per-session observation history.
+
+    Thread-safe: ``prepare`` may run on any thread; ``act`` / ``act_batch`` serialise
+    on the runtime's own lock and on ``run_lock`` (process-wide by default).
+    """
+
+    def __init__(
+        self,
+        bundle_dir: str | Path,
+        *,
+        intra_op_threads: int = 1,
+        inter_op_threads: int = 1,
+        allow_spinning: bool = False,
+        thread_pool: str = "per-session",
+        providers: Sequence[str] | None = None,
+        max_sessions: int = 1024,
+        session_ttl_s: float | None = 600.0,
+        max_batch: int = 8,
+        seed: int | None = None,
+        warmup_runs: int = 0,
+        run_lock: Any = PROCESS_RUN_LOCK,
+    ):
+        self.thread_config = {"intra_op_threads": int(intra_op_threads), "inter_op_threads": int(inter_op_threads),
+                              "allow_spinning": bool(allow_spinning), "thread_pool": thread_pool}
+        t0 = time.perf_counter()
+        self.bundle: Bundle = load_bundle(
+            bundle_dir,
+            session_options=lambda: make_session_options(intra_op_threads, inter_op_threads, allow_spinning,
+                                                         thread_pool),
+            providers=list(providers) if providers else None,
+        )
+        self.load_s = time.perf_counter() - t0
+        m = self.bundle.manifest
+        self.manifest: Manifest = m
+        self.version = self.bundle.version
+        self.loaded_at = time.time()
+        self.max_sessions = int(max_sessions)
+        self.session_ttl_s = session_ttl_s
+        self.max_batch = max(1, int(max_batch))
+        self._rng = np.random.default_rng(seed)
+        self._run_lock = run_lock if run_lock is not None else threading.Lock()
+        self._lock = threading.RLock()
+        self._histories: OrderedDict[str, _History] = OrderedDict()
+        self.stats = RuntimeStats()
+        self.warmed = False
+        self._closed = False
+        self._cams = [(c.name, tuple(c.image_hw), tuple(c.crop_hw)) for c in m.cameras]
+        self._state_keys = [(s.key, s.dim) for s in m.state]
+        self._attention_outputs = [f"attention_{c}" for c, _, _ in self._cams] if m.has_attention else []
+        self._enc_outputs = ["features"] + self._attention_outputs
+        self._sim7 = m.is_pos_rot6d_gripper
+        if warmup_runs:
+            self.warmup(warmup_runs)
+
+    # -- description ------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def trained(self) -> bool:
+        return self.manifest.trained
+
+    @property
+    def cameras(self) -> list[str]:
+        return [c for c, _, _ in self._cams]
+
+    @property
+    def state_dim(self) -> int:
+        return self.manifest.state_dim
+
+    @property
+    def n_obs_steps(self) -> int:
+        return self.manifest.n_obs_steps
+
+    @property
+    def horizon(self) -> int:
+        return self.manifest.horizon
+
+    @property
+    def action_dim(self) -> int:
+        return self.manifest.action.dim
+
+    def info(self) -> dict:
+        """What ``GET /v1/model`` reports besides the manifest."""
+        return {
+            "name": self.name,
+            "version": self.version,
+            "trained": self.trained,
+            "path": str(self.bundle.path),
+            "loaded_at": self.loaded_at,
+            "load_s": round(self.load_s, 4),
+            "warmed": self.warmed,
+            "cameras": self.cameras,
+            "state": [{"key": k, "dim": d} for k, d in self._state_keys],
+            "n_obs_steps": self.n_obs_steps,
+            "horizon": self.horizon,
+            "n_action_steps": self.manifest.n_action_steps,
+            "action_dim": self.action_dim,
+            "attention": bool(self._attention_outputs),
+            "sim7": self._sim7,
+            "threads": dict(self.thread_config),
+            "sessions": len(self._histories),
+        }
+
+    # -- validation + preprocessing ---------------------------------------------------------
+    def preprocess_image(self, camera: str, image: Any) -> np.ndarray:
+        """uint8 (H, W, 3) -> centre-cropped float32 (3, h, w) in [0, 1]."""
+        for name, (ih, iw), (ch, cw) in self._cams:
+            if name == camera:
+                break
+        else:
+            raise InvalidField(f"unknown camera {camera!r} (this model takes {self.cameras})", f"images.{camera}")
+        fld = f"images.{camera}"
+        if not isinstance(image, np.ndarray):
+            raise InvalidField(f"camera {camera!r}: image must be a numpy array, got {type(image).__name__}", fld)
+        if image.dtype != np.uint8:
+            raise InvalidField(f"camera {camera!r}: image dtype must be uint8, got {image.dtype}", fld)
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise InvalidField(
+                f"camera {camera!r}: image must be (H, W, 3) RGB, got shape {list(image.shape)}", fld)
+        if image.shape[:2] != (ih, iw):
+            raise InvalidField(
+                f"camera {camera!r}: image must be {ih}x{iw} (H x W), got {image.shape[0]}x{image.shape[1]}", fld)
+        top, left = (ih - ch) // 2, (iw - cw) // 2
+        crop = image[top:top + ch, left:left + cw]
+        out = np.empty((3, ch, cw), np.float32)
+        np.divide(crop.transpose(2, 0, 1), np.float32(255.0), out=out, dtype=np.float32)
+        return out
+
+    def state_vector(self, state: Any) -> np.ndarray:
+        """A flat (state_dim,) array, or a mapping key -> values in the manifest's order."""
+        if isinstance(state, Mapping):
+            unknown = [k for k in state if k not in dict(self._state_keys)]
+            if unknown:
+                raise InvalidField(f"unknown state key(s) {unknown} (this model takes "
+                                   f"{[k for k, _ in self._state_keys]})", f"state.{unknown[0]}")
+            parts = []
+            for key, dim in self._state_keys:
+                if key not in state:
+                    raise InvalidField(f"state key {key!r} is missing", f"state.{key}")
+                v = self._numeric(state[key], f"state.{key}")
+                if v.ndim != 1 or v.shape[0] != dim:
+                    raise InvalidField(f"state {key!r} must have {dim} numbers, got shape {list(v.shape)}",
+                                       f"state.{key}")
+                parts.append(v)
+            vec = np.concatenate(parts)
+        else:
+            vec = self._numeric(state, "state")
+            if vec.ndim != 1 or vec.shape[0] != self.state_dim:
+                raise InvalidField(f"state must have {self.state_dim} numbers "
+                                   f"({' | '.join(f'{k} ({d})' for k, d in self._state_keys)}), "
+                                   f"got shape {list(vec.shape)}", "state")
+        return vec
+
+    @staticmethod
+    def _numeric(value: Any, fld: str) -> np.ndarray:
+        try:
+            arr = np.asarray(value)
+        except Exception:
+            raise InvalidField("must be numbers", fld) from None
+        if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+            raise InvalidField(f"must be numbers, got dtype {arr.dtype}", fld)
+        with np.errstate(over="ignore", invalid="ignore"):
+            arr = arr.astype(np.float32)
+        if not np.all(np.isfinite(arr)):
+            raise InvalidField("contains NaN or infinity (or a value too large for float32)", fld)
+        return arr
+
+    def prepare(self, session_id: str, images: Mapping[str, Any], state: Any, noise: Any = None,
+                frame_id: int | None = None, reset: bool = False) -> Observation:
+        """Validate and preprocess one request. Raises ``InvalidField`` naming the field."""
+        t0 = time.perf_counter()
+        if not isinstance(session_id, str) or not session_id:
+            raise InvalidField("session id must be a non-empty string", "session_id")
+        if not isinstance(images, Mapping):
+            raise InvalidField("images must be a mapping camera -> image", "images")
+        unknown = [c for c in images if c not in self.cameras]
+        if unknown:
+            raise InvalidField(f"unknown camera(s) {unknown} (this model takes {self.cameras})", f"images.{unknown[0]}")
+        missing = [c for c in self.cameras if c not in images]
+        if missing:
+            raise InvalidField(f"camera(s) {missing} missing (this model takes {self.cameras})", f"images.{missing[0]}")
+        crops = {c: self.preprocess_image(c, images[c]) for c in self.cameras}
+        vec = self.state_vector(state)
+        nz = None
+        if noise is not None:
+            nz = self._numeric(noise, "noise")
+            if nz.shape != (self.horizon, self.action_dim):
+                raise InvalidField(f"noise must have shape {[self.horizon, self.action_dim]}, got {list(nz.shape)}",
+                                   "noise")
+        if frame_id is not None and (isinstance(frame_id, bool) or not isinstance(frame_id, (int, np.integer))):
+            raise InvalidField("frame_id must be an integer", "frame_id")
+        return Observation(session_id, crops, vec, None if frame_id is None else int(frame_id), nz, bool(reset),
+                           (time.perf_counter() - t0) * 1e3, id(self))
+
+    # -- inference ------------------------------------------------------------------------
+    def act(self, session_id: str, images: Mapping[str, Any], state: Any, noise: Any = None,
+            frame_id: int | None = None, reset: bool = False) -> ActResult:
+        """Validate, preprocess and run one request of one session."""
+        return self.act_batch([self.prepare(session_id, images, state, noise, frame_id, reset)])[0]
+
+    def act_batch(self, observations: Sequence[Observation]) -> list[ActResult]:
+        """Run several sessions' requests with one encoder call (for the new frames) and
+        one sampler call per round. Requests of the same session are applied in order
+        (one round per repeat). Results come back in the order given."""
+        if self._closed:
+            raise RuntimeError("runtime is closed")
+        for o in observations:
+            if o.runtime_id != id(self):
+                raise ValueError("observation was prepared by another runtime (prepare it with this one)")
+        results: list[ActResult | None] = [None] * len(observations)
+        pending = list(range(len(observations)))
+        with self._lock:
+            while pending:
+                round_idx, later, seen = [], [], set()
+                for i in pending:
+                    sid = observations[i].session_id
+                    if sid in seen or len(round_idx) >= self.max_batch:
+                        later.append(i)
+                    else:
+                        seen.add(sid)
+                        round_idx.append(i)
+                for i, r in zip(round_idx, self._run_round([observations[i] for i in round_idx])):
+                    results[i] = r
+                pending = later
+        return results  # type: ignore[return-value]
+
+    def _run_round(self, obs: list[Observation]) -> list[ActResult]:
+        now = time.monotonic()
+        self._expire(now)
+        to_encode = []
+        for k, o in enumerate(obs):
+            h = self._histories.get(o.session_id)
+            if o.reset and h is not None:
+                del self._histories[o.session_id]
+                h = None
+            if h is not None and o.frame_id is not None and h.frame_id == o.frame_id:
+                continue  # a retry of the frame the history already holds
+            to_encode.append(k)
+        enc_ms = 0.0
+        feats = atts = None
+        if to_encode:
+            feed = {f"image_{c}": np.stack([obs[k].images[c] for k in to_encode]) for c in self.cameras}
+            feed["state"] = np.stack([obs[k].state for k in to_encode])
+            t0 = time.perf_counter()
+            with self._run_lock:
+                outs = self.bundle.encoder.run(self._enc_outputs, feed)
+            enc_ms = (time.perf_counter() - t0) * 1e3
+            feats, atts = outs[0], outs[1:]
+            self.stats.encoder_calls += 1
+            self.stats.encoder_frames += len(to_encode)
+        started = set()
+        encoded = set(to_encode)
+        for j, k in enumerate(to_encode):
+            o = obs[k]
+            att = {c: atts[i][j] for i, c in enumerate(self.cameras)} if atts else {}
+            h = self._histories.get(o.session_id)
+            if h is None:
+                h = _History(deque([feats[j]] * self.n_obs_steps, maxlen=self.n_obs_steps), att, o.frame_id, now)
+                self._histories[o.session_id] = h
+                self.stats.sessions_started += 1
+                started.add(k)
+            else:
+                h.features.append(feats[j])
+                h.attention, h.frame_id, h.frames = att, o.frame_id, h.frames + 1
+        self.stats.repeated_frames += len(obs) - len(to_encode)
+        hists = []
+        for o in obs:
+            h = self._histories[o.session_id]
+            h.last_used = now
+            self._histories.move_to_end(o.session_id)
+            hists.append(h)
+        features = np.stack([np.stack(h.features) for h in hists]).astype(np.float32, copy=False)
+        noise = np.stack([
+            o.noise if o.noise is not None
+            else self._rng.standard_normal((self.horizon, self.action_dim), dtype=np.float32)
+            for o in obs
+        ])
+        t0 = time.perf_counter()
+        with self._run_lock:
+            (actions,) = self.bundle.sampler.run(["action"], {"features": features, "noise": noise})
+        smp_ms = (time.perf_counter() - t0) * 1e3
+        self.stats.sampler_calls += 1
+        self.stats.sampler_items += len(obs)
+        t0 = time.perf_counter()
+        sim7 = action10_to_sim7(actions).astype(np.float32) if self._sim7 else None
+        self._evict()
+        post_ms = (time.perf_counter() - t0) * 1e3
+        out = []
+        for k, (o, h) in enumerate(zip(obs, hists)):
+            out.append(ActResult(
+                session_id=o.session_id, frame_id=o.frame_id, action=actions[k],
+                action_sim7=None if sim7 is None else sim7[k],
+                attention=dict(h.attention),
+                timing={"preprocess_ms": o.preprocess_ms, "encode_ms": enc_ms, "sample_ms": smp_ms,
+                        "postprocess_ms": post_ms, "inference_ms": o.preprocess_ms + enc_ms + smp_ms + post_ms},
+                batch_size=len(obs), encoded=k in encoded, history_started=k in started,
+                model_version=self.version,
+            ))
+        return out
+
+    # -- sessions -------------------------------------------------------------------------
+    def reset(self, session_id: str) -> bool:
+        """Forget a session's history; its next request starts afresh. True if it existed."""
+        with self._lock:
+            return self._histories.pop(session_id, None) is not None
+
+    def sessions(self) -> list[str]:
+        with self._lock:
+            return list(self._histories)
+
+    def session_frames(self, session_id: str) -> int:
+        with self._lock:
+            h = self._histories.get(session_id)
+            return 0 if h is None else h.frames
+
+    def _expire(self, now: float) -> None:
+        if not self.session_ttl_s:
+            return
+        while self._histories:
+            sid, h = next(iter(self._histories.items()))
+            if now - h.last_used <= self.session_ttl_s:
+                break
+            del self._histories[sid]
+            self.stats.sessions_evicted += 1
+
+    def _evict(self) -> None:
+        while len(self._histories) > self.max_sessions:
+            self._histories.popitem(last=False)
+            self.stats.sessions_evicted += 1
+
+    # -- warm-up ------------------------------------------------------------------------------
+    def warmup(self, runs: int = 3, batch_sizes: Iterable[int] | None = None) -> float:
+        """Run both graphs on synthetic inputs (batch 1 and ``max_batch``); no history is
+        touched. Returns the seconds spent."""
+        t0 = time.perf_counter()
+        sizes = sorted(set(batch_sizes or (1, self.max_batch)))
+        rng = np.random.default_rng(0)
+        f = self.manifest.model.feature_dim
+        for b in sizes:
+            feed = {f"image_{c}": rng.random((b, 3, ch, cw), dtype=np.float32) for c, _, (ch, cw) in self._cams}
+            feed["state"] = np.zeros((b, self.state_dim), np.float32)
+            sfeed = {"features": np.zeros((b, self.n_obs_steps, f), np.float32),
+                     "noise": rng.standard_normal((b, self.horizon, self.action_dim), dtype=np.float32)}
+            for _ in range(max(1, runs)):
+                with self._run_lock:
+                    self.bundle.encoder.run(self._enc_outputs, feed)
+                    self.bundle.sampler.run(["action"], sfeed)
+        self.warmed = True
+        return time.perf_counter() - t0
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._histories.clear()
+            self.bundle.encoder = None
+            self.bundle.sampler = None

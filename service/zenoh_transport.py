@@ -1,0 +1,238 @@
+"""The Zenoh side of the server (docs/protocol.md, "Zenoh").
+
+- queryable ``focuspool/<ns>/act``: request/reply, msgpack body in the query payload;
+  the reply is the msgpack response, or ``reply_err`` with the JSON error object;
+- queryable ``focuspool/<ns>/model``: the manifest and model info as JSON;
+- subscriber ``focuspool/<ns>/robots/*/obs``: stream mode; each chunk is published on
+  ``focuspool/<ns>/robots/<robot_id>/action``, each error (JSON) on ``.../error``;
+  a robot's newer observation replaces one still waiting in the queue;
+- liveliness token ``focuspool/<ns>/servers/<server_id>``.
+
+The token, when configured, travels in the attachment (msgpack ``{"token": ...}``).
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from typing import Any, Callable
+
+from . import protocol as P
+from .core import InferenceCore, Job
+from .errors import BadRequest, InvalidField, PayloadTooLarge, ServiceError, Superseded, Unauthorized
+
+log = logging.getLogger(__name__)
+
+MAX_PUBLISHERS = 1024
+
+
+def make_zenoh_config(settings):
+    import zenoh
+
+    cfg = zenoh.Config.from_file(str(settings.zenoh_config_file)) if settings.zenoh_config_file else zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(settings.zenoh_mode))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(settings.zenoh_listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.zenoh_multicast_scouting)))
+    return cfg
+
+
+class ZenohTransport:
+    def __init__(self, core: InferenceCore, settings, model_info: Callable[[], dict]):
+        self.core = core
+        self.settings = settings
+        self.ns = settings.namespace
+        self.token = settings.token_value
+        self.max_payload = settings.max_payload_bytes
+        self.model_info = model_info
+        self.session = None
+        self._entities: list[Any] = []
+        self._publishers: OrderedDict[str, tuple[Any, Any]] = OrderedDict()
+        self._pub_lock = threading.Lock()
+        self._liveliness = None
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self) -> None:
+        import zenoh
+
+        self._z = zenoh
+        self.session = zenoh.open(make_zenoh_config(self.settings))
+        s = self.session
+        self._entities.append(s.declare_queryable(P.act_key(self.ns), self._on_act_query, complete=True))
+        self._entities.append(s.declare_queryable(P.model_key(self.ns), self._on_model_query, complete=True))
+        self._entities.append(s.declare_subscriber(f"focuspool/{self.ns}/robots/*/obs", self._on_obs))
+        self._liveliness = s.liveliness().declare_token(P.server_token_key(self.ns, self.settings.server_id))
+        log.info("zenoh: serving %s on %s (mode %s)", P.act_key(self.ns), self.settings.zenoh_listen,
+                 self.settings.zenoh_mode)
+
+    def stop(self) -> None:
+        if self.session is None:
+            return
+        for e in [self._liveliness, *self._entities]:
+            try:
+                if e is not None:
+                    e.undeclare()
+            except Exception:
+                pass
+        with self._pub_lock:
+            for pub, epub in self._publishers.values():
+                for p in (pub, epub):
+                    try:
+                        p.undeclare()
+                    except Exception:
+                        pass
+            self._publishers.clear()
+        self._entities, self._liveliness = [], None
+        try:
+            self.session.close()
+        finally:
+            self.session = None
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _authorize(self, attachment) -> None:
+        if self.token is None:
+            return
+        tok = P.token_from_attachment(attachment.to_bytes() if attachment is not None else None)
+        if tok is None:
+            raise Unauthorized("a token is required: attachment msgpack {\"token\": ...}")
+        if not hmac.compare_digest(tok.encode(), self.token.encode()):
+            raise Unauthorized("invalid token")
+
+    def _payload(self, zbytes) -> bytes:
+        if zbytes is None:
+            raise BadRequest("the query carries no payload")
+        n = len(zbytes)
+        if n > self.max_payload:
+            raise PayloadTooLarge(f"payload is {n} bytes (max_payload_bytes {self.max_payload})", "payload",
+                                  limit=self.max_payload)
+        return zbytes.to_bytes()
+
+    @staticmethod
+    def _err_bytes(exc: ServiceError) -> bytes:
+        return P.encode_error(exc, "json")
+
+    # -- request / reply ---------------------------------------------------------------------
+    def _on_act_query(self, query) -> None:
+        t_recv, t_wall = time.perf_counter(), time.time()
+        try:
+            self._authorize(query.attachment)
+            body = self._payload(query.payload)
+            req = P.decode_request(body, "msgpack")
+            self.core.submit(req, "zenoh_query", self._reply_query(query), received=t_recv, received_wall=t_wall)
+        except ServiceError as exc:
+            self.core.count_error("zenoh_query", exc)
+            self._reply_err(query, exc)
+        except Exception as exc:  # never let a callback die silently
+            log.exception("zenoh act query failed")
+            self._reply_err(query, ServiceError(f"internal error: {type(exc).__name__}"))
+
+    def _reply_query(self, query) -> Callable[[Job, Any, ServiceError | None], None]:
+        key = P.act_key(self.ns)
+
+        def done(job: Job, result, error: ServiceError | None) -> None:
+            if error is not None:
+                self._reply_err(query, error)
+                return
+            try:
+                resp = self.core.response(job, result)
+                query.reply(key, P.encode_response(resp, "msgpack"), encoding=P.MSGPACK)
+            except Exception:
+                log.exception("zenoh reply failed")
+            finally:
+                self._drop(query)
+
+        return done
+
+    def _reply_err(self, query, exc: ServiceError) -> None:
+        try:
+            query.reply_err(self._err_bytes(exc), encoding=P.JSON)
+        except Exception:
+            log.exception("zenoh reply_err failed")
+        finally:
+            self._drop(query)
+
+    @staticmethod
+    def _drop(query) -> None:
+        try:
+            query.drop()
+        except Exception:
+            pass
+
+    def _on_model_query(self, query) -> None:
+        try:
+            self._authorize(query.attachment)
+            query.reply(P.model_key(self.ns), json.dumps(self.model_info()).encode(), encoding=P.JSON)
+        except ServiceError as exc:
+            query.reply_err(self._err_bytes(exc), encoding=P.JSON)
+        except Exception as exc:
+            log.exception("zenoh model query failed")
+            query.reply_err(self._err_bytes(ServiceError(f"internal error: {type(exc).__name__}")), encoding=P.JSON)
+        finally:
+            self._drop(query)
+
+    # -- streaming ------------------------------------------------------------------------------
+    def _publishers_for(self, robot_id: str):
+        with self._pub_lock:
+            pair = self._publishers.get(robot_id)
+            if pair is None:
+                z = self._z
+                pub = self.session.declare_publisher(
+                    P.action_key(self.ns, robot_id), encoding=P.MSGPACK,
+                    congestion_control=z.CongestionControl.DROP, priority=z.Priority.REAL_TIME, express=True)
+                epub = self.session.declare_publisher(P.error_key(self.ns, robot_id), encoding=P.JSON)
+                pair = self._publishers[robot_id] = (pub, epub)
+                while len(self._publishers) > MAX_PUBLISHERS:
+                    _, (a, b) = self._publishers.popitem(last=False)
+                    a.undeclare()
+                    b.undeclare()
+            else:
+                self._publishers.move_to_end(robot_id)
+            return pair
+
+    def _publish_error(self, robot_id: str, exc: ServiceError) -> None:
+        try:
+            self._publishers_for(robot_id)[1].put(self._err_bytes(exc))
+        except Exception:
+            log.exception("zenoh error publication failed")
+
+    def _on_obs(self, sample) -> None:
+        t_recv, t_wall = time.perf_counter(), time.time()
+        robot_id = P.robot_id_from_key(str(sample.key_expr))
+        if robot_id is None or not P.SESSION_ID_RE.match(robot_id):
+            log.warning("ignoring observation on %s (robot id must match %s)", sample.key_expr,
+                        P.SESSION_ID_RE.pattern)
+            return
+        try:
+            self._authorize(sample.attachment)
+            body = self._payload(sample.payload)
+            req = P.decode_request(body, "msgpack", require_session=False)
+            if req.session_id is not None and req.session_id != robot_id:
+                raise InvalidField(f"session_id {req.session_id!r} differs from the robot id {robot_id!r} of the "
+                                   "key expression (leave it out in stream mode)", "session_id")
+            req.session_id = robot_id
+            self.core.submit(req, "zenoh_stream", self._publish_result(robot_id), session_id=robot_id,
+                             replace_key=robot_id, received=t_recv, received_wall=t_wall)
+        except ServiceError as exc:
+            self.core.count_error("zenoh_stream", exc)
+            self._publish_error(robot_id, exc)
+        except Exception as exc:
+            log.exception("zenoh observation failed")
+            self._publish_error(robot_id, ServiceError(f"internal error: {type(exc).__name__}"))
+
+    def _publish_result(self, robot_id: str):
+        def done(job: Job, result, error: ServiceError | None) -> None:
+            if error is not None:
+                if not isinstance(error, Superseded):
+                    self._publish_error(robot_id, error)
+                return
+            try:
+                resp = self.core.response(job, result)
+                self._publishers_for(robot_id)[0].put(P.encode_response(resp, "msgpack"))
+            except Exception:
+                log.exception("zenoh action publication failed")
+
+        return done

@@ -1,0 +1,34 @@
+"""Smoke runs of the service benchmarks (short, so that they keep working; the
+performance targets themselves are not asserted: the shared CI cores make them noisy)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_transport_overhead_runs(tmp_path):
+    out = tmp_path / "overhead.json"
+    proc = subprocess.run([sys.executable, "benchmarks/transport_overhead.py", "--n", "30", "--warmup", "5",
+                           "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode in (0, 1), proc.stderr[-2000:]  # 1: a target missed on a busy machine
+    res = json.loads(out.read_text())
+    for name in ("zenoh", "http", "http_json"):
+        assert res[name]["n"] >= 10 and res[name]["overhead_ms"]["p50"] is not None
+    assert "zenoh" in proc.stdout and "target" in proc.stdout
+
+
+def test_serve_load_runs(tmp_path):
+    out = tmp_path / "load.json"
+    proc = subprocess.run([sys.executable, "benchmarks/serve_load.py", "--duration", "8", "--robots", "2",
+                           "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=240)
+    report = json.loads(out.read_text())
+    rows = {k: v for k, v in report.items() if "/" in k}
+    assert set(rows) == {"http/http", "zenoh/query", "zenoh/stream"}, proc.stdout
+    for name, r in rows.items():
+        assert r["not_ok_outside_restart"] == 0, (name, r["not_ok_examples"])
+        assert r["all_resumed"], (name, r["recovery_after_kill_s"])
+    assert report["events"]["victim_http_exit"] == -9 and report["events"]["victim_zenoh_exit"] == -9
+    assert proc.returncode == 0, proc.stdout[-2000:]

@@ -1,0 +1,290 @@
+"""Settings, the focuspool-serve CLI (the image's entry command), docker files, and
+the torch-free import guarantee."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import yaml
+
+from service import protocol as P
+from service.config import DEFAULT_BUNDLE_DIR, SettingsError, load_settings
+from test_service_support import free_port, random_images, random_state, write_test_bundle
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKER = ROOT / "docker"
+
+
+def cli_command() -> list[str]:
+    """The image's ENTRYPOINT is `focuspool-serve`; use it when installed, else the module."""
+    exe = shutil.which("focuspool-serve") or (
+        str(Path(sys.executable).parent / "focuspool-serve")
+        if (Path(sys.executable).parent / "focuspool-serve").exists() else None)
+    return [exe] if exe else [sys.executable, "-m", "service.cli"]
+
+
+def clean_env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
+    env.update(extra)
+    return env
+
+
+# --------------------------------------------------------------------------------- settings
+
+
+def test_precedence_flag_env_file_default(tmp_path, monkeypatch):
+    cfg = tmp_path / "serve.yaml"
+    cfg.write_text("http_port: 9001\nmax_batch: 4\nbatch_window_ms: 5\nzenoh_listen: [tcp/127.0.0.1:7999]\n")
+    for k in list(os.environ):
+        if k.startswith("FOCUSPOOL_"):
+            monkeypatch.delenv(k)
+    monkeypatch.setenv("FOCUSPOOL_MAX_BATCH", "6")
+    monkeypatch.setenv("FOCUSPOOL_ZENOH_CONNECT", "tcp/10.0.0.1:7447,tcp/10.0.0.2:7447")
+    s = load_settings({"http_port": 9002}, cfg)
+    assert s.http_port == 9002                      # flag beats file
+    assert s.max_batch == 6                         # env beats file
+    assert s.batch_window_ms == 5                   # file beats default
+    assert s.max_age_s == 1.0                       # default
+    assert s.zenoh_listen == ["tcp/127.0.0.1:7999"]
+    assert s.zenoh_connect == ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"]
+    monkeypatch.setenv("FOCUSPOOL_ZENOH_CONNECT", '["tcp/10.0.0.3:7447"]')
+    monkeypatch.setenv("FOCUSPOOL_CONFIG", str(cfg))
+    s = load_settings({})
+    assert s.zenoh_connect == ["tcp/10.0.0.3:7447"] and s.http_port == 9001
+    js = tmp_path / "serve.json"
+    js.write_text(json.dumps({"http_port": 9100, "token": "abc-def"}))
+    s = load_settings({}, js)
+    assert s.http_port == 9100 and s.token_value == "abc-def" and s.public_dict()["token"] == "***"
+    assert s.bundle_dir == DEFAULT_BUNDLE_DIR
+
+
+@pytest.mark.parametrize("overrides,field", [
+    ({"http_port": 70000}, "http_port"),
+    ({"max_batch": 0}, "max_batch"),
+    ({"batch_window_ms": "fast"}, "batch_window_ms"),
+    ({"zenoh_listen": ["localhost"]}, "zenoh_listen"),
+    ({"thread_pool": "shared"}, "thread_pool"),
+    ({"namespace": "a/b"}, "namespace"),
+    ({"token": "has space"}, "token"),
+    ({"http_enabled": False, "zenoh_enabled": False}, "nothing would be served"),
+])
+def test_bad_settings_name_the_field(overrides, field):
+    with pytest.raises(SettingsError) as exc:
+        load_settings(overrides, config_file=None)
+    assert field in str(exc.value)
+    assert "has space" not in str(exc.value)  # secrets are not echoed
+
+
+def test_bad_config_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("bogus_key: 1\n")
+    with pytest.raises(SettingsError, match="bogus_key"):
+        load_settings({}, bad)
+    with pytest.raises(SettingsError, match="does not exist"):
+        load_settings({}, tmp_path / "none.yaml")
+
+
+def test_cli_fails_at_start_naming_the_field(tmp_path):
+    out = subprocess.run([*cli_command(), "--http-port", "99999"], capture_output=True, text=True, timeout=60,
+                         env=clean_env())
+    assert out.returncode == 2 and "http_port" in out.stderr
+    out = subprocess.run([*cli_command(), "--check"], capture_output=True, text=True, timeout=60,
+                         env=clean_env(FOCUSPOOL_MAX_AGE_S="-1"))
+    assert out.returncode == 2 and "max_age_s" in out.stderr
+
+
+def test_cli_reports_a_taken_port(tmp_path):
+    import socket
+
+    tb = write_test_bundle(tmp_path / "b")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for flags in (["--http-port", str(port), "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"],
+                      ["--http-port", str(free_port()), "--zenoh-listen", f"tcp/127.0.0.1:{port}"]):
+            out = subprocess.run([*cli_command(), "--bundle", str(tb.path), "--log-level", "error", *flags],
+                                 capture_output=True, text=True, timeout=60, env=clean_env())
+            assert out.returncode == 1 and str(port) in out.stderr, out.stderr
+
+
+def test_cli_without_bundle_explains_the_default(tmp_path):
+    if DEFAULT_BUNDLE_DIR.exists():
+        pytest.skip("a default bundle is shipped")
+    out = subprocess.run([*cli_command(), "--check"], capture_output=True, text=True, timeout=60, env=clean_env())
+    assert out.returncode == 1
+    assert "default_bundle" in out.stderr and "--bundle" in out.stderr
+
+
+def test_default_bundle_loads_when_shipped():
+    if not DEFAULT_BUNDLE_DIR.exists():
+        pytest.skip("no default bundle shipped yet (service/default_bundle/)")
+    out = subprocess.run([*cli_command(), "--check"], capture_output=True, text=True, timeout=300, env=clean_env())
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["path"] == str(DEFAULT_BUNDLE_DIR) and isinstance(info["trained"], bool)
+
+
+def test_cli_check_refuses_a_tampered_bundle(tmp_path):
+    tb = write_test_bundle(tmp_path / "b")
+    out = subprocess.run([*cli_command(), "--bundle", str(tb.path), "--check"], capture_output=True, text=True,
+                         timeout=60, env=clean_env())
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["ok"] and info["trained"] is False and info["horizon"] == 16
+    (tb.path / "encoder.onnx").write_bytes(b"x")
+    out = subprocess.run([*cli_command(), "--bundle", str(tb.path), "--check"], capture_output=True, text=True,
+                         timeout=60, env=clean_env())
+    assert out.returncode == 1 and "encoder.onnx" in out.stderr
+
+
+# --------------------------------------------------------------------------------- docker
+
+
+def compose_env(environment: dict, values: dict) -> dict:
+    """Resolve ${VAR:?msg} / ${VAR:-default} the way compose does."""
+    out = {}
+    for k, v in environment.items():
+        def sub(m):
+            name, op, arg = m.group(1), m.group(2), m.group(3)
+            if op == ":?":
+                if not values.get(name):
+                    raise KeyError(f"{name} is required: {arg}")
+                return values[name]
+            return values.get(name) or arg
+        out[k] = re.sub(r"\$\{(\w+)(:[?-])([^}]*)\}", sub, str(v))
+    return out
+
+
+def test_compose_file():
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    svc = doc["services"]["policy-server"]
+    env = svc["environment"]
+    assert re.fullmatch(r"\$\{FOCUSPOOL_TOKEN:\?.+\}", env["FOCUSPOOL_TOKEN"])  # compose refuses to start without it
+    with pytest.raises(KeyError, match="FOCUSPOOL_TOKEN"):
+        compose_env(env, {})
+    assert int(env["FOCUSPOOL_MAX_PAYLOAD_BYTES"]) > 0
+    assert env["FOCUSPOOL_ZENOH_LISTEN"].startswith("tcp/0.0.0.0:")
+    ports = {p.split("/")[0] for p in svc["ports"]}
+    assert {"8000:8000", "7447:7447"} <= ports
+    assert env["FOCUSPOOL_HTTP_PORT"] == "8000" and env["FOCUSPOOL_ZENOH_LISTEN"].endswith(":7447")
+    vol = svc["volumes"][0]
+    assert vol["target"] == env["FOCUSPOOL_BUNDLE"] == "/bundle" and vol["read_only"] is True
+    assert svc["build"]["dockerfile"] == "docker/Dockerfile"
+    # the environment is acceptable to the server's settings
+    resolved = compose_env(env, {"FOCUSPOOL_TOKEN": "t0ken"})
+    out = subprocess.run([*cli_command(), "--print-settings"], capture_output=True, text=True, timeout=60,
+                         env=clean_env(**resolved))
+    assert out.returncode == 0, out.stderr
+    eff = json.loads(out.stdout)
+    assert eff["token"] == "***" and eff["http_host"] == "0.0.0.0" and eff["max_payload_bytes"] == 1048576
+    assert eff["zenoh_listen"] == ["tcp/0.0.0.0:7447"] and eff["bundle"] == "/bundle"
+
+
+def test_dockerfile():
+    text = (DOCKER / "Dockerfile").read_text()
+    lines = [l.strip() for l in text.splitlines() if l.strip() and not l.strip().startswith("#")]
+    assert lines[0] == "FROM python:3.11-slim"
+    installs = [l for l in lines if "pip install" in l]
+    assert installs and all("[" not in l and "torch" not in l for l in installs)  # base package only
+    users = [l for l in lines if l.startswith("USER ")]
+    assert users and not users[-1].split()[1].startswith(("root", "0"))
+    hc = [l for l in lines if l.startswith("HEALTHCHECK")]
+    assert hc and "/healthz" in text
+    assert lines[-1] == 'ENTRYPOINT ["focuspool-serve"]'
+    ignore = (DOCKER / "Dockerfile.dockerignore").read_text()
+    assert "!service/" in ignore
+
+
+def test_entry_command_serves_reloads_and_stops(tmp_path):
+    """Run what the container runs (env from compose + Dockerfile), talk to it, SIGHUP, SIGTERM."""
+    tb = write_test_bundle(tmp_path / "bundle")
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    hp, zp = free_port(), free_port()
+    env = compose_env(doc["services"]["policy-server"]["environment"], {"FOCUSPOOL_TOKEN": "entry-token"})
+    env.update(FOCUSPOOL_BUNDLE=str(tb.path), FOCUSPOOL_HTTP_HOST="127.0.0.1", FOCUSPOOL_HTTP_PORT=str(hp),
+               FOCUSPOOL_ZENOH_LISTEN=f"tcp/127.0.0.1:{zp}", FOCUSPOOL_INTRA_OP_THREADS="1",
+               FOCUSPOOL_LOG_LEVEL="warning")
+    proc = subprocess.Popen(cli_command(), env=clean_env(**env), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        url = f"http://127.0.0.1:{hp}"
+        deadline = time.time() + 30
+        while True:
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert proc.poll() is None, proc.communicate()[1]
+            assert time.time() < deadline, "server did not come up"
+            time.sleep(0.1)
+        assert httpx.get(url + "/readyz").status_code == 200
+        rng = np.random.default_rng(0)
+        c = P.HttpPolicyClient(url, token="entry-token")
+        resp = c.act(P.ActRequest("entry", random_images(tb, rng), random_state(tb, rng)))
+        assert resp.action.shape == (16, 10)
+        with pytest.raises(Exception) as exc:
+            P.HttpPolicyClient(url).act(P.ActRequest("entry", random_images(tb, rng), random_state(tb, rng)))
+        assert getattr(exc.value, "code", None) == "unauthorized"
+        # replace the bundle on disk, SIGHUP: the server reloads it
+        write_test_bundle(tb.path, name="after_sighup")
+        proc.send_signal(signal.SIGHUP)
+        deadline = time.time() + 20
+        while c.model()["model"]["name"] != "after_sighup":
+            assert time.time() < deadline, "SIGHUP did not reload"
+            time.sleep(0.1)
+        assert c.act(P.ActRequest("entry", random_images(tb, rng), random_state(tb, rng))).model["name"] == \
+            "after_sighup"
+        c.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+# --------------------------------------------------------------------------------- imports
+
+
+def test_service_imports_no_torch():
+    """`import service` and building the server app pull in neither torch nor our
+    training/model packages (a blocker makes any such import fail loudly too)."""
+    code = textwrap.dedent("""
+        import sys, importlib.abc
+        BLOCK = ("torch", "model", "training", "torchvision", "onnx")
+        class Blocker(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in BLOCK:
+                    raise ImportError("blocked import of " + name)
+        sys.meta_path.insert(0, Blocker())
+        import service
+        assert not [m for m in sys.modules if m.split(".")[0] in BLOCK]
+        from service import bundle, runtime, protocol, rotation, server, zenoh_transport, cli, config, core
+        from service.config import load_settings
+        srv = server.PolicyServer(load_settings({"bundle": sys.argv[1]}, config_file=None))
+        srv.load()
+        assert srv.app.openapi()["paths"]["/v1/act"]
+        bad = sorted(m for m in sys.modules if m.split(".")[0] in BLOCK)
+        assert not bad, bad
+        print("clean")
+    """)
+    tb_dir = Path(os.environ.get("TMPDIR", "/tmp")) / f"focuspool-import-{os.getpid()}"
+    tb = write_test_bundle(tb_dir)
+    try:
+        out = subprocess.run([sys.executable, "-c", code, str(tb.path)], capture_output=True, text=True,
+                             timeout=120, cwd=ROOT, env=clean_env())
+        assert out.returncode == 0 and out.stdout.strip() == "clean", out.stderr
+    finally:
+        shutil.rmtree(tb_dir, ignore_errors=True)
