@@ -1,17 +1,19 @@
 """Scripted experts for the five tasks.
 
-An expert reads ground-truth object poses from the simulator (``SimEnv.object_poses``,
-never a policy input) and returns, every step, the project's absolute 10-d action
-``pos | rot6d | gripper`` in the world frame:
+An expert reads ground-truth object poses from the simulator
+(``SimEnv.object_poses``, never a policy input) and returns, every step, the
+project's absolute 10-d action ``pos | rot6d | gripper`` in the world frame:
 
 * the commanded position is a "carrot" that moves towards the current waypoint by
-  at most ``speed`` (about 2.5 cm) per step, and the commanded yaw turns by at most
-  ``yaw_speed`` per step;
-* the gripper always points down; its yaw is matched to the object (a cube's
-  faces, the nut's handle), picking the symmetric equivalent nearest the robot's
-  rest yaw;
-* each episode draws its own speed, hover height, approach offsets, grasp depth
-  and pauses from a generator seeded with the episode seed, so demos differ.
+  at most ``speed`` (1.8-2.5 cm, drawn per episode) per step, and the commanded
+  yaw turns by at most ``yaw_speed`` per step;
+* the gripper always points straight down; its yaw is matched to the object (a
+  cube's faces, the nut's handle), choosing among the symmetric equivalents;
+* moves between distant points rise to a safe height first, so the arm never
+  sweeps through the objects it has already placed;
+* each episode draws its own speeds, hover height, approach offsets, grasp depth,
+  pauses and release points from a generator seeded with the episode seed, so
+  demos differ.
 
 Usage::
 
@@ -20,6 +22,8 @@ Usage::
     expert = make_expert(env, seed)
     while not done:
         obs, reward, done, info = env.step(expert.act(obs))
+
+or :func:`run_episode` / :func:`success_rate`.
 """
 
 from __future__ import annotations
@@ -29,31 +33,51 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from training.sim.env import SimEnv, pose_to_action10
+from training.sim.env import SimEnv, make_env, pose_to_action10
 
 #: Grip-site orientation with the fingers pointing straight down at the robot's
-#: rest yaw (columns are the site axes in world coordinates).
+#: rest yaw (columns are the site axes in world coordinates). At yaw 0 both robots
+#: close their fingers along the world y axis.
 DOWN_ROTATION = {
     "Panda": np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]),
     "XArm7": np.diag([-1.0, 1.0, -1.0]),
 }
 #: Which grip-site axis the fingers close along.
 CLOSING_AXIS = {"Panda": 0, "XArm7": 1}
+#: Gripper yaws (rad, relative to DOWN_ROTATION) the arm holds reliably with the
+#: fingers down. Measured: the Panda's wrist runs out beyond about -1.6 and +2.5
+#: near the far side of the table; the XArm7's last joint turns a full circle.
+YAW_LIMITS = {"Panda": (-1.5, 2.4), "XArm7": (-np.pi - 0.2, np.pi + 0.2)}
+#: How far the fingertips reach below the grip site, and half the finger opening.
+FINGER_DEPTH = {"Panda": 0.014, "XArm7": 0.015}
+FINGER_HALF_OPEN = {"Panda": 0.045, "XArm7": 0.05}
 OPEN, CLOSED = -1.0, 1.0
+#: integral correction of the arm's steady-state position error (per step gain
+#: and per-axis bound, m)
+BIAS_GAIN = 0.25
+BIAS_LIMIT = np.array([0.025, 0.025, 0.012])
+BIAS_DECAY = 0.9
+#: a held object that moved this far (m) from where it was grasped has slipped out
+HOLD_TOLERANCE = 0.03
+MAX_ATTEMPTS = 3
 
 
-def _wrap(angle: float, period: float) -> float:
+class LostGrip(Exception):
+    """The object an expert was carrying is no longer in its hand."""
+
+
+def wrap(angle: float, period: float = 2 * np.pi) -> float:
     """Equivalent of ``angle`` in [-period/2, period/2)."""
-    return (angle + period / 2) % period - period / 2
+    return float((angle + period / 2) % period - period / 2)
 
 
-def _yaw_of_quat(quat_xyzw) -> float:
-    """Heading of the body's x axis projected on the table."""
+def yaw_of_quat(quat_xyzw) -> float:
+    """Heading of a body's x axis projected on the table."""
     x, y, z, w = quat_xyzw
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
-def _rot_z(angle: float) -> np.ndarray:
+def rot_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -70,7 +94,8 @@ class Style:
     grasp_dz: float  # grasp height relative to the nominal grasp point (m)
     lift: float  # lift height after a grasp (m)
     pause: int  # extra steps spent at grasp / release
-    place_dz: float  # extra clearance when placing on a surface (m)
+    place_dz: float  # clearance left under an object being set down (m)
+    place_xy: np.ndarray  # offset of a place target inside its tolerance (unit-free, -1..1)
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> "Style":
@@ -78,20 +103,22 @@ class Style:
             speed=float(rng.uniform(0.018, 0.025)),
             slow=float(rng.uniform(0.008, 0.012)),
             yaw_speed=float(rng.uniform(0.10, 0.16)),
-            hover=float(rng.uniform(0.06, 0.10)),
+            hover=float(rng.uniform(0.05, 0.09)),
             approach=rng.uniform(-0.015, 0.015, size=2),
             grasp_dz=float(rng.uniform(-0.003, 0.003)),
-            lift=float(rng.uniform(0.08, 0.12)),
+            lift=float(rng.uniform(0.06, 0.10)),
             pause=int(rng.integers(0, 3)),
             place_dz=float(rng.uniform(0.004, 0.010)),
+            place_xy=rng.uniform(-1.0, 1.0, size=2),
         )
 
 
 class ScriptedExpert:
-    """Base class: waypoint-following with a rate-limited carrot.
+    """Waypoint following with a rate-limited carrot.
 
     Subclasses implement :meth:`plan`, a generator that yields once per control
-    step (after setting ``self.cmd_*`` through the motion helpers)."""
+    step after updating ``cmd_pos`` / ``cmd_yaw`` / ``cmd_grip`` through the motion
+    helpers."""
 
     task = ""
 
@@ -99,16 +126,19 @@ class ScriptedExpert:
         self.env = env
         self.robot = env.robot
         self.down = DOWN_ROTATION[self.robot]
-        # Angle (world) of the finger-closing direction at yaw 0.
         close_dir = self.down[:, CLOSING_AXIS[self.robot]]
+        #: world angle of the finger-closing direction at yaw 0
         self.close_angle0 = float(np.arctan2(close_dir[1], close_dir[0]))
+        self.yaw_limits = YAW_LIMITS[self.robot]
+        self.finger_depth = FINGER_DEPTH[self.robot]
         self.rng = np.random.default_rng(None if seed is None else [int(seed), 0x5EED])
         self.style = Style.sample(self.rng)
         self._plan: Iterator[None] | None = None
         self.done = False
         self.obs: dict | None = None
         self.steps = 0
-        #: (step, phase) each time a motion starts: for debugging an expert
+        self.grasp_offset = np.zeros(3)
+        #: (step, phase) each time a motion starts, for debugging
         self.trace: list[tuple[int, str]] = []
 
     # ------------------------------------------------------------- public
@@ -116,8 +146,8 @@ class ScriptedExpert:
         """10-d absolute action for the current observation."""
         self.obs = obs
         if self._plan is None:
-            pos, _ = self.env.eef_pose()
-            self.cmd_pos = pos.copy()
+            self.carrot = self.eef().copy()
+            self.bias = np.zeros(3)
             self.cmd_yaw = 0.0
             self.cmd_grip = OPEN
             self._plan = self.plan()
@@ -127,15 +157,17 @@ class ScriptedExpert:
             except StopIteration:
                 self.done = True
         self.steps += 1
-        return self.action()
+        return pose_to_action10(self.cmd_pos, rot_z(self.cmd_yaw) @ self.down, self.cmd_grip)
 
-    def action(self) -> np.ndarray:
-        return pose_to_action10(self.cmd_pos, _rot_z(self.cmd_yaw) @ self.down, self.cmd_grip)
+    @property
+    def cmd_pos(self) -> np.ndarray:
+        """Commanded position: the carrot plus the integral correction."""
+        return self.carrot + self.bias
 
     def plan(self) -> Iterator[None]:
         raise NotImplementedError
 
-    # ----------------------------------------------------------- queries
+    # ------------------------------------------------------------ queries
     def poses(self) -> dict[str, np.ndarray]:
         return self.env.object_poses()
 
@@ -143,16 +175,43 @@ class ScriptedExpert:
         return self.env.eef_pose()[0]
 
     def eef_yaw(self) -> float:
-        """Yaw of the actual grip site relative to ``self.down``."""
+        """Yaw of the real grip site relative to the down orientation."""
         rot = self.env.eef_pose()[1] @ self.down.T
         return float(np.arctan2(rot[1, 0], rot[0, 0]))
 
-    def grasp_yaw(self, object_yaw: float, symmetry: float) -> float:
-        """Gripper yaw that closes the fingers along ``object_yaw`` (mod ``symmetry``),
-        nearest the rest yaw."""
-        return _wrap(object_yaw - self.close_angle0, symmetry)
+    def obstacle_top(self, exclude: tuple[str, ...] = ()) -> float:
+        """Highest point of anything the arm must pass over."""
+        raise NotImplementedError
 
-    # ---------------------------------------------------------- motions
+    def grasp_yaws(self, axis_angle: float, symmetry: float) -> list[float]:
+        """Gripper yaws inside the limits that close the fingers along
+        ``axis_angle`` (mod ``symmetry``), nearest to the rest yaw first."""
+        lo, hi = self.yaw_limits
+        base = wrap(axis_angle - self.close_angle0, symmetry)
+        out = [base + k * symmetry for k in range(-4, 5)]
+        return sorted((y for y in out if lo <= y <= hi), key=abs)
+
+    def cube_grasp_yaw(self, name: str) -> float:
+        """Yaw lining the fingers up with a cube's faces, preferring the direction
+        that keeps the open fingers clear of the other objects."""
+        poses = self.poses()
+        cube = poses[name]
+        options = self.grasp_yaws(yaw_of_quat(cube[3:]), np.pi / 2)[:2]
+        others = [p[:2] for n, p in poses.items() if n != name]
+        if len(options) < 2 or not others:
+            return options[0]
+        reach = FINGER_HALF_OPEN[self.robot] + 0.01
+
+        def clearance(yaw: float) -> float:
+            direction = np.array([np.cos(self.close_angle0 + yaw), np.sin(self.close_angle0 + yaw)])
+            fingers = [cube[:2] + s * reach * direction for s in (-1, 1)]
+            return min(np.linalg.norm(f - o) for f in fingers for o in others)
+
+        best, second = options
+        # only turn the long way round when it buys real clearance
+        return second if clearance(second) > clearance(best) + 0.02 and clearance(best) < 0.05 else best
+
+    # ------------------------------------------------------------ motions
     def move(
         self,
         goal: np.ndarray | Callable[[], np.ndarray],
@@ -164,24 +223,59 @@ class ScriptedExpert:
         max_steps: int = 80,
         label: str = "move",
     ) -> Iterator[None]:
-        """Move the carrot to ``goal`` (a point or a function giving a fresh point
-        each step), turning to ``yaw``; finish once the real grip site is within
-        ``tol`` of the goal and within ``yaw_tol`` of the yaw."""
+        """Move the carrot to ``goal`` (a point, or a function giving a fresh point
+        every step), turning to ``yaw``; done once the real grip site is within
+        ``tol`` of the goal and ``yaw_tol`` of the yaw, or after ``max_steps``."""
         self.trace.append((self.steps, label))
         speed = self.style.speed if speed is None else speed
-        target_yaw = self.cmd_yaw if yaw is None else yaw
+        target_yaw = self.cmd_yaw if yaw is None else float(yaw)
         for _ in range(max_steps):
             g = np.asarray(goal() if callable(goal) else goal, dtype=np.float64)
-            delta = g - self.cmd_pos
-            dist = np.linalg.norm(delta)
-            self.cmd_pos = g.copy() if dist <= speed else self.cmd_pos + delta * (speed / dist)
-            dyaw = target_yaw - self.cmd_yaw
-            self.cmd_yaw += float(np.clip(dyaw, -self.style.yaw_speed, self.style.yaw_speed))
+            delta = g - self.carrot
+            dist = float(np.linalg.norm(delta))
+            self.carrot = g.copy() if dist <= speed else self.carrot + delta * (speed / dist)
+            self.cmd_yaw += float(np.clip(target_yaw - self.cmd_yaw, -self.style.yaw_speed, self.style.yaw_speed))
             yield
-            reached = np.linalg.norm(self.eef() - g) < tol and np.allclose(self.cmd_pos, g)
-            turned = abs(_wrap(self.eef_yaw() - target_yaw, 2 * np.pi)) < yaw_tol and abs(self.cmd_yaw - target_yaw) < 1e-9
-            if reached and turned:
+            error = g - self.eef()
+            if dist <= speed:
+                # The arm's OSC settles a few millimetres to a centimetre short of
+                # its target (more near the edge of its reach): integrate the
+                # remaining error into the command once the carrot has arrived.
+                self.bias = np.clip(self.bias + BIAS_GAIN * error, -BIAS_LIMIT, BIAS_LIMIT)
+            else:  # the correction belongs to the last goal's arm configuration
+                self.bias *= BIAS_DECAY
+            at_goal = dist <= speed and np.linalg.norm(error) < tol
+            turned = abs(self.cmd_yaw - target_yaw) < 1e-9 and abs(wrap(self.eef_yaw() - target_yaw)) < yaw_tol
+            if at_goal and turned:
                 return
+
+    def transit(
+        self,
+        goal: Callable[[], np.ndarray],
+        yaw: float | None = None,
+        *,
+        held: str | None = None,
+        exclude: tuple[str, ...] = (),
+        label: str = "transit",
+    ) -> Iterator[None]:
+        """Go to ``goal()``: up to a safe height, across, and down to it."""
+        g = goal()
+        hang = self.finger_depth
+        if held is not None:  # the held object hangs below the fingers
+            hang = max(hang, self.eef()[2] - self.poses()[held][2] + self.held_half_height(held))
+        safe = max(g[2], self.obstacle_top(exclude + ((held,) if held else ())) + hang + 0.03)
+        if np.linalg.norm(self.eef()[:2] - g[:2]) > 0.04 and self.eef()[2] < safe - 0.01:
+            up = np.array([self.carrot[0], self.carrot[1], safe])
+            yield from self.move(up, yaw, tol=0.03, yaw_tol=np.pi, label=f"{label}-up")
+        if np.linalg.norm(self.eef()[:2] - g[:2]) > 0.04:
+            yield from self.move(
+                lambda: np.array([*goal()[:2], max(goal()[2], safe)]), yaw, tol=0.03, yaw_tol=0.3, label=f"{label}-across"
+            )
+        yield from self.move(goal, yaw, tol=0.015, label=label)
+
+    def held_half_height(self, name: str) -> float:
+        half = self.env.object_half_extents().get(name)
+        return float(half[2]) if half is not None else 0.04
 
     def grip(self, value: float, min_steps: int = 4, max_steps: int = 16) -> Iterator[None]:
         """Command the gripper and wait until the fingers stop moving."""
@@ -190,7 +284,7 @@ class ScriptedExpert:
         last = None
         for i in range(max_steps):
             yield
-            q = np.abs(self.obs["robot0_gripper_qpos"]).sum()
+            q = float(np.abs(self.obs["robot0_gripper_qpos"]).sum())
             if i >= min_steps and last is not None and abs(q - last) < 2e-4:
                 break
             last = q
@@ -198,85 +292,147 @@ class ScriptedExpert:
             yield
 
     def hold(self, steps: int) -> Iterator[None]:
+        self.trace.append((self.steps, "hold"))
         for _ in range(steps):
             yield
 
-    # --------------------------------------------------- shared routines
-    def pick(self, name: str, yaw: float, grasp_height: float, extra_clear: float = 0.0) -> Iterator[None]:
-        """Hover above object ``name``, descend, close, lift."""
+    # ------------------------------------------------------ shared routines
+    def holding(self, name: str) -> bool:
+        """Whether ``name`` still sits in the hand where it was grasped."""
+        offset = self.eef() - self.poses()[name][:3]
+        return bool(np.linalg.norm(offset - self.grasp_offset) < HOLD_TOLERANCE)
+
+    def pick(
+        self,
+        name: str,
+        grasp_point: Callable[[], np.ndarray],
+        yaw: float,
+        *,
+        top: float,
+        exclude: tuple[str, ...] = (),
+        lift: float | None = None,
+    ) -> Iterator[None]:
+        """Hover above ``grasp_point()``, descend, close and lift object ``name``;
+        ``top`` is how far the object rises above the grasp point. Raises
+        :class:`LostGrip` when the object did not come up with the hand."""
         st = self.style
+        clear = top + self.finger_depth + 0.006  # fingertips just above the object
 
-        def above() -> np.ndarray:
-            p = self.poses()[name][:3]
-            return np.array([p[0] + st.approach[0], p[1] + st.approach[1], p[2] + st.hover + extra_clear])
+        def hover() -> np.ndarray:
+            p = grasp_point()
+            return np.array([p[0] + st.approach[0], p[1] + st.approach[1], p[2] + clear + st.hover])
 
-        def at_grasp() -> np.ndarray:
-            p = self.poses()[name][:3]
-            return np.array([p[0], p[1], p[2] + grasp_height + st.grasp_dz])
-
-        yield from self.move(above, yaw, tol=0.02, label="hover")
+        yield from self.transit(hover, yaw, exclude=exclude, label="hover")
+        yield from self.move(lambda: grasp_point() + [0, 0, clear], yaw, tol=0.005, yaw_tol=0.05, label="pre-grasp")
         yield from self.move(
-            lambda: at_grasp() + np.array([0, 0, 0.03]), yaw, speed=st.speed, tol=0.01, yaw_tol=0.05
-, label="pre-grasp")
-        yield from self.move(at_grasp, yaw, speed=st.slow, tol=0.006, yaw_tol=0.05, max_steps=40, label="descend")
+            lambda: grasp_point() + [0, 0, st.grasp_dz], yaw, speed=st.slow, tol=0.005, yaw_tol=0.05,
+            max_steps=40, label="descend",
+        )
         yield from self.grip(CLOSED)
-        top = self.eef() + np.array([0, 0, st.lift + extra_clear])
-        yield from self.move(top, speed=st.slow * 1.5, tol=0.02, max_steps=40, label="lift")
+        self.grasp_offset = self.eef() - self.poses()[name][:3]
+        up = self.carrot + [0, 0, st.lift if lift is None else lift]
+        yield from self.move(up, speed=st.slow * 1.5, tol=0.02, max_steps=40, label="lift")
+        if not self.holding(name):
+            raise LostGrip(name)
+
+    def let_go(self, rise: float) -> Iterator[None]:
+        yield from self.grip(OPEN)
+        yield from self.move(
+            self.carrot + [0, 0, rise], speed=self.style.slow * 1.5, tol=0.02, max_steps=30, label="retreat"
+        )
 
     def place_on(
-        self, held: str, support: Callable[[], np.ndarray], height: float, yaw: float | None = None
+        self,
+        held: str,
+        target: Callable[[], np.ndarray],
+        yaw: float | None = None,
+        *,
+        exclude: tuple[str, ...] = (),
     ) -> Iterator[None]:
-        """Carry ``held`` so its centre ends ``height`` above ``support()`` (a point),
-        correcting for where the object actually sits in the hand, then release."""
+        """Carry ``held`` until its centre reaches ``target()`` (a point), correcting
+        for where the object actually sits in the hand, then let go. Raises
+        :class:`LostGrip` if the object leaves the hand on the way."""
         st = self.style
 
         def eef_goal(dz: float) -> np.ndarray:
-            obj = self.poses()[held][:3]
-            offset = self.eef() - obj  # object in hand: keep this offset
-            target = support() + np.array([0, 0, height + dz])
-            return target + offset
+            if not self.holding(held):
+                raise LostGrip(held)
+            offset = self.eef() - self.poses()[held][:3]  # where it sits in the hand now
+            return target() + [0, 0, dz] + offset
 
-        yield from self.move(lambda: eef_goal(st.hover), yaw, tol=0.02, label="carry")
-        yield from self.move(lambda: eef_goal(st.hover * 0.4), yaw, speed=st.slow * 1.5, tol=0.008, yaw_tol=0.06, label="approach-place")
-        yield from self.move(lambda: eef_goal(st.place_dz), yaw, speed=st.slow, tol=0.005, max_steps=40, label="place")
-        yield from self.grip(OPEN)
-        yield from self.move(self.eef() + np.array([0, 0, st.hover]), speed=st.slow * 1.5, tol=0.02, max_steps=30, label="retreat")
+        yield from self.transit(lambda: eef_goal(st.hover), yaw, held=held, exclude=exclude, label="carry")
+        yield from self.move(
+            lambda: eef_goal(0.02), yaw, speed=st.slow * 1.5, tol=0.005, yaw_tol=0.05, label="approach-place"
+        )
+        yield from self.move(lambda: eef_goal(st.place_dz), yaw, speed=st.slow, tol=0.004, max_steps=30, label="place")
+        yield from self.let_go(st.hover)
+
+    def attempts(self, n: int = MAX_ATTEMPTS) -> Iterator[int]:
+        """Attempt counter for plans that retry after :class:`LostGrip`."""
+        for i in range(n):
+            if i:
+                self.trace.append((self.steps, "retry"))
+                self.cmd_grip = OPEN
+            yield i
 
 
 class LiftExpert(ScriptedExpert):
     task = "lift"
 
+    def obstacle_top(self, exclude=()):
+        p = self.poses()["cube"]
+        return float(p[2] + self.held_half_height("cube"))
+
     def plan(self):
-        cube = self.poses()["cube"]
-        yaw = self.grasp_yaw(_yaw_of_quat(cube[3:]), np.pi / 2)
-        yield from self.pick("cube", yaw, grasp_height=0.0)
-        while True:  # keep lifting a little more until the episode ends
-            yield from self.move(self.cmd_pos + np.array([0, 0, 0.05]), speed=self.style.slow, max_steps=10, label="lift-more")
+        half = self.held_half_height("cube")
+        for _ in self.attempts():
+            try:
+                grasp = lambda: self.poses()["cube"][:3]  # noqa: E731
+                yield from self.pick("cube", grasp, self.cube_grasp_yaw("cube"), top=half, lift=0.12)
+                break
+            except LostGrip:
+                yield from self.let_go(0.05)
+        yield from self.hold(1000)
 
 
 class StackExpert(ScriptedExpert):
     """Cube A (red) onto cube B (green)."""
 
     task = "stack"
-    order = (("cubeA", "cubeB"),)
+    order: tuple[tuple[str, str], ...] = (("cubeA", "cubeB"),)
+
+    def obstacle_top(self, exclude=()):
+        half = self.env.object_half_extents()
+        tops = [p[2] + half[n][2] for n, p in self.poses().items() if n not in exclude]
+        return float(max(tops)) if tops else 0.8
 
     def plan(self):
         half = self.env.object_half_extents()
         for top, bottom in self.order:
-            obj = self.poses()[top]
-            yaw = self.grasp_yaw(_yaw_of_quat(obj[3:]), np.pi / 2)
-            yield from self.pick(top, yaw, grasp_height=0.0)
-            # turn the held cube so its faces line up with the support cube
-            held_yaw = _yaw_of_quat(self.poses()[top][3:])
-            bottom_yaw = _yaw_of_quat(self.poses()[bottom][3:])
-            place_yaw = self.cmd_yaw + _wrap(bottom_yaw - held_yaw, np.pi / 2)
-            yield from self.place_on(
-                top,
-                lambda b=bottom: self.poses()[b][:3],
-                height=half[top][2] + half[bottom][2],
-                yaw=place_yaw,
-            )
+            for _ in self.attempts():
+                try:
+                    yield from self.stack_one(top, bottom, half)
+                    break
+                except LostGrip:
+                    yield from self.let_go(0.05)
         yield from self.hold(1000)
+
+    def stack_one(self, top: str, bottom: str, half: dict) -> Iterator[None]:
+        grasp = lambda: self.poses()[top][:3]  # noqa: E731
+        yield from self.pick(top, grasp, self.cube_grasp_yaw(top), top=half[top][2], exclude=(top,))
+        # turn the held cube so its faces line up with the cube below
+        held_yaw = yaw_of_quat(self.poses()[top][3:])
+        below_yaw = yaw_of_quat(self.poses()[bottom][3:])
+        place_yaw = self.cmd_yaw + wrap(below_yaw - held_yaw, np.pi / 2)
+        lo, hi = self.yaw_limits
+        if not lo <= place_yaw <= hi:
+            place_yaw = self.cmd_yaw
+        # a few millimetres of deliberate off-centring, well inside the top face
+        jitter = np.append(self.style.place_xy * 0.004, 0.0)
+        gap = half[top][2] + half[bottom][2]
+        yield from self.place_on(
+            top, lambda: self.poses()[bottom][:3] + [0, 0, gap] + jitter, place_yaw, exclude=(top,)
+        )
 
 
 class StackThreeExpert(StackExpert):
@@ -287,76 +443,139 @@ class StackThreeExpert(StackExpert):
 
 
 class PickPlaceCanExpert(ScriptedExpert):
+    """Can from the left bin into its quadrant of the right bin."""
+
     task = "pickplacecan"
-    carry_z = 1.02  # grip-site height that keeps the can clear of the bin walls
+    can_half_height = 0.04  # the can rests with its origin 4 cm above the bin floor
+    bin_wall_top = 0.90
+    #: Where the can is let go, relative to the centre of its quadrant (which is
+    #: near or past the edge of the arms' reach; anywhere in the quadrant counts).
+    #: The quadrant spans +-0.0975 in x and +-0.1225 in y about its centre.
+    drop_offset = {"Panda": (-0.06, -0.075), "XArm7": (-0.08, -0.10)}
+    drop_jitter = {"Panda": 0.015, "XArm7": 0.004}
+
+    def obstacle_top(self, exclude=()):
+        return self.bin_wall_top
 
     def plan(self):
         st = self.style
-        yaw = 0.0  # the can is round
-        yield from self.pick("can", yaw, grasp_height=0.0, extra_clear=0.02)
-        up = self.eef().copy()
-        up[2] = max(up[2], self.carry_z)
-        yield from self.move(up, tol=0.02, label="raise")
-        target = self.poses()["target"][:3]
-        jitter = self.rng.uniform(-0.02, 0.02, size=2)
-
-        def over_bin(z: float) -> np.ndarray:
-            return np.array([target[0] + jitter[0], target[1] + jitter[1], z])
-
-        yield from self.move(over_bin(self.carry_z), tol=0.02, label="over-bin")
-        # lower until the can's centre is a little above its resting height
-        can_rest = 0.86 + 0.02
-
-        def lowered() -> np.ndarray:
-            can = self.poses()["can"][:3]
-            return over_bin(self.eef()[2] + (can_rest - can[2]))
-
-        yield from self.move(lowered, speed=st.slow * 1.5, tol=0.01, max_steps=40, label="lower")
-        yield from self.grip(OPEN)
-        yield from self.move(self.eef() + np.array([0, 0, 0.12]), speed=st.speed, tol=0.02, max_steps=40, label="retreat")
+        quadrant = self.poses()["target"][:3]
+        dx, dy = self.drop_offset[self.robot]
+        j = self.drop_jitter[self.robot]
+        rest_z = quadrant[2] + 0.02 + self.can_half_height  # bin floor is 2 cm above the bin origin
+        drop = np.array([quadrant[0] + dx + j * st.place_xy[0], quadrant[1] + dy + j * st.place_xy[1], rest_z + 0.015])
+        for _ in self.attempts():
+            try:
+                # a little above the can's middle keeps the fingertips off the bin floor
+                grasp = lambda: self.poses()["can"][:3] + [0, 0, 0.005]  # noqa: E731
+                yield from self.pick("can", grasp, 0.0, top=self.can_half_height - 0.005, lift=0.1)
+                yield from self.place_on("can", lambda: drop, 0.0)
+                break
+            except LostGrip:
+                yield from self.let_go(0.05)
         yield from self.hold(1000)
 
 
 class SquareExpert(ScriptedExpert):
-    """Grasp the square nut by its handle, carry it over the square peg, turn it
-    square to the peg, lower it onto the peg and let go."""
+    """Grasp the square nut by its handle, carry it over the square peg with the
+    handle towards the robot and its sides square to the peg, lower it over the
+    peg and let go.
+
+    Only with the handle towards the robot does the grip stay near the rest yaw at
+    the peg, and only there do both arms reach the peg. The grasp that leads there
+    has the yaw of the nut plus pi; when the wrist cannot hold that yaw near the
+    nut (Panda: outside about +-1.6 rad, half of the nut orientations) the expert
+    first picks the nut the other way round, carries it to a free spot in front of
+    the robot where the wrist turns further, sets it down turned, and grasps it
+    again there."""
 
     task = "square"
     nut_half_thickness = 0.01
     peg_top = 0.95  # peg1 spans z 0.75..0.95
+    #: distance from the nut centre to the grasp point along the handle
+    #: (handle spans 0.029..0.079); the XArm7 reaches 1 cm less far than the Panda
+    handle_grasp = {"Panda": 0.056, "XArm7": 0.068}
+    #: where the Panda turns the nut, and the yaw it holds there while doing so
+    turn_spot = np.array([0.02, 0.06])
+    turn_yaw = 1.8
+
+    def obstacle_top(self, exclude=()):
+        return self.peg_top
+
+    def nut_yaw(self) -> float:
+        return yaw_of_quat(self.poses()["nut"][3:])
+
+    def grasp_point(self, d: float) -> np.ndarray:
+        nut = self.poses()["nut"]
+        phi = yaw_of_quat(nut[3:])
+        # fingertips clear of the table: the nut is only 2 cm thick
+        z = nut[2] - self.nut_half_thickness + self.finger_depth + 0.003
+        return np.array([nut[0] + d * np.cos(phi), nut[1] + d * np.sin(phi), z])
+
+    def grasp_top(self) -> float:
+        """Height of the nut's top above the grasp point."""
+        return self.nut_half_thickness * 2 - self.finger_depth - 0.003
 
     def plan(self):
+        d = self.handle_grasp[self.robot] + 0.003 * self.style.place_xy[0]
+        for _ in self.attempts():
+            try:
+                yield from self.assemble(d)
+                break
+            except LostGrip:
+                yield from self.let_go(0.05)
+        yield from self.hold(1000)
+
+    def assemble(self, d: float) -> Iterator[None]:
         st = self.style
-        nut = self.poses()["nut"]
-        nut_yaw = _yaw_of_quat(nut[3:])
-        # close across the handle, i.e. along the nut's y axis
-        yaw = self.grasp_yaw(nut_yaw + np.pi / 2, np.pi)
-        yield from self.pick("handle", yaw, grasp_height=0.0)
-        # lift clear of the peg
-        up = self.eef().copy()
-        up[2] = max(up[2], self.peg_top + 0.07 + self.nut_half_thickness)
+        lo, hi = self.yaw_limits
+        # fingers across the handle, nut on the far side of the fingers
+        yaw = wrap(self.nut_yaw() + np.pi)
+        if not lo <= yaw <= hi:
+            yield from self.turn_nut(d)
+            yaw = wrap(self.nut_yaw() + np.pi)
+        yield from self.pick("nut", lambda: self.grasp_point(d), yaw, top=self.grasp_top(), lift=0.05)
+        up = self.carrot.copy()
+        up[2] = max(up[2], self.peg_top + 0.05)
         yield from self.move(up, tol=0.02, label="raise")
-        # turn so the nut's sides are parallel to the peg's (the peg is axis-aligned)
-        held_yaw = _yaw_of_quat(self.poses()["nut"][3:])
-        place_yaw = self.cmd_yaw - _wrap(held_yaw, np.pi / 2)
 
         def eef_goal(nut_z: float) -> np.ndarray:
+            if not self.holding("nut"):
+                raise LostGrip("nut")
             p = self.poses()
-            peg, nut_pos = p["peg"][:3], p["nut"][:3]
-            eef = self.eef()
-            return np.array([eef[0] + peg[0] - nut_pos[0], eef[1] + peg[1] - nut_pos[1], eef[2] + nut_z - nut_pos[2]])
+            peg, nut = p["peg"][:3], p["nut"][:3]
+            return self.eef() + [peg[0] - nut[0], peg[1] - nut[1], nut_z - nut[2]]
 
-        hover_z = self.peg_top + self.nut_half_thickness + 0.03 + st.hover * 0.3
-        yield from self.move(lambda: eef_goal(hover_z), place_yaw, tol=0.015, yaw_tol=0.05, label="over-peg")
+        # turn so the handle points at the robot (nut yaw pi): about the rest yaw
+        carry_yaw = self.cmd_yaw + wrap(np.pi - self.nut_yaw())
+        hover_z = self.peg_top + self.nut_half_thickness + 0.02 + 0.5 * st.hover
+        yield from self.move(lambda: eef_goal(hover_z), carry_yaw, tol=0.02, yaw_tol=0.1, label="over-peg")
+        # square the nut to the peg exactly: the peg fits the hole at any yaw, but
+        # with 0.15 mm to spare unless the sides are parallel
+        carry_yaw = self.cmd_yaw + wrap(np.pi - self.nut_yaw(), np.pi / 2)
         yield from self.move(
-            lambda: eef_goal(hover_z), place_yaw, speed=st.slow, tol=0.003, yaw_tol=0.03, max_steps=40
-, label="align-peg")
-        # down over the peg, keeping the nut centred on it
-        insert_z = self.peg_top - 0.04
-        yield from self.move(lambda: eef_goal(insert_z), place_yaw, speed=st.slow * 0.8, tol=0.005, max_steps=50, label="insert")
-        yield from self.grip(OPEN)
-        yield from self.move(self.eef() + np.array([0, 0, 0.10]), speed=st.slow * 1.5, tol=0.02, max_steps=30, label="retreat")
-        yield from self.hold(1000)
+            lambda: eef_goal(self.peg_top + self.nut_half_thickness + 0.01), carry_yaw, speed=st.slow,
+            tol=0.003, yaw_tol=0.03, max_steps=40, label="align-peg",
+        )
+        yield from self.move(
+            lambda: eef_goal(self.peg_top - 0.03), carry_yaw, speed=st.slow * 0.7, tol=0.004, max_steps=40,
+            label="insert",
+        )
+        yield from self.let_go(0.1)
+
+    def turn_nut(self, d: float) -> Iterator[None]:
+        """Pick the nut with the fingers swapped (a yaw the wrist holds), set it
+        down turned at the turn spot, and let go above it."""
+        st = self.style
+        other = wrap(self.nut_yaw())  # nut on the near side of the fingers
+        yield from self.pick("nut", lambda: self.grasp_point(d), other, top=self.grasp_top(), lift=0.03)
+        # held this way round the nut turns with the grip: nut yaw == grip yaw
+        turn_to = self.turn_yaw if other > 0 else -self.turn_yaw
+        spot = self.turn_spot + st.approach
+        above = np.array([spot[0], spot[1], self.carrot[2]])
+        yield from self.move(above, turn_to, tol=0.015, yaw_tol=0.05, label="turn-nut")
+        yield from self.move(above - [0, 0, 0.026], speed=st.slow, tol=0.005, max_steps=30, label="set-down")
+        yield from self.let_go(0.05)
 
 
 EXPERTS: dict[str, type[ScriptedExpert]] = {
@@ -384,11 +603,11 @@ def run_episode(
     max_steps: int | None = None,
     on_step: Callable[[dict, np.ndarray, float, dict], None] | None = None,
 ) -> EpisodeResult:
-    """Reset with ``seed`` and run the expert until the task has been successful for
-    ``success_hold`` consecutive steps or the horizon is reached.
+    """Reset with ``seed`` and run the expert until the task has succeeded for
+    ``success_hold`` consecutive steps, or the horizon is reached.
 
     ``on_step(obs, action, reward, info)`` is called for every step with the
-    observation the action was chosen from."""
+    observation the action was chosen from; ``info["next_obs"]`` is the result."""
     obs = env.reset(seed)
     expert = make_expert(env, seed)
     limit = env.horizon if max_steps is None else min(max_steps, env.horizon)
@@ -401,16 +620,14 @@ def run_episode(
         obs = next_obs
         streak = streak + 1 if info["success"] else 0
         if streak >= success_hold:
-            return EpisodeResult(seed, True, t + 1)
+            return EpisodeResult(int(seed), True, t + 1)
         if done:
             break
-    return EpisodeResult(seed, False, env.t)
+    return EpisodeResult(int(seed), False, env.t)
 
 
 def success_rate(task: str, robot: str, seeds, **env_kwargs) -> tuple[float, list[EpisodeResult]]:
-    """Run the expert without rendering on each seed; returns (rate, results)."""
-    from training.sim.env import make_env
-
+    """Run the expert without rendering on each seed; returns ``(rate, results)``."""
     env_kwargs.setdefault("render", False)
     env = make_env(task, robot, **env_kwargs)
     try:
