@@ -247,10 +247,10 @@ def test_probes_metrics_and_docs(tb, client, rng):
 def test_concurrent_requests_are_micro_batched(tb, tmp_path, rng):
     # A wide window and a barrier so the test does not depend on how busy the machine is.
     with RunningServer(tb.path, zenoh_enabled=False, batch_window_ms=250, max_batch=8) as s:
-        bodies = [body(tb, rng, f"robot{i}")[0] for i in range(8)]
         with httpx.Client(base_url=s.url, timeout=10) as c:
-            for b in bodies:  # make all 8 sessions "active"
-                assert c.post("/v1/act", content=b, headers=MSG).status_code == 200
+            for i in range(8):  # make all 8 sessions "active"
+                assert c.post("/v1/act", content=body(tb, rng, f"robot{i}")[0], headers=MSG).status_code == 200
+        bodies = [body(tb, rng, f"robot{i}")[0] for i in range(8)]  # fresh timestamps
         results = [None] * 8
         start = threading.Barrier(8)
 
