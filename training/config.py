@@ -80,22 +80,22 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 PRESETS: dict[str, dict[str, Any]] = {
     # The reference recipe exactly: the release samples with all 100 DDPM steps.
     "paper": {"policy": {"head": {"sampler": "ddpm", "inference_steps": 100}}},
-    # Sized for 2 CPU cores and about 2 hours on 100 Lift demos (~5,000 windows):
-    # a 64/128/256 UNet (25x fewer FLOPs than the paper's), batch 64 at ~45 samples/s
-    # -> ~110 s an epoch, 40 epochs ~ 75 min plus evaluation. The warm-up and the
-    # prior's decay are shrunk in proportion to the ~3,100 optimiser steps, and the
-    # learning rate is raised because the run is 10x shorter than the paper's.
+    # Sized for 2 CPU cores and 100 Lift demos (~5,600 windows): the encoders dominate a
+    # step, so the UNet shrinks to (32, 64, 128), which also keeps a served 10-step DDIM
+    # chunk under 25 ms; batch 64 runs at ~30-45 samples/s, so 20 epochs (~1,750 steps)
+    # take 45-60 minutes. The run is ~10x shorter than the paper's: the learning rate is
+    # raised, and warm-up and the prior's decay keep the paper's share of the run.
     "cpu": {
-        "policy": {"head": {"down_dims": [64, 128, 256], "inference_steps": 10}},
-        "optim": {"lr": 3e-4, "warmup_steps": 200},
-        "prior": {"decay_steps": 1500},
+        "policy": {"head": {"down_dims": [32, 64, 128], "inference_steps": 10}},
+        "optim": {"lr": 3e-4, "warmup_steps": 100},
+        "prior": {"decay_steps": 500},
         "batch_size": 64,
-        "epochs": 40,
+        "epochs": 20,
         # Loader workers compete with torch's OpenMP threads for the 2 cores: measured
         # 27 samples/s with none against 7 with two; in-process loading waits ~2%.
         "num_workers": 0,
-        "checkpoint_every_steps": 200,
-        "eval": {"every_epochs": 10, "episodes": 20},
+        "checkpoint_every_steps": 100,
+        "eval": {"every_epochs": 5, "episodes": 10},
     },
     # Seconds, for tests: tiny UNet, a few steps, no evaluation.
     "smoke": {
