@@ -211,14 +211,24 @@ def main(argv: list[str] | None = None) -> int:
         prog="focuspool-export",
         description="Export a training checkpoint's EMA policy as an ONNX bundle that the torch-free server loads.",
     )
-    parser.add_argument("--ckpt", required=True, help="checkpoint directory (e.g. runs/NAME/best)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--ckpt", help="checkpoint directory (e.g. runs/NAME/best)")
+    source.add_argument("--untrained", metavar="PRESET", choices=["paper", "cpu", "smoke"],
+                        help="export a randomly initialised policy of a preset's architecture, marked "
+                             "untrained in its manifest (the server's built-in default bundle)")
     parser.add_argument("--out", required=True, help="bundle directory to write (replaced if it exists)")
     parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's)")
     parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the checkpoint's)")
     parser.add_argument("--name", help="bundle name (default: the output directory's name)")
     args = parser.parse_args(argv)
     try:
-        policy, meta = load_policy(args.ckpt)
+        if args.untrained:
+            from .config import build_config
+
+            torch.manual_seed(0)
+            policy, meta = FocusPoolPolicy(build_config(args.untrained).policy), {"step": 0}
+        else:
+            policy, meta = load_policy(args.ckpt)
         policy = with_sampler(policy, args.sampler, args.steps)
         out = export_bundle(
             policy,
@@ -227,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             trained=int(meta.get("step", 0)) > 0,
             image_hw=tuple(meta.get("image_hw", (84, 84))),
             provenance={
-                "checkpoint": str(args.ckpt),
+                "checkpoint": str(args.ckpt) if args.ckpt else f"untrained {args.untrained} preset",
                 "dataset_sha256": meta.get("dataset_sha256"),
                 "training_config": meta.get("train_config"),
                 "step": meta.get("step"),
