@@ -119,7 +119,7 @@ def bench_step_loop(policy: FocusPoolPolicy, workdir: Path, calls: int, threads:
     cond_dim = cfg.n_obs_steps * policy.encoder.feature_dim
     x, t, c = torch.zeros(2, cfg.horizon, cfg.action_dim), torch.tensor([10.0]), torch.zeros(2, cond_dim)
     batch = torch.export.Dim("batch", min=1, max=64)
-    torch.onnx.export(policy.denoiser, (x, t, c), str(path), input_names=["x", "t", "cond"], output_names=["eps"],
+    torch.onnx.export(policy.denoiser, (x, t, c), str(path), input_names=["sample", "timestep", "global_cond"], output_names=["eps"],
                       dynamic_shapes=({0: batch}, None, {0: batch}), dynamo=True, verbose=False)
     sess = ort.InferenceSession(str(path), make_session_options(threads), providers=["CPUExecutionProvider"])
     sampler: DiffusionSampler = policy.sampler
@@ -131,7 +131,7 @@ def bench_step_loop(policy: FocusPoolPolicy, workdir: Path, calls: int, threads:
         xk = np.random.standard_normal((1, cfg.horizon, cfg.action_dim)).astype(np.float32)
         t0 = time.perf_counter()
         for j, tt in enumerate(ts):
-            eps = sess.run(["eps"], {"x": xk, "t": np.array([tt], np.float32), "cond": cond})[0]
+            eps = sess.run(["eps"], {"sample": xk, "timestep": np.array([tt], np.float32), "global_cond": cond})[0]
             x0 = np.clip((xk - math.sqrt(1 - abars[tt]) * eps) / math.sqrt(abars[tt]), -1, 1)
             if j + 1 < len(ts):
                 eps = (xk - math.sqrt(abars[tt]) * x0) / math.sqrt(1 - abars[tt])
