@@ -63,6 +63,9 @@ CONTROL_FREQ = 20
 #: as Lift's cube size); the per-episode scene comes from ``reset(seed)``
 MODEL_SEED = 0
 
+#: column signs turning a MuJoCo camera frame into an OpenCV one
+_GL_TO_CV = np.array([1.0, -1.0, -1.0])
+
 OBS_STATE_KEYS: tuple[str, ...] = (
     "robot0_eef_pos",
     "robot0_eef_quat",
@@ -168,6 +171,64 @@ def _fix_xarm7_grasp_geoms(env) -> None:
                 gripper.__class__ = XArm7Gripper
 
 
+# ---------------------------------------------------------------- settings
+def robosuite_kwargs(task: str, robot: str, *, render: bool, image_size: int, horizon: int) -> dict:
+    """The ``robosuite.make`` keyword arguments behind :func:`make_env`."""
+    task, robot = canonical_task(task), canonical_robot(robot)
+    return dict(
+        env_name=TASKS[task],
+        robots=robot,
+        controller_configs=controller_config(robot),
+        has_renderer=False,
+        has_offscreen_renderer=bool(render),
+        use_camera_obs=False,  # SimEnv renders the cameras itself
+        use_object_obs=True,
+        reward_shaping=False,
+        control_freq=CONTROL_FREQ,
+        horizon=int(horizon),
+        ignore_done=True,  # SimEnv counts steps against the horizon
+        hard_reset=False,  # one model and render context: resets take ms, not seconds
+        camera_names=list(CAMERAS),
+        camera_heights=int(image_size),
+        camera_widths=int(image_size),
+        renderer="mujoco",
+        seed=MODEL_SEED,
+    )
+
+
+def describe_env(
+    task: str,
+    robot: str = "Panda",
+    *,
+    image_size: int = 84,
+    fast_render: bool = True,
+    horizon: int | None = None,
+) -> dict[str, Any]:
+    """JSON-ready ``env_args`` for a demo file, without building the env:
+    robomimic's ``env_name`` / ``type`` / ``env_kwargs`` plus ``focuspool``, the
+    :func:`make_env` arguments that rebuild the environment."""
+    task, robot = canonical_task(task), canonical_robot(robot)
+    horizon = int(horizon) if horizon else DEFAULT_HORIZONS[task]
+    kwargs = robosuite_kwargs(task, robot, render=True, image_size=image_size, horizon=horizon)
+    env_name = kwargs.pop("env_name")
+    return {
+        "env_name": env_name,
+        "type": 1,  # robomimic EnvType.ROBOSUITE_TYPE
+        "env_kwargs": json.loads(json.dumps(kwargs)),
+        "focuspool": {
+            "task": task,
+            "robot": robot,
+            "image_size": int(image_size),
+            "fast_render": bool(fast_render),
+            "horizon": horizon,
+            "cameras": list(CAMERAS),
+            "action": "absolute world-frame pos(3) | rot6d(6) | gripper(1)",
+            "obs_eef_quat": "grip site (robosuite eef_quat_site), xyzw",
+            "model_seed": MODEL_SEED,
+        },
+    }
+
+
 # ------------------------------------------------------------- environment
 class SimEnv:
     """A robosuite task behind the project's observation and action conventions.
@@ -192,28 +253,18 @@ class SimEnv:
         self.fast_render = bool(fast_render)
         self.horizon = int(horizon) if horizon else DEFAULT_HORIZONS[self.task]
         self.env_name = TASKS[self.task]
-        self.robosuite_kwargs = dict(
-            env_name=self.env_name,
-            robots=self.robot,
-            controller_configs=controller_config(self.robot),
-            has_renderer=False,
-            has_offscreen_renderer=self.render,
-            use_camera_obs=False,  # this class renders the cameras itself
-            use_object_obs=True,
-            reward_shaping=False,
-            control_freq=CONTROL_FREQ,
-            horizon=self.horizon,
-            ignore_done=True,  # this class counts steps against the horizon
-            hard_reset=False,  # keep one model and render context: resets take ms, not seconds
-            camera_names=list(CAMERAS),
-            camera_heights=self.image_size,
-            camera_widths=self.image_size,
-            renderer="mujoco",
-            seed=MODEL_SEED,
+        self.robosuite_kwargs = robosuite_kwargs(
+            self.task, self.robot, render=self.render, image_size=self.image_size, horizon=self.horizon
         )
         self.raw = robosuite.make(**copy.deepcopy(self.robosuite_kwargs))
         _fix_xarm7_grasp_geoms(self.raw)
+        # robosuite hides its debug sites (grip-site sphere, ...) only on reset();
+        # hide them now so a state set before any reset renders like the demos do
+        self.raw.visualize(vis_settings={vis: False for vis in self.raw._visualizations})
         self._eef_site = self.raw.robots[0].eef_site_id["right"]
+        sim = self.raw.sim
+        self._cam_ids = {cam: sim.model.camera_name2id(cam) for cam in CAMERAS}
+        self._intrinsics = {cam: self._intrinsic_matrix(cam) for cam in CAMERAS}
         if self.render:
             self._setup_rendering()
         self.t = 0
@@ -236,7 +287,14 @@ class SimEnv:
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
+    def _make_current(self) -> None:
+        # robosuite makes a render context current only when creating it: with
+        # two rendering envs in one process, the second would otherwise draw the
+        # first one's frames with its own context (garbage)
+        self.raw.sim._render_context_offscreen.gl_ctx.make_current()
+
     def _render(self, camera: str) -> np.ndarray:
+        self._make_current()
         img = self.raw.sim.render(width=self.image_size, height=self.image_size, camera_name=camera)
         return np.ascontiguousarray(img[::-1])  # OpenGL rows run bottom-up; store upright
 
@@ -244,6 +302,7 @@ class SimEnv:
         """(S, S) int array: MuJoCo geom id per pixel (upright), -1 where no geom."""
         if not self.render:
             raise RuntimeError("render_segmentation needs make_env(..., render=True)")
+        self._make_current()
         seg = self.raw.sim.render(
             width=self.image_size, height=self.image_size, camera_name=camera, segmentation=True
         )[::-1]
@@ -311,15 +370,31 @@ class SimEnv:
 
         ``E`` maps world to camera coordinates in OpenCV axes (x right, y down, z
         forward); ``p = K @ (E @ [X, 1])[:3]`` gives ``(col, row) = p[:2] / p[2]`` in
-        the upright image, in continuous pixel coordinates (pixel ``i`` spans
-        ``[i, i + 1)``, so its centre is at ``i + 0.5``)."""
-        sim = self.raw.sim
+        the upright image, with pixel centres at integer coordinates (pixel ``i``
+        covers ``[i - 0.5, i + 0.5)``), as docs/architecture.md specifies."""
+        data = self.raw.sim.data
         out = {}
         for cam in CAMERAS:
-            K = camera_utils.get_camera_intrinsic_matrix(sim, cam, self.image_size, self.image_size)
-            cam_to_world = camera_utils.get_camera_extrinsic_matrix(sim, cam)
-            out[cam] = (np.array(K, dtype=np.float64), np.linalg.inv(cam_to_world))
+            cam_id = self._cam_ids[cam]
+            # MuJoCo cameras look down their -z axis with y up; OpenCV's look down
+            # +z with y down: flip the camera's y and z axes.
+            rot = np.array(data.cam_xmat[cam_id]).reshape(3, 3) * _GL_TO_CV
+            E = np.eye(4)
+            E[:3, :3] = rot.T
+            E[:3, 3] = -rot.T @ np.array(data.cam_xpos[cam_id])
+            out[cam] = (self._intrinsics[cam].copy(), E)
         return out
+
+    def _intrinsic_matrix(self, cam: str) -> np.ndarray:
+        """robosuite's pinhole intrinsics with the principal point moved by -0.5 px:
+        robosuite puts pixel centres at ``i + 0.5``, the project at integer ``i``."""
+        K = np.array(
+            camera_utils.get_camera_intrinsic_matrix(self.raw.sim, cam, self.image_size, self.image_size),
+            dtype=np.float64,
+        )
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        return K
 
     def sim_state(self) -> np.ndarray:
         """Flattened MuJoCo state ``[time, qpos, qvel]``."""
@@ -381,25 +456,10 @@ class SimEnv:
 
     # ------------------------------------------------------------ metadata
     def env_args(self) -> dict[str, Any]:
-        """JSON-ready description (robomimic's ``env_args`` plus ``focuspool``, the
-        :func:`make_env` arguments that rebuild this environment)."""
-        kwargs = {k: v for k, v in self.robosuite_kwargs.items() if k != "env_name"}
-        return {
-            "env_name": self.env_name,
-            "type": 1,  # robomimic EnvType.ROBOSUITE_TYPE
-            "env_kwargs": json.loads(json.dumps(kwargs)),
-            "focuspool": {
-                "task": self.task,
-                "robot": self.robot,
-                "image_size": self.image_size,
-                "fast_render": self.fast_render,
-                "horizon": self.horizon,
-                "cameras": list(CAMERAS),
-                "action": "absolute world-frame pos(3) | rot6d(6) | gripper(1)",
-                "hard_reset": False,
-                "model_seed": MODEL_SEED,
-            },
-        }
+        """JSON-ready description of this environment (see :func:`describe_env`)."""
+        return describe_env(
+            self.task, self.robot, image_size=self.image_size, fast_render=self.fast_render, horizon=self.horizon
+        )
 
     def close(self) -> None:
         if self.raw is not None:

@@ -32,7 +32,9 @@ from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import numpy as np
+import torch
 
+from model import rotation
 from training.sim.env import SimEnv, make_env, pose_to_action10
 
 #: Grip-site orientation with the fingers pointing straight down at the robot's
@@ -48,17 +50,23 @@ CLOSING_AXIS = {"Panda": 0, "XArm7": 1}
 #: fingers down. Measured: the Panda's wrist runs out beyond about -1.6 and +2.5
 #: near the far side of the table; the XArm7's last joint turns a full circle.
 YAW_LIMITS = {"Panda": (-1.5, 2.4), "XArm7": (-np.pi - 0.2, np.pi + 0.2)}
-#: How far the fingertips reach below the grip site, and half the finger opening.
+#: How far the fingertips reach below the grip site.
 FINGER_DEPTH = {"Panda": 0.014, "XArm7": 0.015}
-FINGER_HALF_OPEN = {"Panda": 0.045, "XArm7": 0.05}
+#: The hand around the fingers, in the grip-site frame: half length along the
+#: closing direction, half width across it, and the height of its underside
+#: above the grip site (measured from the collision geoms).
+HAND_FOOTPRINT = {"Panda": (0.106, 0.032, 0.026), "XArm7": (0.09, 0.054, 0.037)}
 OPEN, CLOSED = -1.0, 1.0
 #: integral correction of the arm's steady-state position error (per step gain
 #: and per-axis bound, m)
-BIAS_GAIN = 0.25
+BIAS_GAIN = 0.1
 BIAS_LIMIT = np.array([0.025, 0.025, 0.012])
 BIAS_DECAY = 0.9
+BIAS_SETTLED = 0.0015  # m/step: the arm counts as at rest below this speed
 #: a held object that moved this far (m) from where it was grasped has slipped out
 HOLD_TOLERANCE = 0.03
+TILT_SPEED = 0.05  # rad/step
+BIG_TURN, BIG_TURN_SPEED = 1.5, 0.07  # rad, rad/step
 MAX_ATTEMPTS = 3
 
 
@@ -75,6 +83,13 @@ def yaw_of_quat(quat_xyzw) -> float:
     """Heading of a body's x axis projected on the table."""
     x, y, z, w = quat_xyzw
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def tilt_matrix(axis_angle) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (via model.rotation)."""
+    if not np.any(axis_angle):
+        return np.eye(3)
+    return rotation.axis_angle_to_matrix(torch.as_tensor(np.asarray(axis_angle, dtype=np.float64))).numpy()
 
 
 def rot_z(angle: float) -> np.ndarray:
@@ -121,6 +136,9 @@ class ScriptedExpert:
     helpers."""
 
     task = ""
+    #: turn the wrist slowly (BIG_TURN_SPEED) whenever a move turns it further
+    #: than BIG_TURN (set where it helps: it changes how a carried load swings)
+    slow_big_turns = False
 
     def __init__(self, env: SimEnv, seed: int | None = None):
         self.env = env
@@ -149,6 +167,7 @@ class ScriptedExpert:
             self.carrot = self.eef().copy()
             self.bias = np.zeros(3)
             self.cmd_yaw = 0.0
+            self.cmd_tilt = np.zeros(3)
             self.cmd_grip = OPEN
             self._plan = self.plan()
         if not self.done:
@@ -157,7 +176,12 @@ class ScriptedExpert:
             except StopIteration:
                 self.done = True
         self.steps += 1
-        return pose_to_action10(self.cmd_pos, rot_z(self.cmd_yaw) @ self.down, self.cmd_grip)
+        return pose_to_action10(self.cmd_pos, self.cmd_rotation(), self.cmd_grip)
+
+    def cmd_rotation(self) -> np.ndarray:
+        """Commanded grip orientation: down, turned by ``cmd_yaw`` about the world
+        z axis, then tilted by ``cmd_tilt`` (an axis-angle vector, usually zero)."""
+        return tilt_matrix(self.cmd_tilt) @ rot_z(self.cmd_yaw) @ self.down
 
     @property
     def cmd_pos(self) -> np.ndarray:
@@ -176,7 +200,7 @@ class ScriptedExpert:
 
     def eef_yaw(self) -> float:
         """Yaw of the real grip site relative to the down orientation."""
-        rot = self.env.eef_pose()[1] @ self.down.T
+        rot = tilt_matrix(self.cmd_tilt).T @ self.env.eef_pose()[1] @ self.down.T
         return float(np.arctan2(rot[1, 0], rot[0, 0]))
 
     def obstacle_top(self, exclude: tuple[str, ...] = ()) -> float:
@@ -192,24 +216,36 @@ class ScriptedExpert:
         return sorted((y for y in out if lo <= y <= hi), key=abs)
 
     def cube_grasp_yaw(self, name: str) -> float:
-        """Yaw lining the fingers up with a cube's faces, preferring the direction
-        that keeps the open fingers clear of the other objects."""
+        """Yaw lining the fingers up with a cube's faces. Of the two directions
+        the nearest to the rest yaw is used unless the hand (which is much wider
+        than the finger opening along the closing direction) would come down on
+        an object standing taller than its palm, e.g. a stack built earlier."""
         poses = self.poses()
+        half = self.env.object_half_extents()
         cube = poses[name]
         options = self.grasp_yaws(yaw_of_quat(cube[3:]), np.pi / 2)[:2]
-        others = [p[:2] for n, p in poses.items() if n != name]
-        if len(options) < 2 or not others:
+        along, across, palm = HAND_FOOTPRINT[self.robot]
+        palm_z = cube[2] + palm
+        tall = [(p[:2], float(np.linalg.norm(half[n][:2]))) for n, p in poses.items()
+                if n != name and p[2] + half[n][2] > palm_z - 0.005]
+        if len(options) < 2 or not tall:
             return options[0]
-        reach = FINGER_HALF_OPEN[self.robot] + 0.01
 
         def clearance(yaw: float) -> float:
-            direction = np.array([np.cos(self.close_angle0 + yaw), np.sin(self.close_angle0 + yaw)])
-            fingers = [cube[:2] + s * reach * direction for s in (-1, 1)]
-            return min(np.linalg.norm(f - o) for f in fingers for o in others)
+            c = np.array([np.cos(self.close_angle0 + yaw), np.sin(self.close_angle0 + yaw)])
+            n = np.array([-c[1], c[0]])
+            gaps = []
+            for centre, radius in tall:
+                d = centre - cube[:2]
+                # distance from the object's centre to the hand's footprint rectangle
+                out = np.array([max(abs(d @ c) - along, 0.0), max(abs(d @ n) - across, 0.0)])
+                gaps.append(np.linalg.norm(out) - radius)
+            return min(gaps)
 
         best, second = options
-        # only turn the long way round when it buys real clearance
-        return second if clearance(second) > clearance(best) + 0.02 and clearance(best) < 0.05 else best
+        if clearance(best) < 0.01 and clearance(second) > clearance(best):
+            return second
+        return best
 
     # ------------------------------------------------------------ motions
     def move(
@@ -222,6 +258,8 @@ class ScriptedExpert:
         yaw_tol: float = 0.08,
         max_steps: int = 80,
         label: str = "move",
+        tilt: np.ndarray | None = None,
+        yaw_speed: float | None = None,
     ) -> Iterator[None]:
         """Move the carrot to ``goal`` (a point, or a function giving a fresh point
         every step), turning to ``yaw``; done once the real grip site is within
@@ -229,19 +267,30 @@ class ScriptedExpert:
         self.trace.append((self.steps, label))
         speed = self.style.speed if speed is None else speed
         target_yaw = self.cmd_yaw if yaw is None else float(yaw)
+        target_tilt = self.cmd_tilt if tilt is None else np.asarray(tilt, dtype=np.float64)
+        yaw_speed = self.style.yaw_speed if yaw_speed is None else yaw_speed
+        if self.slow_big_turns and abs(target_yaw - self.cmd_yaw) > BIG_TURN:
+            # the arm drifts off its path when its wrist turns this far quickly
+            yaw_speed = min(yaw_speed, BIG_TURN_SPEED)
         for _ in range(max_steps):
             g = np.asarray(goal() if callable(goal) else goal, dtype=np.float64)
             delta = g - self.carrot
             dist = float(np.linalg.norm(delta))
             self.carrot = g.copy() if dist <= speed else self.carrot + delta * (speed / dist)
-            self.cmd_yaw += float(np.clip(target_yaw - self.cmd_yaw, -self.style.yaw_speed, self.style.yaw_speed))
+            self.cmd_yaw += float(np.clip(target_yaw - self.cmd_yaw, -yaw_speed, yaw_speed))
+            dtilt = target_tilt - self.cmd_tilt
+            n = float(np.linalg.norm(dtilt))
+            self.cmd_tilt = target_tilt.copy() if n <= TILT_SPEED else self.cmd_tilt + dtilt * (TILT_SPEED / n)
+            before = self.eef()
             yield
-            error = g - self.eef()
+            eef = self.eef()
+            error = g - eef
             if dist <= speed:
                 # The arm's OSC settles a few millimetres to a centimetre short of
-                # its target (more near the edge of its reach): integrate the
-                # remaining error into the command once the carrot has arrived.
-                self.bias = np.clip(self.bias + BIAS_GAIN * error, -BIAS_LIMIT, BIAS_LIMIT)
+                # its target (more near the edge of its reach): once the carrot has
+                # arrived and the arm has come to rest, integrate what is left.
+                if np.linalg.norm(eef - before) < BIAS_SETTLED:
+                    self.bias = np.clip(self.bias + BIAS_GAIN * error, -BIAS_LIMIT, BIAS_LIMIT)
             else:  # the correction belongs to the last goal's arm configuration
                 self.bias *= BIAS_DECAY
             at_goal = dist <= speed and np.linalg.norm(error) < tol
@@ -257,8 +306,10 @@ class ScriptedExpert:
         held: str | None = None,
         exclude: tuple[str, ...] = (),
         label: str = "transit",
+        tilt: np.ndarray | None = None,
     ) -> Iterator[None]:
-        """Go to ``goal()``: up to a safe height, across, and down to it."""
+        """Go to ``goal()``: up to a safe height, across (tilting the hand to
+        ``tilt`` on the way, if given), and down to it."""
         g = goal()
         hang = self.finger_depth
         if held is not None:  # the held object hangs below the fingers
@@ -269,9 +320,10 @@ class ScriptedExpert:
             yield from self.move(up, yaw, tol=0.03, yaw_tol=np.pi, label=f"{label}-up")
         if np.linalg.norm(self.eef()[:2] - g[:2]) > 0.04:
             yield from self.move(
-                lambda: np.array([*goal()[:2], max(goal()[2], safe)]), yaw, tol=0.03, yaw_tol=0.3, label=f"{label}-across"
+                lambda: np.array([*goal()[:2], max(goal()[2], safe)]), yaw, tol=0.03, yaw_tol=0.3,
+                label=f"{label}-across", tilt=tilt,
             )
-        yield from self.move(goal, yaw, tol=0.015, label=label)
+        yield from self.move(goal, yaw, tol=0.015, label=label, tilt=tilt)
 
     def held_half_height(self, name: str) -> float:
         half = self.env.object_half_extents().get(name)
@@ -299,8 +351,9 @@ class ScriptedExpert:
     # ------------------------------------------------------ shared routines
     def holding(self, name: str) -> bool:
         """Whether ``name`` still sits in the hand where it was grasped."""
-        offset = self.eef() - self.poses()[name][:3]
-        return bool(np.linalg.norm(offset - self.grasp_offset) < HOLD_TOLERANCE)
+        # distance, not offset: a nut held by its handle may swing about the grip
+        dist = np.linalg.norm(self.eef() - self.poses()[name][:3])
+        return bool(abs(dist - np.linalg.norm(self.grasp_offset)) < HOLD_TOLERANCE)
 
     def pick(
         self,
@@ -308,22 +361,26 @@ class ScriptedExpert:
         grasp_point: Callable[[], np.ndarray],
         yaw: float,
         *,
-        top: float,
+        above: float,
         exclude: tuple[str, ...] = (),
         lift: float | None = None,
+        tilt: np.ndarray | None = None,
     ) -> Iterator[None]:
         """Hover above ``grasp_point()``, descend, close and lift object ``name``;
-        ``top`` is how far the object rises above the grasp point. Raises
+        ``above`` is how far the object rises above the grasp point; ``tilt``
+        leans the hand for a grasp beyond the arm's down-pointing reach. Raises
         :class:`LostGrip` when the object did not come up with the hand."""
         st = self.style
-        clear = top + self.finger_depth + 0.006  # fingertips just above the object
+        clear = above + self.finger_depth + 0.006  # fingertips just above the object
 
         def hover() -> np.ndarray:
             p = grasp_point()
             return np.array([p[0] + st.approach[0], p[1] + st.approach[1], p[2] + clear + st.hover])
 
-        yield from self.transit(hover, yaw, exclude=exclude, label="hover")
-        yield from self.move(lambda: grasp_point() + [0, 0, clear], yaw, tol=0.005, yaw_tol=0.05, label="pre-grasp")
+        yield from self.transit(hover, yaw, exclude=exclude, label="hover", tilt=tilt)
+        yield from self.move(
+            lambda: grasp_point() + [0, 0, clear], yaw, tol=0.005, yaw_tol=0.05, label="pre-grasp", tilt=tilt
+        )
         yield from self.move(
             lambda: grasp_point() + [0, 0, st.grasp_dz], yaw, speed=st.slow, tol=0.005, yaw_tol=0.05,
             max_steps=40, label="descend",
@@ -336,9 +393,11 @@ class ScriptedExpert:
             raise LostGrip(name)
 
     def let_go(self, rise: float) -> Iterator[None]:
+        """Open, then rise by ``rise`` (levelling the hand if it was tilted)."""
         yield from self.grip(OPEN)
         yield from self.move(
-            self.carrot + [0, 0, rise], speed=self.style.slow * 1.5, tol=0.02, max_steps=30, label="retreat"
+            self.carrot + [0, 0, rise], speed=self.style.slow * 1.5, tol=0.02, max_steps=30, label="retreat",
+            tilt=np.zeros(3),
         )
 
     def place_on(
@@ -348,10 +407,12 @@ class ScriptedExpert:
         yaw: float | None = None,
         *,
         exclude: tuple[str, ...] = (),
+        tilt: np.ndarray | None = None,
     ) -> Iterator[None]:
         """Carry ``held`` until its centre reaches ``target()`` (a point), correcting
-        for where the object actually sits in the hand, then let go. Raises
-        :class:`LostGrip` if the object leaves the hand on the way."""
+        for where the object actually sits in the hand, then let go (tilting the
+        hand by ``tilt`` on the way down, if given). Raises :class:`LostGrip` if the
+        object leaves the hand on the way."""
         st = self.style
 
         def eef_goal(dz: float) -> np.ndarray:
@@ -360,11 +421,16 @@ class ScriptedExpert:
             offset = self.eef() - self.poses()[held][:3]  # where it sits in the hand now
             return target() + [0, 0, dz] + offset
 
-        yield from self.transit(lambda: eef_goal(st.hover), yaw, held=held, exclude=exclude, label="carry")
-        yield from self.move(
-            lambda: eef_goal(0.02), yaw, speed=st.slow * 1.5, tol=0.005, yaw_tol=0.05, label="approach-place"
+        yield from self.transit(
+            lambda: eef_goal(st.hover), yaw, held=held, exclude=exclude, label="carry", tilt=tilt
         )
-        yield from self.move(lambda: eef_goal(st.place_dz), yaw, speed=st.slow, tol=0.004, max_steps=30, label="place")
+        yield from self.move(
+            lambda: eef_goal(0.02), yaw, speed=st.slow * 1.5, tol=0.005, yaw_tol=0.05, label="approach-place",
+            tilt=tilt,
+        )
+        yield from self.move(
+            lambda: eef_goal(st.place_dz), yaw, speed=st.slow, tol=0.004, max_steps=30, label="place"
+        )
         yield from self.let_go(st.hover)
 
     def attempts(self, n: int = MAX_ATTEMPTS) -> Iterator[int]:
@@ -388,7 +454,7 @@ class LiftExpert(ScriptedExpert):
         for _ in self.attempts():
             try:
                 grasp = lambda: self.poses()["cube"][:3]  # noqa: E731
-                yield from self.pick("cube", grasp, self.cube_grasp_yaw("cube"), top=half, lift=0.12)
+                yield from self.pick("cube", grasp, self.cube_grasp_yaw("cube"), above=half, lift=0.12)
                 break
             except LostGrip:
                 yield from self.let_go(0.05)
@@ -400,6 +466,7 @@ class StackExpert(ScriptedExpert):
 
     task = "stack"
     order: tuple[tuple[str, str], ...] = (("cubeA", "cubeB"),)
+    slow_big_turns = True  # the far grasp yaw that clears a stack is a big turn
 
     def obstacle_top(self, exclude=()):
         half = self.env.object_half_extents()
@@ -419,14 +486,15 @@ class StackExpert(ScriptedExpert):
 
     def stack_one(self, top: str, bottom: str, half: dict) -> Iterator[None]:
         grasp = lambda: self.poses()[top][:3]  # noqa: E731
-        yield from self.pick(top, grasp, self.cube_grasp_yaw(top), top=half[top][2], exclude=(top,))
-        # turn the held cube so its faces line up with the cube below
+        yield from self.pick(top, grasp, self.cube_grasp_yaw(top), above=half[top][2], exclude=(top,))
+        # turn the held cube so its faces line up with the cube below: of the
+        # quarter-turn equivalents, the smallest turn that keeps the grip within
+        # about 1.2 rad of the rest yaw (big turns while carrying throw the arm off)
         held_yaw = yaw_of_quat(self.poses()[top][3:])
         below_yaw = yaw_of_quat(self.poses()[bottom][3:])
-        place_yaw = self.cmd_yaw + wrap(below_yaw - held_yaw, np.pi / 2)
-        lo, hi = self.yaw_limits
-        if not lo <= place_yaw <= hi:
-            place_yaw = self.cmd_yaw
+        nearest = self.cmd_yaw + wrap(below_yaw - held_yaw, np.pi / 2)
+        candidates = [nearest + k * np.pi / 2 for k in (-1, 0, 1)]
+        place_yaw = min(candidates, key=lambda y: abs(y - self.cmd_yaw) + 4.0 * max(0.0, abs(y) - 1.2))
         # a few millimetres of deliberate off-centring, well inside the top face
         jitter = np.append(self.style.place_xy * 0.004, 0.0)
         gap = half[top][2] + half[bottom][2]
@@ -448,28 +516,47 @@ class PickPlaceCanExpert(ScriptedExpert):
     task = "pickplacecan"
     can_half_height = 0.04  # the can rests with its origin 4 cm above the bin floor
     bin_wall_top = 0.90
-    #: Where the can is let go, relative to the centre of its quadrant (which is
-    #: near or past the edge of the arms' reach; anywhere in the quadrant counts).
-    #: The quadrant spans +-0.0975 in x and +-0.1225 in y about its centre.
-    drop_offset = {"Panda": (-0.06, -0.075), "XArm7": (-0.08, -0.10)}
-    drop_jitter = {"Panda": 0.015, "XArm7": 0.004}
+    #: Where the can is let go, relative to the centre of its quadrant. The
+    #: quadrant is a walled compartment (dividers on its -x and -y sides; any point
+    #: inside counts) whose middle lies beyond either arm's reach with the hand
+    #: pointing straight down, so both tilt the hand, fingers leaning away from the
+    #: robot, on the way over the bin (drop_tilt, rad). The only exception to the
+    #: hand pointing down.
+    drop_offset = {"Panda": (-0.035, -0.055), "XArm7": (-0.038, -0.057)}
+    drop_tilt = {"Panda": 0.35, "XArm7": 0.5}
+    drop_jitter = 0.01
+
+    #: beyond this horizontal distance (m) from the robot base the hand leans
+    #: towards the can to grasp it (XArm7: the far corner of the left bin)
+    reach_radius = {"Panda": 0.80, "XArm7": 0.70}
 
     def obstacle_top(self, exclude=()):
-        return self.bin_wall_top
+        # extra margin: the stretched arm sags a few centimetres on the way over
+        return self.bin_wall_top + 0.03
+
+    def lean_towards(self, point: np.ndarray, angle: float) -> np.ndarray:
+        """Axis-angle tilt leaning the fingers away from the robot towards ``point``."""
+        reach = point[:2] - self.env.raw.robots[0].base_pos[:2]
+        reach = reach / np.linalg.norm(reach)
+        return np.array([reach[1], -reach[0], 0.0]) * angle
 
     def plan(self):
         st = self.style
         quadrant = self.poses()["target"][:3]
         dx, dy = self.drop_offset[self.robot]
-        j = self.drop_jitter[self.robot]
         rest_z = quadrant[2] + 0.02 + self.can_half_height  # bin floor is 2 cm above the bin origin
-        drop = np.array([quadrant[0] + dx + j * st.place_xy[0], quadrant[1] + dy + j * st.place_xy[1], rest_z + 0.015])
+        jx, jy = self.drop_jitter * st.place_xy
+        drop = np.array([quadrant[0] + dx + jx, quadrant[1] + dy + jy, rest_z + 0.02])
+        tilt = self.lean_towards(drop, self.drop_tilt[self.robot] + 0.05 * st.place_xy[1])
         for _ in self.attempts():
             try:
                 # a little above the can's middle keeps the fingertips off the bin floor
                 grasp = lambda: self.poses()["can"][:3] + [0, 0, 0.005]  # noqa: E731
-                yield from self.pick("can", grasp, 0.0, top=self.can_half_height - 0.005, lift=0.1)
-                yield from self.place_on("can", lambda: drop, 0.0)
+                can = grasp()
+                far = np.linalg.norm(can[:2] - self.env.raw.robots[0].base_pos[:2]) - self.reach_radius[self.robot]
+                lean = self.lean_towards(can, float(np.clip(far / 0.06, 0.0, 1.0)) * 0.5) if far > 0 else None
+                yield from self.pick("can", grasp, 0.0, above=self.can_half_height - 0.005, lift=0.1, tilt=lean)
+                yield from self.place_on("can", lambda: drop, 0.0, tilt=tilt)
                 break
             except LostGrip:
                 yield from self.let_go(0.05)
@@ -484,7 +571,7 @@ class SquareExpert(ScriptedExpert):
     Only with the handle towards the robot does the grip stay near the rest yaw at
     the peg, and only there do both arms reach the peg. The grasp that leads there
     has the yaw of the nut plus pi; when the wrist cannot hold that yaw near the
-    nut (Panda: outside about +-1.6 rad, half of the nut orientations) the expert
+    nut (Panda: outside YAW_LIMITS, about a third of the nut orientations) the expert
     first picks the nut the other way round, carries it to a free spot in front of
     the robot where the wrist turns further, sets it down turned, and grasps it
     again there."""
@@ -492,12 +579,17 @@ class SquareExpert(ScriptedExpert):
     task = "square"
     nut_half_thickness = 0.01
     peg_top = 0.95  # peg1 spans z 0.75..0.95
-    #: distance from the nut centre to the grasp point along the handle
-    #: (handle spans 0.029..0.079); the XArm7 reaches 1 cm less far than the Panda
-    handle_grasp = {"Panda": 0.056, "XArm7": 0.068}
-    #: where the Panda turns the nut, and the yaw it holds there while doing so
-    turn_spot = np.array([0.02, 0.06])
-    turn_yaw = 1.8
+    #: distance from the nut centre to the grasp point along the handle (the
+    #: handle sticks out of the ring from 0.044 to 0.079): far enough out that the
+    #: finger pads stay off the ring, and for the XArm7, which reaches a little
+    #: less far than the Panda, as far out as the pads allow
+    handle_grasp = {"Panda": 0.062, "XArm7": 0.068}
+    #: where the Panda turns the nut (its wrist turns furthest there), the yaws
+    #: it may hold while doing so (its last joint has more room turning one way
+    #: than the other), and the height at which it turns its open hand
+    turn_spot = np.array([0.05, 0.05])
+    turn_yaws = (1.9, -1.35)
+    turn_height = 0.12
 
     def obstacle_top(self, exclude=()):
         return self.peg_top
@@ -534,7 +626,7 @@ class SquareExpert(ScriptedExpert):
         if not lo <= yaw <= hi:
             yield from self.turn_nut(d)
             yaw = wrap(self.nut_yaw() + np.pi)
-        yield from self.pick("nut", lambda: self.grasp_point(d), yaw, top=self.grasp_top(), lift=0.05)
+        yield from self.pick("nut", lambda: self.grasp_point(d), yaw, above=self.grasp_top(), lift=0.05)
         up = self.carrot.copy()
         up[2] = max(up[2], self.peg_top + 0.05)
         yield from self.move(up, tol=0.02, label="raise")
@@ -565,17 +657,23 @@ class SquareExpert(ScriptedExpert):
 
     def turn_nut(self, d: float) -> Iterator[None]:
         """Pick the nut with the fingers swapped (a yaw the wrist holds), set it
-        down turned at the turn spot, and let go above it."""
+        down turned at the turn spot, let go, and turn the open hand (slowly, well
+        above the nut: the Panda's wrist swings about while it turns this far) to
+        the yaw of the grasp that follows."""
         st = self.style
         other = wrap(self.nut_yaw())  # nut on the near side of the fingers
-        yield from self.pick("nut", lambda: self.grasp_point(d), other, top=self.grasp_top(), lift=0.03)
+        yield from self.pick("nut", lambda: self.grasp_point(d), other, above=self.grasp_top(), lift=0.05)
         # held this way round the nut turns with the grip: nut yaw == grip yaw
-        turn_to = self.turn_yaw if other > 0 else -self.turn_yaw
+        turn_to = self.turn_yaws[0] if other > -0.3 else self.turn_yaws[1]
         spot = self.turn_spot + st.approach
         above = np.array([spot[0], spot[1], self.carrot[2]])
-        yield from self.move(above, turn_to, tol=0.015, yaw_tol=0.05, label="turn-nut")
-        yield from self.move(above - [0, 0, 0.026], speed=st.slow, tol=0.005, max_steps=30, label="set-down")
-        yield from self.let_go(0.05)
+        yield from self.move(above, turn_to, tol=0.015, yaw_tol=0.15, yaw_speed=0.08, label="turn-nut")
+        yield from self.move(above - [0, 0, 0.046], speed=st.slow, tol=0.005, max_steps=30, label="set-down")
+        yield from self.let_go(0.03)
+        table = self.poses()["nut"][2] - self.nut_half_thickness
+        high = np.array([self.carrot[0], self.carrot[1], table + self.turn_height])
+        yield from self.move(high, tol=0.02, yaw_tol=np.pi, label="rise")
+        yield from self.move(high, wrap(turn_to + np.pi), yaw_speed=0.07, tol=0.02, yaw_tol=0.05, label="turn-hand")
 
 
 EXPERTS: dict[str, type[ScriptedExpert]] = {
@@ -601,19 +699,23 @@ def run_episode(
     *,
     success_hold: int = 1,
     max_steps: int | None = None,
+    before_step: Callable[[dict, np.ndarray], None] | None = None,
     on_step: Callable[[dict, np.ndarray, float, dict], None] | None = None,
 ) -> EpisodeResult:
     """Reset with ``seed`` and run the expert until the task has succeeded for
     ``success_hold`` consecutive steps, or the horizon is reached.
 
-    ``on_step(obs, action, reward, info)`` is called for every step with the
-    observation the action was chosen from; ``info["next_obs"]`` is the result."""
+    ``before_step(obs, action)`` is called before each ``env.step`` (the env still
+    shows ``obs``), ``on_step(obs, action, reward, info)`` after it, with the
+    observation the action was chosen from."""
     obs = env.reset(seed)
     expert = make_expert(env, seed)
     limit = env.horizon if max_steps is None else min(max_steps, env.horizon)
     streak = 0
     for t in range(limit):
         action = expert.act(obs)
+        if before_step is not None:
+            before_step(obs, action)
         next_obs, reward, done, info = env.step(action)
         if on_step is not None:
             on_step(obs, action, reward, info)

@@ -30,7 +30,11 @@ from robosuite.utils.transform_utils import convert_quat  # noqa: E402
 
 # Half edge lengths (m): the tower gets wider towards the bottom, which keeps it stable.
 CUBE_HALF_SIZES = {"cubeA": 0.02, "cubeB": 0.025, "cubeC": 0.03}
-_CUBE_LOOK = {"cubeA": ("WoodRed", (1, 0, 0, 1)), "cubeB": ("WoodGreen", (0, 1, 0, 1)), "cubeC": ("WoodBlue", (0, 0, 1, 1))}
+_CUBE_LOOK = {
+    "cubeA": ("WoodRed", (1, 0, 0, 1)),
+    "cubeB": ("WoodGreen", (0, 1, 0, 1)),
+    "cubeC": ("WoodBlue", (0, 0, 1, 1)),
+}
 
 
 class StackThree(ManipulationEnv):

@@ -1,0 +1,453 @@
+"""``focuspool-collect``: record scripted-expert demonstrations into the HDF5
+layout of docs/architecture.md.
+
+    focuspool-collect --task lift --robot Panda --episodes 100 --workers 2 \\
+        --out data/lift_panda.hdf5 [--seed-start 0] [--resume] [--full-quality]
+    focuspool-collect inspect FILE --demo 0 --out demo0.png
+
+Each worker process (spawn context) builds one rendering environment and runs
+whole episodes, returning arrays; only the parent writes the file. Only
+successful episodes are kept; new seeds are tried until ``--episodes`` demos are
+written or ``--max-attempts`` episodes have run.
+
+The file is written as ``<out>.partial`` and renamed to ``<out>`` once complete,
+so an interrupted run never leaves a file at ``<out>``. A demo counts once its
+``complete`` attribute (written and flushed after everything else) is set;
+``--resume`` reopens the ``.partial`` file, drops any demo without it, and goes
+on with seeds after the last one tried. The finished file carries exactly the
+documented layout (the bookkeeping attributes are removed before the rename).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import traceback  # noqa: E402
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Iterator  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+#: demo attribute written last: the demo is fully on disk
+COMPLETE_ATTR = "complete"
+#: ``data`` attribute of a partial file: first seed not yet tried
+NEXT_SEED_ATTR = "next_seed"
+VALID_FRACTION = 0.1
+IMAGE_COMPRESSION = dict(compression="gzip", compression_opts=4)
+
+
+# ------------------------------------------------------------------ episodes
+def record_episode(env, seed: int) -> dict | None:
+    """Run the scripted expert on ``env`` (a rendering ``SimEnv``) from ``seed``.
+
+    Returns the episode as arrays (the observation each action was chosen from,
+    the action, the MuJoCo state, reward, done and per-frame camera extrinsics),
+    or None when the expert did not succeed within the horizon. The episode ends
+    on the first step at which the task reports success."""
+    from training.sim.experts import run_episode
+
+    obs_log: dict[str, list] = {}
+    actions, states, rewards = [], [], []
+    extrinsics: dict[str, list] = {}
+    intrinsics: dict[str, np.ndarray] = {}
+
+    def before_step(obs, action):
+        # the state and cameras of the observation about to be acted on
+        states.append(env.sim_state())
+        for cam, (K, E) in env.camera_geometry().items():
+            intrinsics[cam] = K
+            extrinsics.setdefault(cam, []).append(E)
+
+    def on_step(obs, action, reward, info):
+        for key, value in obs.items():
+            obs_log.setdefault(key, []).append(value)
+        actions.append(np.asarray(action, dtype=np.float64))
+        rewards.append(float(reward))
+
+    result = run_episode(env, seed, before_step=before_step, on_step=on_step)
+    if not result.success:
+        return None
+    T = len(actions)
+    dones = np.zeros(T, dtype=np.int64)
+    dones[-1] = 1
+    return {
+        "seed": int(seed),
+        "obs": {k: np.stack(v) for k, v in obs_log.items()},
+        "actions": np.stack(actions),
+        "states": np.stack(states),
+        "rewards": np.asarray(rewards, dtype=np.float64),
+        "dones": dones,
+        "intrinsics": intrinsics,
+        "extrinsics": {cam: np.stack(v) for cam, v in extrinsics.items()},
+    }
+
+
+# ------------------------------------------------------------------ workers
+_WORKER_ENV = None
+
+
+def _init_worker(env_kwargs: dict) -> None:
+    import torch
+
+    from training.sim.env import make_env
+
+    torch.set_num_threads(1)
+    global _WORKER_ENV
+    _WORKER_ENV = make_env(**env_kwargs)
+
+
+def _run_seed(seed: int) -> tuple[int, dict | None, str | None]:
+    try:
+        return seed, record_episode(_WORKER_ENV, seed), None
+    except Exception:  # a simulator failure costs this seed, not the run
+        return seed, None, traceback.format_exc(limit=5)
+
+
+class _InlineExecutor:
+    """``--workers 0``: run episodes in this process (debugging)."""
+
+    def __init__(self, env_kwargs: dict):
+        _init_worker(env_kwargs)
+
+    def submit(self, fn, *args) -> Future:
+        fut: Future = Future()
+        fut.set_result(fn(*args))
+        return fut
+
+    def shutdown(self, wait=True, cancel_futures=False) -> None:
+        if _WORKER_ENV is not None:
+            _WORKER_ENV.close()
+
+
+# ------------------------------------------------------------------- writer
+class DemoWriter:
+    """Appends demos to ``<out>.partial`` and publishes the finished file."""
+
+    def __init__(self, out: Path, env_args: dict, *, resume: bool):
+        import h5py
+
+        self.out = out
+        self.partial = out.with_name(out.name + ".partial")
+        if resume and self.partial.exists():
+            try:
+                self.f = h5py.File(self.partial, "a")
+            except OSError as e:
+                raise SystemExit(
+                    f"cannot reopen {self.partial} to resume ({e}); it was probably cut off while "
+                    "being written. Delete it (or run without --resume) to start over."
+                ) from None
+            self.data = self.f.require_group("data")
+            stored = json.loads(self.data.attrs.get("env_args", "{}")).get("focuspool", {})
+            wanted = env_args["focuspool"]
+            for key in ("task", "robot", "image_size", "fast_render", "horizon"):
+                if stored.get(key) != wanted.get(key):
+                    raise SystemExit(
+                        f"{self.partial} was collected with {key}={stored.get(key)!r}, "
+                        f"this run asks for {wanted.get(key)!r}"
+                    )
+            self._drop_incomplete()
+        else:
+            self.f = h5py.File(self.partial, "w")
+            self.data = self.f.create_group("data")
+            self.data.attrs["env_args"] = json.dumps(env_args)
+            self.data.attrs["total"] = 0
+            self.f.flush()
+
+    def _drop_incomplete(self) -> None:
+        names = sorted(self.data.keys(), key=lambda n: int(n.split("_")[1]))
+        keep = [n for n in names if self.data[n].attrs.get(COMPLETE_ATTR, False)]
+        for n in names:
+            if n not in keep:
+                del self.data[n]
+        for i, n in enumerate(keep):  # keep the names contiguous: demo_0 .. demo_{n-1}
+            if n != f"demo_{i}":
+                self.data.move(n, f"demo_{i}")
+        self.data.attrs["total"] = int(sum(self.data[n].attrs["num_samples"] for n in self.demo_names()))
+        self.f.flush()
+
+    def demo_names(self) -> list[str]:
+        return sorted(self.data.keys(), key=lambda n: int(n.split("_")[1]))
+
+    @property
+    def count(self) -> int:
+        return len(self.data)
+
+    def seeds(self) -> list[int]:
+        return [int(self.data[n].attrs["seed"]) for n in self.demo_names()]
+
+    @property
+    def next_seed(self) -> int | None:
+        value = self.data.attrs.get(NEXT_SEED_ATTR)
+        return None if value is None else int(value)
+
+    def note_seed(self, next_seed: int) -> None:
+        self.data.attrs[NEXT_SEED_ATTR] = int(next_seed)
+
+    def append(self, ep: dict) -> str:
+        name = f"demo_{self.count}"
+        g = self.data.create_group(name)
+        obs = g.create_group("obs")
+        for key, value in ep["obs"].items():
+            if value.dtype == np.uint8 and value.ndim == 4:
+                obs.create_dataset(key, data=value, chunks=(1, *value.shape[1:]), **IMAGE_COMPRESSION)
+            else:
+                obs.create_dataset(key, data=value.astype(np.float64))
+        g.create_dataset("actions", data=ep["actions"].astype(np.float64))
+        g.create_dataset("states", data=ep["states"].astype(np.float64))
+        g.create_dataset("rewards", data=ep["rewards"].astype(np.float64))
+        g.create_dataset("dones", data=ep["dones"].astype(np.int64))
+        cams = g.create_group("camera")
+        for cam, E in ep["extrinsics"].items():
+            c = cams.create_group(cam)
+            c.create_dataset("intrinsics", data=np.asarray(ep["intrinsics"][cam], dtype=np.float64))
+            c.create_dataset("extrinsics", data=E.astype(np.float64))
+        g.attrs["num_samples"] = int(len(ep["actions"]))
+        g.attrs["seed"] = int(ep["seed"])
+        self.data.attrs["total"] = int(self.data.attrs["total"]) + int(len(ep["actions"]))
+        self.f.flush()
+        g.attrs[COMPLETE_ATTR] = True  # last: the demo is fully on disk
+        self.f.flush()
+        return name
+
+    def finish(self, split_seed: int) -> None:
+        """Write the train/valid masks, drop bookkeeping, close and rename."""
+        names = self.demo_names()
+        order = np.random.default_rng(split_seed).permutation(len(names))
+        n_valid = 0 if len(names) < 2 else max(1, int(round(VALID_FRACTION * len(names))))
+        valid = sorted((names[i] for i in order[:n_valid]), key=lambda n: int(n.split("_")[1]))
+        train = [n for n in names if n not in valid]
+        if "mask" in self.f:
+            del self.f["mask"]
+        mask = self.f.create_group("mask")
+        mask.create_dataset("train", data=np.array([n.encode() for n in train], dtype="S"))
+        mask.create_dataset("valid", data=np.array([n.encode() for n in valid], dtype="S"))
+        for n in names:
+            if COMPLETE_ATTR in self.data[n].attrs:
+                del self.data[n].attrs[COMPLETE_ATTR]
+        if NEXT_SEED_ATTR in self.data.attrs:
+            del self.data.attrs[NEXT_SEED_ATTR]
+        self.data.attrs["total"] = int(sum(self.data[n].attrs["num_samples"] for n in names))
+        self.f.flush()
+        self.f.close()
+        os.replace(self.partial, self.out)
+
+    def close(self) -> None:
+        try:
+            self.f.close()
+        except Exception:
+            pass
+
+
+# ---------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    from training.sim.env import ROBOTS, TASKS
+
+    p = argparse.ArgumentParser(
+        prog="focuspool-collect",
+        description="Record scripted-expert demonstrations (successful episodes only) into an HDF5 file "
+        "with the layout of docs/architecture.md. Run 'focuspool-collect inspect -h' for the inspect command.",
+        epilog="Example: focuspool-collect --task lift --robot Panda --episodes 100 --workers 2 "
+        "--out data/lift_panda.hdf5",
+    )
+    add = p.add_argument
+    add("--task", required=True, help=f"task to collect: {', '.join(TASKS)} (case-insensitive)")
+    add("--robot", default="Panda", help=f"robot: {', '.join(ROBOTS)} (default Panda)")
+    add("--episodes", type=int, required=True, help="number of successful demos to write")
+    add("--workers", type=int, default=2,
+        help="worker processes running episodes (default 2; 0 runs them in this process)")
+    add("--out", type=Path, required=True,
+        help="output HDF5 file; written as <out>.partial and renamed to <out> when complete")
+    add("--seed-start", type=int, default=0,
+        help="first episode seed to try (default 0); further attempts use the following seeds")
+    add("--resume", action="store_true",
+        help="reopen <out>.partial, keep its complete demos and continue with the seeds after them")
+    add("--full-quality", action="store_true",
+        help="render with robosuite's full quality (640x480 buffer, 4x MSAA, shadows) instead of the fast renderer")
+    add("--image-size", type=int, default=84, help="camera image height and width in pixels (default 84)")
+    add("--horizon", type=int, default=None,
+        help="episode step limit (default: the task's horizon in training.sim.env.DEFAULT_HORIZONS)")
+    add("--max-attempts", type=int, default=None,
+        help="give up after this many episodes in this run (default: max(2 x episodes, episodes + 20))")
+    add("--overwrite", action="store_true", help="replace an existing <out> or <out>.partial instead of refusing")
+    add("-v", "--verbose", action="store_true", help="print a line for every demo written and every failed seed")
+    return p
+
+
+def build_inspect_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="focuspool-collect inspect",
+        description="Render a demo's keyframe attention targets over its camera images to a PNG "
+        "(training.data.inspect.render_demo_targets).",
+    )
+    p.add_argument("file", help="demonstration HDF5 file")
+    p.add_argument("--demo", type=int, default=0, help="demo index, i.e. data/demo_<N> (default 0)")
+    p.add_argument("--out", required=True, help="output PNG path")
+    p.add_argument("--every", type=int, default=10, help="draw every N-th frame (default 10)")
+    return p
+
+
+def inspect_main(argv: list[str]) -> int:
+    args = build_inspect_parser().parse_args(argv)
+    try:
+        from training.data.inspect import render_demo_targets
+    except ImportError as e:
+        print(f"focuspool-collect inspect: training.data.inspect is not available ({e})", file=sys.stderr)
+        return 2
+    render_demo_targets(args.file, args.demo, args.out, every=args.every)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _seeds_from(start: int) -> Iterator[int]:
+    """start, start + 1, ..."""
+    s = start
+    while True:
+        yield s
+        s += 1
+
+
+def collect(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from training.sim.env import canonical_robot, canonical_task, describe_env
+
+    task, robot = canonical_task(args.task), canonical_robot(args.robot)
+    if args.episodes < 1:
+        raise SystemExit("--episodes must be at least 1")
+    out: Path = args.out
+    partial = out.with_name(out.name + ".partial")
+    if out.exists() and not args.overwrite:
+        raise SystemExit(f"{out} exists; pass --overwrite to replace it")
+    if partial.exists() and not (args.resume or args.overwrite):
+        raise SystemExit(
+            f"{partial} is left from an interrupted run; pass --resume to continue it or --overwrite to start over"
+        )
+    if args.overwrite and not args.resume and partial.exists():
+        partial.unlink()
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    fast = not args.full_quality
+    env_args = describe_env(task, robot, image_size=args.image_size, fast_render=fast, horizon=args.horizon)
+    env_kwargs = dict(
+        task=task, robot=robot, render=True, image_size=args.image_size, fast_render=fast, horizon=args.horizon
+    )
+    writer = DemoWriter(out, env_args, resume=args.resume)
+    have = writer.count
+    start_seed = args.seed_start
+    if args.resume:
+        tried = [s + 1 for s in writer.seeds()] + ([writer.next_seed] if writer.next_seed is not None else [])
+        start_seed = max([start_seed, *tried])
+        if have:
+            print(f"resuming {partial}: {have} complete demos, continuing from seed {start_seed}", file=sys.stderr)
+    max_attempts = args.max_attempts or max(2 * args.episodes, args.episodes + 20)
+    need = args.episodes - have
+    if need <= 0:
+        writer.finish(split_seed=args.seed_start)
+        print(f"{out}: {writer.count} demos (nothing left to collect)", file=sys.stderr)
+        return 0
+
+    workers = max(0, int(args.workers))
+    # one core per worker: no BLAS / OpenMP thread pools, and with several
+    # workers a single-threaded software rasteriser each (spawned workers inherit
+    # these; set them yourself to override)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    if workers >= 2:
+        os.environ.setdefault("LP_NUM_THREADS", "1")
+    if workers == 0:
+        pool = _InlineExecutor(env_kwargs)
+    else:
+        import multiprocessing as mp
+
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(env_kwargs,)
+        )
+    seeds = _seeds_from(start_seed)
+    inflight: dict[Future, int] = {}
+    # Results are written in seed order (a finished seed waits for the smaller
+    # ones still running), so a run gives the same file whatever the worker
+    # timing, and a resumed run the same file as an uninterrupted one.
+    unresolved: list[int] = []  # dispatched seeds, ascending, not yet written or dropped
+    results: dict[int, dict | None] = {}
+    attempts = failures = 0
+    bar = tqdm(total=args.episodes, initial=have, desc=f"{task}/{robot}", unit="demo", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    try:
+        while writer.count < args.episodes:
+            # keep every worker busy (and one queued each) while attempts remain
+            while (
+                len(inflight) < max(1, 2 * workers)
+                and attempts + len(inflight) < max_attempts
+                and writer.count + len(unresolved) < args.episodes + 2 * max(workers, 1)
+            ):
+                s = next(seeds)
+                inflight[pool.submit(_run_seed, s)] = s
+                unresolved.append(s)
+            if not inflight:
+                break
+            done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+            for fut in done:
+                inflight.pop(fut)
+                seed, episode, error = fut.result()
+                attempts += 1
+                results[seed] = episode
+                if episode is None:
+                    failures += 1
+                    if error:
+                        tqdm.write(f"seed {seed}: worker error\n{error}", file=sys.stderr)
+                    elif args.verbose:
+                        tqdm.write(f"seed {seed}: expert failed", file=sys.stderr)
+            while unresolved and unresolved[0] in results and writer.count < args.episodes:
+                seed = unresolved.pop(0)
+                episode = results.pop(seed)
+                if episode is not None:
+                    name = writer.append(episode)
+                    bar.update(1)
+                    if args.verbose:
+                        tqdm.write(f"wrote {name} (seed {seed}, {len(episode['actions'])} steps)", file=sys.stderr)
+                # every seed below this one is written or failed
+                writer.note_seed(seed + 1)
+            writer.f.flush()
+            bar.set_postfix(attempts=attempts, failed=failures)
+        if writer.count < args.episodes:
+            print(
+                f"focuspool-collect: only {writer.count} of {args.episodes} {task}/{robot} episodes succeeded "
+                f"after {attempts} attempts this run (cap --max-attempts {max_attempts}). The complete demos stay "
+                f"in {partial}; rerun with --resume (and a larger --max-attempts) to continue.",
+                file=sys.stderr,
+            )
+            writer.close()
+            return 1
+        writer.finish(split_seed=args.seed_start)
+    except KeyboardInterrupt:
+        writer.close()
+        print(f"\ninterrupted: {writer.count} complete demos kept in {partial} (continue with --resume)",
+              file=sys.stderr)
+        return 130
+    finally:
+        bar.close()
+        pool.shutdown(wait=False, cancel_futures=True)
+    elapsed = time.perf_counter() - t0
+    print(
+        f"wrote {out}: {args.episodes} demos ({attempts} attempts this run, {failures} failed) in {elapsed:.0f} s",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "inspect":
+        return inspect_main(argv[1:])
+    return collect(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
