@@ -250,3 +250,24 @@ def test_fast_rendering_buffer(lift_env):
     ctx = lift_env.raw.sim._render_context_offscreen
     assert (ctx.con.offWidth, ctx.con.offHeight, ctx.con.offSamples) == (84, 84, 0)
     assert set(CAMERAS) == {"agentview", "robot0_eye_in_hand"}
+
+
+def test_several_rendering_envs_in_one_process(lift_env):
+    """robosuite only makes a render context current when it creates it, and
+    frees its GL objects whenever the context is garbage-collected: SimEnv makes
+    its own context current for every render and frees it in its own context on
+    close, so envs built and closed around another one leave its frames intact."""
+    lift_env.reset(0)
+    before = {cam: lift_env._render(cam) for cam in CAMERAS}
+    for task in ("pickplacecan", "stack"):
+        other = make_env(task, "Panda", render=True)
+        other.reset(0)
+        other_frame = other._render("agentview")
+        lingering = other.raw.sim._render_context_offscreen  # a stray reference must not matter
+        for cam in CAMERAS:
+            np.testing.assert_array_equal(lift_env._render(cam), before[cam])
+        np.testing.assert_array_equal(other._render("agentview"), other_frame)
+        other.close()
+        del lingering
+        for cam in CAMERAS:
+            np.testing.assert_array_equal(lift_env._render(cam), before[cam])

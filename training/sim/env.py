@@ -286,6 +286,7 @@ class SimEnv:
         ctx._set_mujoco_context_and_buffers()
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0  # hidden behind the arena's walls anyway
 
     def _make_current(self) -> None:
         # robosuite makes a render context current only when creating it: with
@@ -462,9 +463,25 @@ class SimEnv:
         )
 
     def close(self) -> None:
-        if self.raw is not None:
-            self.raw.close()
-            self.raw = None
+        if self.raw is None:
+            return
+        sim = self.raw.sim
+        ctx = getattr(sim, "_render_context_offscreen", None) if sim is not None else None
+        if ctx is not None:
+            # Free the GL objects in our own context, now: robosuite frees them when
+            # the render context is garbage-collected, under whatever context is
+            # current then, which deletes another live env's textures and buffers.
+            ctx.gl_ctx.make_current()
+            ctx.con.free()
+            ctx.gl_ctx.free()
+        self.raw.close()
+        self.raw = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
 
     def __enter__(self) -> "SimEnv":
         return self
