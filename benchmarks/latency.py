@@ -148,10 +148,13 @@ def main() -> int:
     ap.add_argument("--paper-calls", type=int, default=30, help="timed calls for the paper preset (~1-3 s a call)")
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
-    ap.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="onnxruntime intra-op threads (the runtime's default, 1: with spinning off, a second "
+                         "thread costs more in wake-ups than it gains on this model)")
+    ap.add_argument("--torch-threads", type=int, nargs="+", default=[1, 2],
+                    help="torch thread counts to time; the fastest is the baseline for the speed-up")
     ap.add_argument("--no-alternatives", action="store_true", help="skip the design-alternative rows")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for preset in args.presets:
@@ -162,17 +165,24 @@ def main() -> int:
             runtime = PolicyRuntime(bundle, intra_op_threads=args.threads, allow_spinning=False)
             runtime.warmup(3)
             t_ort = bench_runtime(runtime, calls, args.warmup)
-            t_torch = bench_torch(policy, calls, args.warmup)
+            torch_by_threads = {}
+            for n in args.torch_threads:
+                torch.set_num_threads(n)
+                torch_by_threads[n] = bench_torch(policy, calls, args.warmup)
+            best = min(torch_by_threads, key=lambda n: np.percentile(torch_by_threads[n], 50))
+            t_torch = torch_by_threads[best]
             chunk_macs = enc_macs + smp_macs  # one new frame encoded + the sampling loop
             result = {"preset": preset, "calls": calls, "ort": percentiles(t_ort), "torch": percentiles(t_torch),
-                      "macs": chunk_macs, "torch_macs": 2 * enc_macs + smp_macs}
+                      "macs": chunk_macs, "torch_macs": 2 * enc_macs + smp_macs,
+                      "torch_threads": best, "torch_all": {n: percentiles(v) for n, v in torch_by_threads.items()}}
             if not args.no_alternatives:
                 result["ort_reencode"] = percentiles(bench_runtime(runtime, max(30, calls // 5), 3, reencode=True))
                 result["step_loop"] = percentiles(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
             runtime.close()
             rows.append(result)
 
-    print(f"\nbatch 1, 2 views x 2 observation steps, DDIM {args.steps} steps, {args.threads} threads")
+    print(f"\nbatch 1, 2 views x 2 observation steps, DDIM {args.steps} steps, onnxruntime {args.threads} thread(s); "
+          f"torch row = its fastest of {args.torch_threads} threads")
     print(f"{'preset':<7} {'calls':>5} {'torch p50':>10} {'torch p99':>10} {'ort p50':>9} {'ort p99':>9} "
           f"{'speed-up':>8} {'GMAC/chunk':>10} {'ort GFLOP/s':>11}")
     for r in rows:
@@ -181,6 +191,7 @@ def main() -> int:
         gflops = 2 * r["macs"] / (op50 / 1e3) / 1e9
         print(f"{r['preset']:<7} {r['calls']:>5} {tp50:>8.1f}ms {tp99:>8.1f}ms {op50:>7.1f}ms {op99:>7.1f}ms "
               f"{tp50 / op50:>7.2f}x {r['macs'] / 1e9:>10.3f} {gflops:>11.1f}")
+        print("        torch by threads: " + ", ".join(f"{n}: p50 {a:.1f} / p99 {b:.1f} ms" for n, (a, b) in r["torch_all"].items()))
     if not args.no_alternatives:
         print("\ndesign alternatives (onnxruntime p50 / p99 per chunk):")
         for r in rows:
