@@ -93,7 +93,9 @@ def bench_torch(policy: FocusPoolPolicy, calls: int, warmup: int) -> list[float]
     return ms
 
 
-def bench_runtime(runtime: PolicyRuntime, calls: int, warmup: int, reencode: bool = False) -> list[float]:
+def bench_runtime(runtime: PolicyRuntime, calls: int, warmup: int, reencode: bool = False,
+                  parts: dict[str, list[float]] | None = None) -> list[float]:
+    """Whole-call latency; ``parts`` collects the runtime's own encode / sample timings."""
     rng = np.random.default_rng(1)
     ms = []
     for i in range(warmup + calls):
@@ -102,9 +104,12 @@ def bench_runtime(runtime: PolicyRuntime, calls: int, warmup: int, reencode: boo
         if reencode:  # what a runtime without the frame cache would do: both frames every call
             runtime.reset("bench")
             runtime.act("bench", images, state, frame_id=2 * i)
-        runtime.act("bench", images, state, frame_id=2 * i + 1)
+        res = runtime.act("bench", images, state, frame_id=2 * i + 1)
         if i >= warmup:
             ms.append((time.perf_counter() - t0) * 1e3)
+            if parts is not None:
+                for key in ("encode_ms", "sample_ms"):
+                    parts.setdefault(key, []).append(res.timing[key])
     return ms
 
 
@@ -164,7 +169,8 @@ def main() -> int:
             bundle = export_bundle(policy, Path(tmp) / preset, name=f"latency-{preset}", trained=False)
             runtime = PolicyRuntime(bundle, intra_op_threads=args.threads, allow_spinning=False)
             runtime.warmup(3)
-            t_ort = bench_runtime(runtime, calls, args.warmup)
+            parts: dict[str, list[float]] = {}
+            t_ort = bench_runtime(runtime, calls, args.warmup, parts=parts)
             torch_by_threads = {}
             for n in args.torch_threads:
                 torch.set_num_threads(n)
@@ -174,7 +180,7 @@ def main() -> int:
             chunk_macs = enc_macs + smp_macs  # one new frame encoded + the sampling loop
             result = {"preset": preset, "calls": calls, "ort": percentiles(t_ort), "torch": percentiles(t_torch),
                       "macs": chunk_macs, "torch_macs": 2 * enc_macs + smp_macs,
-                      "torch_threads": best, "torch_all": {n: percentiles(v) for n, v in torch_by_threads.items()}}
+                      "torch_threads": best, "parts": {k: percentiles(v) for k, v in parts.items()}, "torch_all": {n: percentiles(v) for n, v in torch_by_threads.items()}}
             if not args.no_alternatives:
                 result["ort_reencode"] = percentiles(bench_runtime(runtime, max(30, calls // 5), 3, reencode=True))
                 result["step_loop"] = percentiles(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
@@ -191,13 +197,17 @@ def main() -> int:
         gflops = 2 * r["macs"] / (op50 / 1e3) / 1e9
         print(f"{r['preset']:<7} {r['calls']:>5} {tp50:>8.1f}ms {tp99:>8.1f}ms {op50:>7.1f}ms {op99:>7.1f}ms "
               f"{tp50 / op50:>7.2f}x {r['macs'] / 1e9:>10.3f} {gflops:>11.1f}")
+        print(f"        onnxruntime parts: encode one frame p50 {r['parts']['encode_ms'][0]:.1f} ms, "
+              f"sampling loop p50 {r['parts']['sample_ms'][0]:.1f} ms")
         print("        torch by threads: " + ", ".join(f"{n}: p50 {a:.1f} / p99 {b:.1f} ms" for n, (a, b) in r["torch_all"].items()))
     if not args.no_alternatives:
         print("\ndesign alternatives (onnxruntime p50 / p99 per chunk):")
         for r in rows:
             print(f"  {r['preset']}: bundle as shipped (new frame only, unrolled sampler) {r['ort'][0]:.1f} / {r['ort'][1]:.1f} ms; "
-                  f"re-encoding both frames {r['ort_reencode'][0]:.1f} / {r['ort_reencode'][1]:.1f} ms; "
-                  f"sampler only as a numpy loop over a 1-step graph {r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
+                  f"re-encoding both frames {r['ort_reencode'][0]:.1f} / {r['ort_reencode'][1]:.1f} ms")
+        print(f"  {r['preset']}: sampling only: unrolled graph {r['parts']['sample_ms'][0]:.1f} / "
+              f"{r['parts']['sample_ms'][1]:.1f} ms; numpy loop over a 1-step graph "
+              f"{r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
     for r in rows:
         if r["preset"] == "cpu":
             p50 = r["ort"][0]
