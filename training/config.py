@@ -80,22 +80,25 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 PRESETS: dict[str, dict[str, Any]] = {
     # The reference recipe exactly: the release samples with all 100 DDPM steps.
     "paper": {"policy": {"head": {"sampler": "ddpm", "inference_steps": 100}}},
-    # Sized for 2 CPU cores and 100 Lift demos (~5,600 windows): the encoders dominate a
-    # step, so the UNet shrinks to (32, 64, 128), which also keeps a served 10-step DDIM
-    # chunk under 25 ms; batch 64 runs at ~30-45 samples/s, so 20 epochs (~1,750 steps)
-    # take 45-60 minutes. The run is ~10x shorter than the paper's: the learning rate is
-    # raised, and warm-up and the prior's decay keep the paper's share of the run.
+    # Sized for 2 CPU cores and 100 scripted Lift demos (~4,300 frames, ~3,200 training
+    # windows, 50 steps of batch 64 per epoch). The encoders dominate a step, so the UNet
+    # shrinks to (32, 64, 128), which also keeps a served 10-step DDIM chunk under 25 ms.
+    # At 40-48 samples/s, 50 epochs (2,500 steps) take about 65 minutes plus evaluation.
+    # The run sees 10x fewer samples than the paper's (5x fewer steps), so the learning
+    # rate is 10x higher: on this data 1e-3 reached a diffusion loss of 0.13 by step 410
+    # where 3e-4 was at 0.34 (docs/results.md). Warm-up and the prior's decay keep about
+    # the paper's share of the run.
     "cpu": {
         "policy": {"head": {"down_dims": [32, 64, 128], "inference_steps": 10}},
-        "optim": {"lr": 3e-4, "warmup_steps": 100},
+        "optim": {"lr": 1e-3, "warmup_steps": 100},
         "prior": {"decay_steps": 500},
         "batch_size": 64,
-        "epochs": 20,
+        "epochs": 50,
         # Loader workers compete with torch's OpenMP threads for the 2 cores: measured
         # 27 samples/s with none against 7 with two; in-process loading waits ~2%.
         "num_workers": 0,
         "checkpoint_every_steps": 100,
-        "eval": {"every_epochs": 5, "episodes": 10},
+        "eval": {"every_epochs": 10, "episodes": 10},
     },
     # Seconds, for tests: tiny UNet, a few steps, no evaluation.
     "smoke": {
