@@ -11,6 +11,7 @@ from safetensors.torch import load_file
 from training.checkpoint import CheckpointError, load_policy, read_meta
 from training.config import build_config, parse_override
 from training.data.synthetic import write_synthetic_file
+from training.plots import read_metrics
 from training.train import Trainer, prior_weight
 
 REPO = Path(__file__).resolve().parents[1]
@@ -78,6 +79,17 @@ def test_resumed_run_matches_uninterrupted_run(demo_file, tmp_path):
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4, 5, 6]
     assert all(0 <= r["data_wait_frac"] <= 1 and r["samples_per_s"] > 0 for r in records if "loss" in r)
     assert (tmp_path / "a/plots/loss.png").stat().st_size > 1000
+
+
+def test_metrics_history_drops_steps_superseded_by_a_resume(tmp_path):
+    # A run checkpointed at step 2, logged steps 3 and 4, was killed and resumed from step 2.
+    lines = [{"step": s, "loss": 1.0} for s in (1, 2, 3, 4)] + [{"event": "eval", "step": 4, "success_rate": 0.5}]
+    lines += [{"event": "resumed", "step": 2}] + [{"step": s, "loss": 0.5} for s in (3, 4, 5)]
+    log = tmp_path / "metrics.jsonl"
+    log.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    history = read_metrics(log)
+    assert [(r["step"], r["loss"]) for r in history if "loss" in r] == [(1, 1.0), (2, 1.0), (3, 0.5), (4, 0.5), (5, 0.5)]
+    assert not [r for r in history if r.get("event") == "eval"]
 
 
 def test_corrupt_or_truncated_checkpoint_is_refused(demo_file, tmp_path):

@@ -6,13 +6,28 @@ import json
 from pathlib import Path
 
 
+def read_metrics(metrics_path: str | Path) -> list[dict]:
+    """The run's records as one history. The log is append-only, so a run killed after
+    its last checkpoint and then resumed has logged the steps past that checkpoint
+    twice; a ``resumed`` event at step S supersedes every earlier record past S."""
+    records: list[dict] = []
+    for line in Path(metrics_path).read_text().splitlines():
+        if not line.strip():
+            continue
+        record = json.loads(line)
+        if record.get("event") == "resumed":
+            records = [r for r in records if r.get("step", 0) <= record["step"]]
+        records.append(record)
+    return records
+
+
 def plot_metrics(metrics_path: str | Path, out_dir: str | Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [json.loads(line) for line in Path(metrics_path).read_text().splitlines() if line.strip()]
+    records = read_metrics(metrics_path)
     steps = [r for r in records if "loss" in r and "event" not in r]
     evals = [r for r in records if r.get("event") == "eval"]
     out_dir = Path(out_dir)
