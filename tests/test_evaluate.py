@@ -1,9 +1,11 @@
+import json
+
 import numpy as np
-import pytest
 
 from model.config import HeadConfig, PolicyConfig
 from model.policy import FocusPoolPolicy
-from training.evaluate import evaluate_policy, wilson_interval
+from training.checkpoint import load_policy, save_checkpoint
+from training.evaluate import evaluate_policy, main, wilson_interval
 from training.visualize import overlay_attention
 
 
@@ -24,11 +26,16 @@ def test_overlay_marks_the_attended_cell_and_the_crop():
     assert (out[4, 10] == 255).all()  # crop outline
 
 
-def test_closed_loop_episode_with_attention_video(tmp_path):
+def _tiny_policy() -> FocusPoolPolicy:
     policy = FocusPoolPolicy(PolicyConfig(head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2)))
     stats = {"min": [-0.5, -0.5, 0.7] + [-1] * 6 + [-1], "max": [0.5, 0.5, 1.2] + [1] * 6 + [1],
              "identity": [False] * 3 + [True] * 6 + [False]}
     policy.set_normalizer({"state": stats, "action": stats})
+    return policy
+
+
+def test_closed_loop_episode_with_attention_video(tmp_path):
+    policy = _tiny_policy()
     result = evaluate_policy(policy, "lift", "Panda", episodes=1, seed_start=3, max_steps=16,
                              video_dir=str(tmp_path), videos=1)
     summary = result.summary()
@@ -40,3 +47,18 @@ def test_closed_loop_episode_with_attention_video(tmp_path):
 
     frames = imageio.mimread(video)
     assert len(frames) == 16 and frames[0].shape[:2] == (252, 504)
+
+
+def test_eval_cli_writes_videos_beside_the_checkpoint_not_into_it(tmp_path):
+    ckpt = save_checkpoint(tmp_path / "run" / "best", _tiny_policy(), {"step": 7})
+    files_before = sorted(p.name for p in ckpt.iterdir())
+    rc = main(["--ckpt", str(ckpt), "--episodes", "1", "--workers", "1", "--seed-start", "5",
+               "--max-steps", "4", "--videos", "1", "--json", str(tmp_path / "summary.json")])
+    assert rc == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["episodes"] == 1 and summary["per_seed"][0]["seed"] == 5
+    video = summary["per_seed"][0]["video"]
+    assert video == str(tmp_path.resolve() / "run" / "eval_videos" / "best-step7" / "seed_5.mp4")
+    assert (tmp_path / "run" / "eval_videos" / "best-step7" / "seed_5.mp4").stat().st_size > 0
+    assert sorted(p.name for p in ckpt.iterdir()) == files_before
+    load_policy(ckpt)

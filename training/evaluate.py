@@ -210,7 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, help="step limit per episode (default: the task's horizon)")
     parser.add_argument("--steps", type=int, help="override the sampler's inference steps")
     parser.add_argument("--videos", type=int, default=0, help="save this many rollouts with attention overlays")
-    parser.add_argument("--video-dir", help="where videos go (default: CKPT/eval_videos)")
+    parser.add_argument(
+        "--video-dir",
+        help="where videos go (default: RUN/eval_videos/CKPTNAME-stepN beside the checkpoint, not inside it: "
+        "the trainer replaces a checkpoint directory whole)",
+    )
     parser.add_argument("--json", help="write the summary with per-seed results to this file")
     args = parser.parse_args(argv)
     try:
@@ -225,7 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     ev = meta.get("train_config", {}).get("eval", {})
     task = args.task or ev.get("task", "lift")
     robot = args.robot or ev.get("robot", "Panda")
-    video_dir = args.video_dir or (str(Path(args.ckpt) / "eval_videos") if args.videos else None)
+    video_dir = args.video_dir
+    if args.videos and not video_dir:
+        ckpt = Path(args.ckpt).resolve()
+        video_dir = str(ckpt.parent / "eval_videos" / f"{ckpt.name}-step{meta.get('step', 0)}")
     result = evaluate_policy(
         policy, task, robot, args.episodes, seed_start=args.seed_start, workers=args.workers,
         max_steps=args.max_steps, video_dir=video_dir, videos=args.videos,
