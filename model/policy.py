@@ -50,6 +50,16 @@ class FocusPoolPolicy(nn.Module):
             s = stats[key]
             norm.fit(s["min"], s["max"], s.get("identity"))
 
+    def use_sampler(self, sampler: str | None = None, steps: int | None = None) -> None:
+        """Switch the inference sampler and/or its step count; the weights do not change
+        (a diffusion head samples with DDPM or DDIM, a flow head only with flow)."""
+        head = self.cfg.head
+        sampler = sampler or head.sampler
+        if (sampler == "flow") != (head.kind == "flow"):
+            raise ValueError(f"sampler {sampler!r} does not fit a {head.kind} head")
+        new_head = head.model_copy(update={"sampler": sampler, "inference_steps": steps or head.inference_steps})
+        self.cfg = PolicyConfig.model_validate({**self.cfg.model_dump(), "head": new_head.model_dump()})
+
     def global_condition(self, obs: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor | None]:
         state = self.state_normalizer.normalize(obs["state"])
         enc = self.encoder.encode_sequence(obs["images"], state)

@@ -49,16 +49,25 @@ def test_closed_loop_episode_with_attention_video(tmp_path):
     assert len(frames) == 16 and frames[0].shape[:2] == (252, 504)
 
 
-def test_eval_cli_writes_videos_beside_the_checkpoint_not_into_it(tmp_path):
+def test_eval_cli_writes_summary_and_videos_beside_the_checkpoint(tmp_path):
     ckpt = save_checkpoint(tmp_path / "run" / "best", _tiny_policy(), {"step": 7})
     files_before = sorted(p.name for p in ckpt.iterdir())
-    rc = main(["--ckpt", str(ckpt), "--episodes", "1", "--workers", "1", "--seed-start", "5",
-               "--max-steps", "4", "--videos", "1", "--json", str(tmp_path / "summary.json")])
+    rc = main(["--ckpt", str(ckpt), "--episodes", "2", "--workers", "2", "--seed-start", "5",
+               "--max-steps", "4", "--videos", "1", "--sampler", "ddim", "--steps", "3", "--no-progress"])
     assert rc == 0
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["episodes"] == 1 and summary["per_seed"][0]["seed"] == 5
-    video = summary["per_seed"][0]["video"]
-    assert video == str(tmp_path.resolve() / "run" / "eval_videos" / "best-step7" / "seed_5.mp4")
-    assert (tmp_path / "run" / "eval_videos" / "best-step7" / "seed_5.mp4").stat().st_size > 0
+    out = tmp_path.resolve() / "run" / "evals" / "best-step7-seeds5-6"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["step"] == 7 and summary["sampler"] == "ddim" and summary["inference_steps"] == 3
+    assert [r["seed"] for r in summary["per_seed"]] == [5, 6]
+    assert [r["steps"] for r in summary["per_seed"]] == [4, 4]
+    assert summary["per_seed"][0]["video"] == str(out / "videos" / "seed_5.mp4")
+    assert (out / "videos" / "seed_5.mp4").stat().st_size > 0 and summary["per_seed"][1]["video"] is None
+    # The checkpoint directory is untouched and still loads.
     assert sorted(p.name for p in ckpt.iterdir()) == files_before
     load_policy(ckpt)
+
+
+def test_eval_cli_refuses_a_sampler_that_does_not_fit_the_head(tmp_path, capsys):
+    ckpt = save_checkpoint(tmp_path / "best", _tiny_policy(), {"step": 1})
+    assert main(["--ckpt", str(ckpt), "--sampler", "flow"]) == 2
+    assert "does not fit a diffusion head" in capsys.readouterr().err

@@ -103,3 +103,12 @@ def test_export_cli_from_checkpoint(tmp_path):
     )
     assert bad.returncode == 1 and "does not fit" in bad.stderr
     assert not (tmp_path / "b2").exists()
+
+
+def test_a_ddpm_policy_is_refused_before_anything_is_written(tmp_path):
+    policy = make_policy("avgpool", "l2", "diffusion")
+    policy.use_sampler("ddpm", 10)
+    assert policy.cfg.head.sampler == "ddpm" and policy.cfg.head.inference_steps == 10
+    with pytest.raises(ValueError, match="DDPM .* cannot be exported"):
+        export_bundle(policy, tmp_path / "b", name="b", trained=False)
+    assert not (tmp_path / "b").exists()

@@ -1,18 +1,20 @@
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from training.checkpoint import CheckpointError, load_policy, read_meta
+from training.checkpoint import CheckpointError, load_policy, read_meta, save_checkpoint
 from training.config import build_config, parse_override
 from training.data.synthetic import write_synthetic_file
 from training.plots import read_metrics
-from training.train import Trainer, prior_weight
+from training.train import Trainer, _build_cli_config, _parser, prior_weight
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -132,3 +134,89 @@ def test_cli_reports_bad_config_naming_the_field(demo_file, tmp_path):
     )
     assert proc.returncode == 2
     assert "optim.lr" in proc.stderr and "greater than 0" in proc.stderr
+
+
+def _cli_config(*argv):
+    return _build_cli_config(_parser().parse_args(list(argv)))
+
+
+def test_cli_config_resolution(tmp_path):
+    # --head diffusion on the paper preset keeps its DDPM sampler; switching kind picks a sampler of that kind.
+    assert _cli_config("--preset", "paper", "--head", "diffusion").policy.head.sampler == "ddpm"
+    assert _cli_config("--preset", "paper", "--head", "flow").policy.head.sampler == "flow"
+    # No --preset: cpu, unless the --config file names one; a conflict is refused.
+    assert _cli_config().preset == "cpu"
+    file = tmp_path / "c.yaml"
+    file.write_text("preset: paper\nbatch_size: 32\n")
+    cfg = _cli_config("--config", str(file))
+    assert cfg.preset == "paper" and cfg.batch_size == 32 and cfg.policy.head.down_dims == (512, 1024, 2048)
+    with pytest.raises(ValueError, match="conflicts"):
+        _cli_config("--config", str(file), "--preset", "cpu")
+    with pytest.raises(ValueError, match="key.path=value"):
+        _cli_config("--set", "epochs")
+
+
+def test_fresh_run_refuses_an_occupied_run_directory(demo_file, tmp_path):
+    Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=2)).fit()
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=2))
+    Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=1), overwrite=True).fit()
+    steps = [r["step"] for r in read_metrics(tmp_path / "o/metrics.jsonl") if "loss" in r]
+    assert steps == [1] and read_meta(tmp_path / "o/latest")["step"] == 1
+
+
+def test_resume_refuses_a_different_seed_or_data_set(demo_file, tmp_path):
+    Trainer(smoke_cfg(demo_file, tmp_path / "s", max_steps=2)).fit()
+    with pytest.raises(ValueError, match="seed=0"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "s", seed=1), resume=True)
+    other = tmp_path / "other.hdf5"
+    write_synthetic_file(str(other), n_demos=4, length=41)
+    with pytest.raises(ValueError, match="not the data set"):
+        Trainer(smoke_cfg(other, tmp_path / "s"), resume=True)
+
+
+def test_a_checkpoint_moved_aside_by_a_dead_save_is_recovered(tmp_path):
+    from model.policy import FocusPoolPolicy
+
+    ckpt = save_checkpoint(tmp_path / "latest", FocusPoolPolicy(build_config("smoke").policy), {"step": 4})
+    # The writer died after moving `latest` aside and before renaming the new one in;
+    # it also left a half-built temporary directory.
+    ckpt.rename(tmp_path / ".latest.old-999")
+    (tmp_path / ".latest.tmp-998").mkdir()
+    assert read_meta(tmp_path / "latest")["step"] == 4
+    assert not (tmp_path / ".latest.old-999").exists()
+    save_checkpoint(tmp_path / "latest", load_policy(tmp_path / "latest")[0], {"step": 5})
+    assert not (tmp_path / ".latest.tmp-998").exists() and read_meta(tmp_path / "latest")["step"] == 5
+
+
+def test_a_failing_evaluation_is_logged_and_training_goes_on(demo_file, tmp_path):
+    cfg = smoke_cfg(demo_file, tmp_path / "e", max_steps=4, **{"eval.every_epochs": 1, "eval.task": "no_such_task",
+                                                                "eval.episodes": 1})
+    result = Trainer(cfg).fit()
+    assert result["step"] == 4
+    events = [r for r in read_metrics(tmp_path / "e/metrics.jsonl") if r.get("event") == "eval_failed"]
+    assert events and "no_such_task" in events[0]["error"]
+    assert read_meta(tmp_path / "e/latest")["step"] == 4
+
+
+def test_sigterm_saves_latest_and_the_run_resumes_from_its_own_config(demo_file, tmp_path):
+    out = tmp_path / "t"
+    cmd = [sys.executable, "-m", "training.train", "--preset", "smoke", "--data", str(demo_file), "--out", str(out),
+           "--set", "max_steps=400", "--set", "checkpoint_every_steps=1000", "--set", "epochs=100"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (log.exists() and log.read_text().count('"loss"') >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    stopped = read_meta(out / "latest")["step"]
+    assert 3 <= stopped < 400  # saved at the signal, not at a checkpoint interval (every 1000)
+    assert "continue with --resume" in err
+    # --resume with only --out takes the run's own config (smoke, max_steps=400) from the checkpoint.
+    resumed = Trainer(_cli_config("--out", str(out), "--resume", "--set", f"max_steps={stopped + 2}"), resume=True)
+    assert resumed.step == stopped and resumed.cfg.preset == "smoke" and resumed.cfg.epochs == 100
+    resumed.fit()
+    assert read_meta(out / "latest")["step"] == stopped + 2

@@ -45,6 +45,14 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def save_checkpoint(
     directory: str | Path,
     policy: FocusPoolPolicy,
@@ -52,8 +60,11 @@ def save_checkpoint(
     train_state: dict[str, Any] | None = None,
 ) -> Path:
     directory = Path(directory)
+    # Leftovers of a writer that died mid-save (any process) are never a checkpoint.
+    for stale in directory.parent.glob(f".{directory.name}.tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    recover_checkpoint(directory)
     tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     weights = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
     save_file(weights, tmp / POLICY_FILE)
@@ -68,17 +79,37 @@ def save_checkpoint(
         "files": {name: sha256_file(tmp / name) for name in files},
     }
     (tmp / META_FILE).write_text(json.dumps(full_meta, indent=2))
-    # Swap in: move any old checkpoint aside first so the rename itself is atomic.
+    for name in [*files, META_FILE]:
+        _fsync(tmp / name)
+    # Swap in: move the old checkpoint aside, then rename the new one into place. A crash
+    # between the two renames leaves only the aside copy, which recover_checkpoint puts back.
     old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
     if directory.exists():
         directory.rename(old)
     tmp.rename(directory)
+    _fsync(directory.parent)
     shutil.rmtree(old, ignore_errors=True)
     return directory
 
 
+def recover_checkpoint(directory: str | Path) -> None:
+    """If a save died between moving the old checkpoint aside and renaming the new one in,
+    put the newest whole aside copy back under its name."""
+    directory = Path(directory)
+    if directory.exists():
+        return
+    for aside in sorted(directory.parent.glob(f".{directory.name}.old-*"), key=lambda p: p.stat().st_mtime, reverse=True):
+        try:
+            read_meta(aside)
+        except CheckpointError:
+            continue
+        aside.rename(directory)
+        return
+
+
 def read_meta(directory: str | Path) -> dict[str, Any]:
     directory = Path(directory)
+    recover_checkpoint(directory)
     meta_path = directory / META_FILE
     if not meta_path.is_file():
         raise CheckpointError(f"{directory} is not a checkpoint: {META_FILE} is missing")

@@ -128,21 +128,35 @@ def parse_override(text: str) -> dict[str, Any]:
     return value
 
 
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    text = Path(path).read_text()
+    loaded = json.loads(text) if str(path).endswith(".json") else yaml.safe_load(text)
+    if loaded is not None and not isinstance(loaded, dict):
+        raise ValueError(f"{path} must hold a mapping of TrainConfig fields")
+    return loaded or {}
+
+
+def config_from_dict(base: dict[str, Any], overrides: list[dict[str, Any]] | None = None) -> TrainConfig:
+    data = dict(base)
+    for o in overrides or []:
+        data = _merge(data, o)
+    return TrainConfig.model_validate(data)
+
+
+def preset_dict(preset: str = "custom", file: str | Path | None = None) -> dict[str, Any]:
+    """A preset's fields with a config file's merged over them (not validated yet)."""
+    if preset != "custom" and preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)} or 'custom'")
+    data = _merge({}, PRESETS.get(preset, {}))
+    if file is not None:
+        data = _merge(data, load_config_file(file))
+    data["preset"] = preset
+    return data
+
+
 def build_config(
     preset: str = "custom",
     file: str | Path | None = None,
     overrides: list[dict[str, Any]] | None = None,
 ) -> TrainConfig:
-    data: dict[str, Any] = {}
-    if preset != "custom":
-        if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)} or 'custom'")
-        data = _merge(data, PRESETS[preset])
-    if file is not None:
-        text = Path(file).read_text()
-        loaded = json.loads(text) if str(file).endswith(".json") else yaml.safe_load(text)
-        data = _merge(data, loaded or {})
-    for o in overrides or []:
-        data = _merge(data, o)
-    data["preset"] = preset
-    return TrainConfig.model_validate(data)
+    return config_from_dict(preset_dict(preset, file), overrides)

@@ -97,14 +97,18 @@ class TorchPolicyRunner:
             self.history.extend([frame] * self.cfg.n_obs_steps)
         else:
             self.history.append(frame)
+        # The policy may live on a GPU (evaluation inside a CUDA training run).
+        device = next(self.policy.parameters()).device
         batch = {
-            "images": {c: torch.stack([f["images"][c] for f in self.history])[None] for c in self.cfg.encoder.cameras},
-            "state": torch.stack([f["state"] for f in self.history])[None],
+            "images": {
+                c: torch.stack([f["images"][c] for f in self.history])[None].to(device) for c in self.cfg.encoder.cameras
+            },
+            "state": torch.stack([f["state"] for f in self.history])[None].to(device),
         }
         action, attention = self.policy.predict_action(batch)
-        self.last_attention = {c: a[0, -1].numpy() for c, a in attention.items()}
+        self.last_attention = {c: a[0, -1].float().cpu().numpy() for c, a in attention.items()}
         start = self.cfg.n_obs_steps - 1
-        return action[0, start : start + self.cfg.n_action_steps].numpy()
+        return action[0, start : start + self.cfg.n_action_steps].float().cpu().numpy()
 
 
 def _video_frame(runner: TorchPolicyRunner, obs: dict) -> np.ndarray:
@@ -146,22 +150,22 @@ def _finish(seed: int, success: bool, steps: int, frames: list, video_path: str 
     return EpisodeResult(seed, success, steps, written)
 
 
-def _worker(args: tuple) -> list[EpisodeResult]:
-    cfg_json, weights, task, robot, seeds, max_steps, video_dir, video_seeds = args
+# One policy and one simulator per worker process, built once; episodes are dealt out
+# one at a time so that a long episode does not hold up a whole shard.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg_json: dict, weights: dict, task: str, robot: str) -> None:
     torch.set_num_threads(1)
     policy = FocusPoolPolicy(PolicyConfig.model_validate(cfg_json))
     policy.load_state_dict(weights)
-    return _run_seeds(policy, task, robot, seeds, max_steps, video_dir, video_seeds)
+    _WORKER["runner"] = TorchPolicyRunner(policy)
+    _WORKER["env"] = make_env(task, robot, render=True)  # lives as long as the worker
 
 
-def _run_seeds(policy, task, robot, seeds, max_steps, video_dir, video_seeds) -> list[EpisodeResult]:
-    runner = TorchPolicyRunner(policy)
-    results = []
-    with make_env(task, robot, render=True) as env:
-        for seed in seeds:
-            video = str(Path(video_dir) / f"seed_{seed}.mp4") if video_dir and seed in video_seeds else None
-            results.append(run_episode(runner, env, seed, max_steps, video))
-    return results
+def _worker_episode(job: tuple[int, int | None, str | None]) -> EpisodeResult:
+    seed, max_steps, video = job
+    return run_episode(_WORKER["runner"], _WORKER["env"], seed, max_steps, video)
 
 
 def evaluate_policy(
@@ -177,73 +181,111 @@ def evaluate_policy(
     videos: int = 0,
     progress: bool = False,
 ) -> EvalResult:
+    """Run ``episodes`` seeded episodes (seeds ``seed_start`` on); the first ``videos`` of
+    them are recorded into ``video_dir``. ``progress`` shows a bar with successes so far."""
     seeds = list(range(seed_start, seed_start + episodes))
-    video_seeds = set(seeds[:videos])
+    jobs = [
+        (seed, max_steps, str(Path(video_dir) / f"seed_{seed}.mp4") if video_dir and i < videos else None)
+        for i, seed in enumerate(seeds)
+    ]
     result = EvalResult(task, robot)
     policy = policy.eval()
-    if workers <= 1:
-        result.episodes = _run_seeds(policy, task, robot, seeds, max_steps, video_dir, video_seeds)
-        return result
-    cfg_json = policy.cfg.model_dump(mode="json")
-    weights = {k: v.cpu() for k, v in policy.state_dict().items()}
-    shards = [seeds[i::workers] for i in range(workers)]
-    jobs = [(cfg_json, weights, task, robot, s, max_steps, video_dir, video_seeds) for s in shards if s]
-    with mp.get_context("spawn").Pool(len(jobs)) as pool:
-        for part in pool.imap_unordered(_worker, jobs):
-            result.episodes.extend(part)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), unit="episode", dynamic_ncols=True, desc=f"{task}/{robot}")
+
+    def record(episode: EpisodeResult) -> None:
+        result.episodes.append(episode)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(e.success for e in result.episodes)}/{len(result.episodes)}")
+
+    try:
+        if workers <= 1:
+            runner = TorchPolicyRunner(policy)
+            with make_env(task, robot, render=True) as env:
+                for seed, steps, video in jobs:
+                    record(run_episode(runner, env, seed, steps, video))
+        else:
+            init = (policy.cfg.model_dump(mode="json"), {k: v.cpu() for k, v in policy.state_dict().items()}, task, robot)
+            with mp.get_context("spawn").Pool(min(workers, len(jobs)), _init_worker, init) as pool:
+                for episode in pool.imap_unordered(_worker_episode, jobs):
+                    record(episode)
+    finally:
+        if bar is not None:
+            bar.close()
     result.episodes.sort(key=lambda e: e.seed)
     return result
+
+
+def default_out_dir(ckpt: str | Path, step: int, seed_start: int, episodes: int) -> Path:
+    """RUN/evals/CKPTNAME-stepN-seedsA-B: beside the checkpoint, not inside it, because the
+    trainer replaces a checkpoint directory whole when it rewrites it."""
+    ckpt = Path(ckpt).resolve()
+    return ckpt.parent / "evals" / f"{ckpt.name}-step{step}-seeds{seed_start}-{seed_start + episodes - 1}"
 
 
 def main(argv: list[str] | None = None) -> int:
     from .checkpoint import load_policy
 
     parser = argparse.ArgumentParser(
-        prog="focuspool-eval", description="Run a checkpoint's EMA policy closed-loop in the simulator."
+        prog="focuspool-eval",
+        description="Run a checkpoint's EMA policy closed-loop in the simulator and report its success rate "
+        "(95%% Wilson interval), episode lengths and per-seed results.",
     )
     parser.add_argument("--ckpt", required=True, help="checkpoint directory, e.g. runs/NAME/best")
     parser.add_argument("--task", help="task (default: the one the checkpoint was evaluated on)")
     parser.add_argument("--robot", help="robot (default: the checkpoint's evaluation robot)")
-    parser.add_argument("--episodes", type=int, default=50, help="episodes, one seed each")
-    parser.add_argument("--seed-start", type=int, default=100_000, help="first seed; seeds are consecutive")
-    parser.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
-    parser.add_argument("--max-steps", type=int, help="step limit per episode (default: the task's horizon)")
-    parser.add_argument("--steps", type=int, help="override the sampler's inference steps")
-    parser.add_argument("--videos", type=int, default=0, help="save this many rollouts with attention overlays")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes, one seed each (default 50)")
     parser.add_argument(
-        "--video-dir",
-        help="where videos go (default: RUN/eval_videos/CKPTNAME-stepN beside the checkpoint, not inside it: "
-        "the trainer replaces a checkpoint directory whole)",
+        "--seed-start", type=int, default=200_000,
+        help="first seed; seeds are consecutive (default 200000, disjoint from the 100000+ seeds that "
+        "training's own evaluations use to pick `best`)",
     )
-    parser.add_argument("--json", help="write the summary with per-seed results to this file")
+    parser.add_argument("--workers", type=int, default=2, help="parallel simulator processes (default 2)")
+    parser.add_argument("--max-steps", type=int, help="step limit per episode (default: the task's horizon)")
+    parser.add_argument("--sampler", choices=["ddpm", "ddim", "flow"], help="inference sampler (default: the checkpoint's)")
+    parser.add_argument("--steps", type=int, help="inference steps of the sampler (default: the checkpoint's)")
+    parser.add_argument("--videos", type=int, default=0, help="record the first N episodes with attention overlays")
+    parser.add_argument(
+        "--out", help="where summary.json and the videos go (default: RUN/evals/CKPTNAME-stepN-seedsA-B, "
+        "beside the checkpoint)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
+        if args.episodes < 1 or args.workers < 1:
+            raise ValueError("--episodes and --workers must be at least 1")
         policy, meta = load_policy(args.ckpt)
+        policy.use_sampler(args.sampler, args.steps)
     except Exception as exc:
         print(f"focuspool-eval: error: {exc}", file=sys.stderr)
         return 2
-    if args.steps:
-        from .export import with_sampler
-
-        policy = with_sampler(policy, None, args.steps)
     ev = meta.get("train_config", {}).get("eval", {})
     task = args.task or ev.get("task", "lift")
     robot = args.robot or ev.get("robot", "Panda")
-    video_dir = args.video_dir
-    if args.videos and not video_dir:
-        ckpt = Path(args.ckpt).resolve()
-        video_dir = str(ckpt.parent / "eval_videos" / f"{ckpt.name}-step{meta.get('step', 0)}")
+    out = Path(args.out) if args.out else default_out_dir(args.ckpt, int(meta.get("step", 0)), args.seed_start, args.episodes)
+    out.mkdir(parents=True, exist_ok=True)
     result = evaluate_policy(
         policy, task, robot, args.episodes, seed_start=args.seed_start, workers=args.workers,
-        max_steps=args.max_steps, video_dir=video_dir, videos=args.videos,
+        max_steps=args.max_steps, video_dir=str(out / "videos") if args.videos else None, videos=args.videos,
+        progress=not args.no_progress,
     )
-    summary = result.summary()
-    text = json.dumps(summary, indent=2)
-    if args.json:
-        Path(args.json).write_text(text)
+    summary = {
+        "checkpoint": str(Path(args.ckpt).resolve()),
+        "step": meta.get("step"),
+        "sampler": policy.cfg.head.sampler,
+        "inference_steps": policy.cfg.head.inference_steps,
+        **result.summary(),
+    }
+    tmp = out / "summary.json.partial"
+    tmp.write_text(json.dumps(summary, indent=2))
+    tmp.replace(out / "summary.json")
     lo, hi = summary["ci95"]
     print(f"{task}/{robot}: success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.1%} "
-          f"(95% CI {lo:.1%}-{hi:.1%}), mean steps {summary['mean_steps']:.0f}")
+          f"(95% CI {lo:.1%}-{hi:.1%}), mean steps {summary['mean_steps']:.0f}; per-seed results in {out / 'summary.json'}")
     return 0
 
 

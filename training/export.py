@@ -16,7 +16,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import load_policy, sha256_file
@@ -54,20 +53,6 @@ class SamplerGraph(nn.Module):
         cond = self.policy.condition_from_features(features)
         sample = self.policy.sample_normalized(cond, noise, step_terms=self.step_terms)
         return self.policy.action_normalizer.unnormalize(sample)
-
-
-def with_sampler(policy: FocusPoolPolicy, sampler: str | None, steps: int | None) -> FocusPoolPolicy:
-    """Switch the inference sampler; DDPM is not exportable because it draws fresh noise at
-    every step (serve the same model with DDIM instead)."""
-    head = policy.cfg.head
-    sampler = sampler or head.sampler
-    if sampler == "ddpm":
-        raise ValueError("DDPM sampling draws new noise every step and cannot be exported; use --sampler ddim")
-    if (sampler == "flow") != (head.kind == "flow"):
-        raise ValueError(f"sampler {sampler!r} does not fit a {head.kind} head")
-    new_head = head.model_copy(update={"sampler": sampler, "inference_steps": steps or head.inference_steps})
-    policy.cfg = PolicyConfig.model_validate({**policy.cfg.model_dump(), "head": new_head.model_dump()})
-    return policy
 
 
 def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str]) -> None:
@@ -113,6 +98,10 @@ def export_bundle(
 ) -> Path:
     """Writes the bundle under a temporary name, checks onnxruntime against torch on a
     random frame, then renames it into place."""
+    if policy.cfg.head.sampler == "ddpm":
+        # The unrolled sampler graph takes all its noise up front; DDPM draws fresh noise
+        # at every step. The same weights serve with DDIM.
+        raise ValueError("DDPM sampling draws new noise every step and cannot be exported; use --sampler ddim")
     policy = policy.eval()
     cfg = policy.cfg
     out = Path(out)
@@ -229,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
             policy, meta = FocusPoolPolicy(build_config(args.untrained).policy), {"step": 0}
         else:
             policy, meta = load_policy(args.ckpt)
-        policy = with_sampler(policy, args.sampler, args.steps)
+        policy.use_sampler(args.sampler, args.steps)
         out = export_bundle(
             policy,
             args.out,

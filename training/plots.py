@@ -32,21 +32,25 @@ def plot_metrics(metrics_path: str | Path, out_dir: str | Path) -> list[Path]:
     evals = [r for r in records if r.get("event") == "eval"]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # (file, title, left-axis series, right-axis series): the prior's weight (~1e-4) and
+    # its loss (~5) share a panel but not a scale.
     panels = [
-        ("loss.png", "training loss", [("loss", "total"), ("action_loss", "action")]),
-        ("prior.png", "attention prior", [("prior_loss", "prior loss"), ("prior_weight", "weight")]),
-        ("lr.png", "learning rate", [("lr", "lr")]),
+        ("loss.png", "training loss", [("loss", "total"), ("action_loss", "action"), ("aux_loss", "auxiliary")], []),
+        ("prior.png", "attention prior", [("prior_loss", "prior loss")], [("prior_weight", "weight")]),
+        ("lr.png", "learning rate", [("lr", "lr")], []),
     ]
     written = []
-    for name, title, series in panels:
+    for name, title, left, right in panels:
         fig, ax = plt.subplots(figsize=(6, 3.5))
-        for key, label in series:
-            pts = [(r["step"], r[key]) for r in steps if key in r]
-            if pts:
-                ax.plot(*zip(*pts), label=label)
+        handles = _plot_series(ax, steps, left, "C0")
+        if right:
+            twin = ax.twinx()
+            handles += _plot_series(twin, steps, right, "C3")
+            twin.set_ylabel(", ".join(label for _, label in right))
         ax.set_xlabel("step")
         ax.set_title(title)
-        ax.legend()
+        if handles:
+            ax.legend(handles=handles)
         fig.tight_layout()
         fig.savefig(out_dir / name)
         plt.close(fig)
@@ -63,3 +67,14 @@ def plot_metrics(metrics_path: str | Path, out_dir: str | Path) -> list[Path]:
     plt.close(fig)
     written.append(out_dir / "eval.png")
     return written
+
+
+def _plot_series(ax, records: list[dict], series: list[tuple[str, str]], first_colour: str) -> list:
+    handles = []
+    colour = int(first_colour[1:])
+    for key, label in series:
+        pts = [(r["step"], r[key]) for r in records if key in r]
+        if pts:
+            handles += ax.plot(*zip(*pts), label=label, color=f"C{colour}")
+            colour += 1
+    return handles

@@ -9,8 +9,12 @@ import json
 import math
 import os
 import random
+import shutil
+import signal
 import sys
+import threading
 import time
+from datetime import timedelta
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -20,8 +24,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from model.policy import FocusPoolPolicy
 
-from .checkpoint import load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig, build_config, parse_override
+from .checkpoint import CheckpointError, load_train_state, read_meta, save_checkpoint
+from .config import TrainConfig, config_from_dict, load_config_file, parse_override, preset_dict
 from .data.dataset import DemoDataset
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
@@ -91,12 +95,15 @@ class _EpochOrder(Sampler):
             yield (self.epoch, self.rank * per_rank + pos, int(mine[pos]))
 
 
-def _rng_state() -> dict[str, Any]:
-    return {
+def _rng_state(device: torch.device) -> dict[str, Any]:
+    state = {
         "torch": torch.get_rng_state(),
         "numpy": torch.from_numpy(np.frombuffer(json.dumps(_np_state()).encode(), dtype=np.uint8).copy()),
         "python": torch.from_numpy(np.frombuffer(json.dumps(random.getstate()).encode(), dtype=np.uint8).copy()),
     }
+    if device.type == "cuda":  # noise, timesteps and the prior's keep-mask are drawn there
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
 
 
 def _np_state() -> list:
@@ -104,8 +111,10 @@ def _np_state() -> list:
     return [name, keys.tolist(), int(pos), int(has_gauss), float(cached)]
 
 
-def _set_rng_state(state: dict[str, Any]) -> None:
+def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
     torch.set_rng_state(state["torch"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
     name, keys, pos, has_gauss, cached = json.loads(bytes(state["numpy"].numpy()).decode())
     np.random.set_state((name, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
     py = json.loads(bytes(state["python"].numpy()).decode())
@@ -118,18 +127,38 @@ def _to_device(batch: Any, device: torch.device) -> Any:
     return batch.to(device, non_blocking=True)
 
 
+# Rank 0 evaluates in the simulator while the other ranks wait at a barrier; the default
+# collective timeout (10 min for NCCL) is shorter than a 50-episode evaluation.
+_COLLECTIVE_TIMEOUT = timedelta(hours=4)
+
+# What a resumed run must share with the run that wrote the checkpoint: these fix the data
+# order, the crops and the step <-> epoch mapping.
+_RESUME_FIXED = ("seed", "batch_size")
+
+
+def _seed_all(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
 class Trainer:
-    def __init__(self, cfg: TrainConfig, resume: bool = False) -> None:
+    def __init__(self, cfg: TrainConfig, resume: bool = False, overwrite: bool = False) -> None:
         self.cfg = cfg
         self.out = Path(cfg.out)
         self.rank = int(os.environ.get("RANK", 0))
         self.world = int(os.environ.get("WORLD_SIZE", 1))
-        self.device = torch.device(cfg.device if self.world == 1 or cfg.device != "cuda" else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+        self.device = torch.device(cfg.device)
+        if self.world > 1 and self.device.type == "cuda":  # one GPU per process, whatever the index given
+            self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
         if self.world > 1 and not torch.distributed.is_initialized():
-            torch.distributed.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        random.seed(cfg.seed)
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
+        if not resume:
+            self._claim_out_dir(overwrite)
+        _seed_all(cfg.seed)
 
         pcfg = cfg.policy
         grid = stage_grid(pcfg.encoder.stage, pcfg.encoder.image_hw[0])
@@ -154,6 +183,8 @@ class Trainer:
             for trunk in self.policy.encoder.backbones.values():
                 load_resnet18_file(trunk, cfg.pretrained)
         self.policy.to(self.device)
+        if self.world > 1:  # same initial weights everywhere, but each rank its own noise
+            _seed_all(cfg.seed + self.rank)
         self.ema = EMA(copy.deepcopy(self.policy), cfg.ema.power, cfg.ema.max_decay) if cfg.ema.enabled else None
         self.model: torch.nn.Module = self.policy
         if self.world > 1:
@@ -171,9 +202,28 @@ class Trainer:
             self.total_steps = min(self.total_steps, cfg.max_steps)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg.optim.warmup_steps, self.total_steps))
         self.step = 0
+        self._saved_step = -1
+        self._stop_signal: int | None = None
         self.best_success: float | None = None
         if resume:
             self._resume()
+
+    def _claim_out_dir(self, overwrite: bool) -> None:
+        """A fresh run must not mix its log and checkpoints with an earlier run's."""
+        held = [name for name in ("latest", "best", "metrics.jsonl") if (self.out / name).exists()]
+        if not held:
+            return
+        if not overwrite:
+            raise FileExistsError(
+                f"{self.out} already holds a run ({', '.join(held)}); pass --resume to continue it "
+                "or --overwrite to delete it and start over"
+            )
+        if self.rank == 0:
+            for name in ("latest", "best", "plots"):
+                shutil.rmtree(self.out / name, ignore_errors=True)
+            (self.out / "metrics.jsonl").unlink(missing_ok=True)
+        if self.world > 1:
+            torch.distributed.barrier()
 
     # -- checkpoints ---------------------------------------------------------------
     def _eval_policy(self) -> FocusPoolPolicy:
@@ -183,6 +233,7 @@ class Trainer:
         return {
             "step": self.step,
             "epoch": self.step // self.order.batches_per_epoch(),
+            "world_size": self.world,
             "train_config": self.cfg.model_dump(mode="json"),
             "dataset_sha256": self.dataset.dataset_sha256,
             "image_hw": list(next(iter(self.dataset.image_hw.values()))),
@@ -191,27 +242,50 @@ class Trainer:
             "best_success": self.best_success,
         }
 
-    def save(self, name: str, evaluation: dict | None = None, with_state: bool = True) -> None:
+    def save_latest(self) -> None:
+        """Every rank must call this: each one's RNG state goes into the checkpoint."""
+        if self._saved_step == self.step:
+            return
+        rng = _rng_state(self.device)
+        if self.world > 1:
+            ranks: list[Any] = [None] * self.world
+            torch.distributed.all_gather_object(ranks, {k: v.cpu() for k, v in rng.items()})
+        else:
+            ranks = [rng]
+        self._saved_step = self.step
         if self.rank != 0:
             return
-        state = None
-        if with_state:
-            state = {
-                "model": self.policy.state_dict(),
-                "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(),
-                "step": self.step,
-                "best_success": -1.0 if self.best_success is None else self.best_success,
-                "rng": _rng_state(),
-            }
-        save_checkpoint(self.out / name, self._eval_policy(), self._meta(evaluation), state)
+        state = {
+            "model": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.step,
+            "best_success": -1.0 if self.best_success is None else self.best_success,
+            "rng": ranks,
+        }
+        save_checkpoint(self.out / "latest", self._eval_policy(), self._meta(), state)
+
+    def save_best(self, evaluation: dict | None) -> None:
+        if self.rank == 0:
+            save_checkpoint(self.out / "best", self._eval_policy(), self._meta(evaluation))
 
     def _resume(self) -> None:
         latest = self.out / "latest"
         meta = read_meta(latest)
         state = load_train_state(latest)
-        if meta["train_config"]["policy"] != self.cfg.policy.model_dump(mode="json"):
+        saved = meta["train_config"]
+        if saved["policy"] != self.cfg.policy.model_dump(mode="json"):
             raise ValueError(f"cannot resume {latest}: its policy config differs from this run's")
+        for key in _RESUME_FIXED:
+            if saved[key] != getattr(self.cfg, key):
+                raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has {getattr(self.cfg, key)}")
+        if meta["dataset_sha256"] != self.dataset.dataset_sha256:
+            raise ValueError(f"cannot resume {latest}: {self.cfg.data} is not the data set it was trained on (sha256 differs)")
+        if int(meta.get("world_size", 1)) != self.world:
+            raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this run has {self.world}")
+        changed = sorted(k for k, v in self.cfg.model_dump(mode="json").items() if saved.get(k) != v and k != "preset")
+        if changed and self.rank == 0:
+            print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
         self.policy.load_state_dict(state["model"])
         if self.ema is not None:
             from safetensors.torch import load_file
@@ -220,9 +294,16 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
+        self._saved_step = self.step
         best = float(state["best_success"])
+        # `best` may have been written after `latest` (an evaluation right before a crash).
+        try:
+            best = max(best, float(read_meta(self.out / "best").get("best_success") or -1.0))
+        except CheckpointError:
+            pass
         self.best_success = None if best < 0 else best
-        _set_rng_state(state["rng"])
+        rng = state["rng"]
+        _set_rng_state(rng[self.rank] if isinstance(rng, list) else rng, self.device)
         self._log({"event": "resumed", "step": self.step})
 
     # -- logging -------------------------------------------------------------------
@@ -242,6 +323,57 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             (self.out / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+        progress = None
+        if cfg.progress and self.rank == 0:
+            from tqdm import tqdm
+
+            progress = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True)
+        previous_handlers = self._catch_stop_signals()
+        try:
+            last = self._loop(stop_at, progress)
+        finally:
+            for sig, handler in previous_handlers.items():
+                signal.signal(sig, handler)
+            if progress is not None:
+                progress.close()
+        self.save_latest()
+        if self._stop_signal is not None:
+            self._log({"event": "interrupted", "step": self.step, "signal": self._stop_signal})
+            return {"step": self.step, **last, "best_success": self.best_success, "interrupted": True}
+        if self.rank == 0 and self.step >= self.total_steps:
+            if not (self.out / "best").exists():
+                self.save_best(None)
+            self._plot()
+        return {"step": self.step, **last, "best_success": self.best_success}
+
+    def _catch_stop_signals(self) -> dict[int, Any]:
+        """SIGINT/SIGTERM stop the run at the next step boundary with `latest` saved; a
+        second one aborts at once."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            if self._stop_signal is not None:
+                raise KeyboardInterrupt
+            self._stop_signal = signum
+            if self.rank == 0:
+                print(f"\nfocuspool-train: signal {signum}: saving {self.out / 'latest'} after this step "
+                      "(send it again to abort without saving)", file=sys.stderr)
+
+        return {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _should_stop(self) -> bool:
+        stop = self._stop_signal is not None
+        if self.world > 1:  # every rank must stop at the same step
+            flag = torch.tensor([float(stop)], device=self.device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            stop = bool(flag.item())
+            if stop and self._stop_signal is None:
+                self._stop_signal = -1  # stopped because another rank was signalled
+        return stop
+
+    def _loop(self, stop_at: int, progress: Any) -> dict[str, float]:
+        cfg = self.cfg
         per_epoch = self.order.batches_per_epoch()
         loader_kwargs: dict[str, Any] = {}
         if cfg.num_workers > 0:
@@ -249,11 +381,6 @@ class Trainer:
         autocast = (
             torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else contextlib.nullcontext()
         )
-        progress = None
-        if cfg.progress and self.rank == 0:
-            from tqdm import tqdm
-
-            progress = tqdm(total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True)
         samples_seen, wait_time, step_time, window_start = 0, 0.0, 0.0, time.perf_counter()
         last = {}
         while self.step < stop_at:
@@ -307,38 +434,47 @@ class Trainer:
                 if progress is not None:
                     progress.update(1)
                 if self.step % cfg.checkpoint_every_steps == 0:
-                    self.save("latest")
-                if self.step >= stop_at:
+                    self.save_latest()
+                if self.step >= stop_at or self._should_stop():
                     break
                 fetch_start = time.perf_counter()
+            if self._stop_signal is not None:
+                break
             if self.step % per_epoch == 0 or self.step >= self.total_steps:
                 self._end_of_epoch(-(-self.step // per_epoch))
-        if progress is not None:
-            progress.close()
-        self.save("latest")
-        if self.rank == 0 and self.step >= self.total_steps:
-            if not (self.out / "best").exists():
-                self.save("best", with_state=False)
-            self._plot()
-        return {"step": self.step, **last, "best_success": self.best_success}
+        return last
 
     def _end_of_epoch(self, epochs_done: int) -> None:
         every = self.cfg.eval.every_epochs
         finished = self.step >= self.total_steps
-        if self.rank != 0 or every == 0 or not (epochs_done % every == 0 or finished):
+        if every == 0 or not (epochs_done % every == 0 or finished):
             return
+        # Saved first: a simulator failure during the evaluation must not cost the training.
+        self.save_latest()
+        if self.rank == 0:
+            self._evaluate(epochs_done)
+        if self.world > 1:
+            torch.distributed.barrier()
+
+    def _evaluate(self, epochs_done: int) -> None:
         from .evaluate import evaluate_policy
 
         e = self.cfg.eval
-        result = evaluate_policy(
-            self._eval_policy(), e.task, e.robot, e.episodes, seed_start=e.seed_start, workers=e.workers, max_steps=e.max_steps
-        )
+        try:
+            result = evaluate_policy(
+                self._eval_policy(), e.task, e.robot, e.episodes, seed_start=e.seed_start, workers=e.workers,
+                max_steps=e.max_steps,
+            )
+        except Exception as exc:  # logged and survived: the next evaluation may work
+            print(f"focuspool-train: evaluation at epoch {epochs_done} failed: {exc!r}", file=sys.stderr)
+            self._log({"event": "eval_failed", "step": self.step, "epoch": epochs_done, "error": repr(exc)})
+            return
         summary = result.summary()
         self._log({"event": "eval", "step": self.step, "epoch": epochs_done, **summary})
         if self.best_success is None or summary["success_rate"] > self.best_success:
             self.best_success = summary["success_rate"]
-            self.save("best", evaluation=summary, with_state=False)
-        self.save("latest", evaluation=summary)
+            self.save_best(summary)
+        self._plot()
 
     def _plot(self) -> None:
         from .plots import plot_metrics
@@ -346,31 +482,10 @@ class Trainer:
         plot_metrics(self.out / "metrics.jsonl", self.out / "plots")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="focuspool-train",
-        description="Train a FocusPool (or baseline) diffusion policy on a demonstration HDF5 file.",
-    )
-    parser.add_argument("--data", help="demonstration file (robomimic layout), e.g. data/lift_panda.hdf5")
-    parser.add_argument("--out", help="run directory; checkpoints go to OUT/latest and OUT/best")
-    parser.add_argument("--preset", default="cpu", choices=["paper", "cpu", "smoke", "custom"],
-                        help="recipe to start from: the paper's, one sized for 2 CPU cores, or seconds-long for tests")
-    parser.add_argument("--config", help="YAML or JSON file of TrainConfig fields, applied over the preset")
-    parser.add_argument("--pooling", choices=["focuspool", "afa", "avgpool", "spatial_softmax", "rcp"],
-                        help="pooling method (policy.encoder.pooling.method)")
-    parser.add_argument("--stage", choices=["l1", "l2", "l3", "l4"], help="ResNet-18 stage read by the pooling")
-    parser.add_argument("--head", choices=["diffusion", "flow"], help="action head: DDPM/DDIM diffusion or flow matching")
-    parser.add_argument("--epochs", type=int, help="training epochs")
-    parser.add_argument("--batch-size", type=int, help="batch size per process")
-    parser.add_argument("--device", help="cpu, cuda or cuda:N (cuda trains in bfloat16 autocast)")
-    parser.add_argument("--workers", type=int, help="DataLoader worker processes")
-    parser.add_argument("--seed", type=int, help="random seed (data order, crops, noise)")
-    parser.add_argument("--pretrained", help="local torchvision resnet18 state-dict file for the backbones")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/latest (model, EMA, optimiser, RNG)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override any config field, e.g. --set optim.lr=3e-4 --set eval.episodes=10")
-    args = parser.parse_args(argv)
-    overrides = [parse_override(s) for s in args.set]
+def _build_cli_config(args: argparse.Namespace) -> TrainConfig:
+    """Preset -> --config file -> direct flags -> --set. With --resume and neither --preset
+    nor --config, the starting point is the checkpoint's own config instead of a preset."""
+    overrides = [parse_override(text) for text in args.set]
     direct = {
         "data": args.data, "out": args.out, "epochs": args.epochs, "batch_size": args.batch_size,
         "device": args.device, "num_workers": args.workers, "seed": args.seed, "pretrained": args.pretrained,
@@ -380,18 +495,73 @@ def main(argv: list[str] | None = None) -> int:
         overrides.insert(0, {"policy": {"encoder": {"pooling": {"method": args.pooling}}}})
     if args.stage:
         overrides.insert(0, {"policy": {"encoder": {"stage": args.stage}}})
-    if args.head:
-        overrides.insert(0, {"policy": {"head": {"kind": args.head, "sampler": "flow" if args.head == "flow" else "ddim"}}})
+    if args.resume and args.preset is None and args.config is None:
+        if not args.out:
+            raise ValueError("--resume needs --out, the run directory to continue")
+        base = read_meta(Path(args.out) / "latest")["train_config"]
+    else:
+        file_preset = load_config_file(args.config).get("preset") if args.config else None
+        if args.preset and file_preset and args.preset != file_preset:
+            raise ValueError(f"--preset {args.preset} conflicts with 'preset: {file_preset}' in {args.config}")
+        base = preset_dict(args.preset or file_preset or "cpu", args.config)
+    cfg = config_from_dict(base, overrides)
+    if args.head and args.head != cfg.policy.head.kind:
+        # Switching the head kind needs a sampler of that kind; keeping the kind keeps the sampler.
+        sampler = "flow" if args.head == "flow" else "ddim"
+        cfg = config_from_dict(base, [{"policy": {"head": {"kind": args.head, "sampler": sampler}}}, *overrides])
+    return cfg
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="focuspool-train",
+        description="Train a FocusPool (or baseline) diffusion policy on a demonstration HDF5 file. "
+        "Settings come from a preset, then --config, then the flags below, then --set.",
+    )
+    parser.add_argument("--data", help="demonstration file (robomimic layout), e.g. data/lift_panda.hdf5")
+    parser.add_argument("--out", help="run directory; checkpoints go to OUT/latest and OUT/best")
+    parser.add_argument("--preset", choices=["paper", "cpu", "smoke", "custom"],
+                        help="recipe to start from: the paper's, one sized for 2 CPU cores (the default), "
+                             "or seconds-long for tests; 'custom' is the bare reference defaults")
+    parser.add_argument("--config", help="YAML or JSON file of TrainConfig fields, applied over the preset "
+                                         "(its own 'preset:' key picks the preset when --preset is not given)")
+    parser.add_argument("--pooling", choices=["focuspool", "afa", "avgpool", "spatial_softmax", "rcp"],
+                        help="pooling method (policy.encoder.pooling.method)")
+    parser.add_argument("--stage", choices=["l1", "l2", "l3", "l4"], help="ResNet-18 stage read by the pooling")
+    parser.add_argument("--head", choices=["diffusion", "flow"],
+                        help="action head: diffusion (DDPM training, DDPM/DDIM sampling) or flow matching")
+    parser.add_argument("--epochs", type=int, help="training epochs")
+    parser.add_argument("--batch-size", type=int, help="batch size per process")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (cuda trains in bfloat16 autocast)")
+    parser.add_argument("--workers", type=int, help="DataLoader worker processes")
+    parser.add_argument("--seed", type=int, help="random seed (data order, crops, noise)")
+    parser.add_argument("--pretrained", help="local torchvision resnet18 state-dict file for the backbones")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from OUT/latest (model, EMA, optimiser, scheduler, step, RNG); without "
+                             "--preset/--config the run's saved config is used, and the flags given override it")
+    parser.add_argument("--overwrite", action="store_true", help="delete the run already in OUT and start over")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any config field, e.g. --set optim.lr=3e-4 --set eval.episodes=10")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     try:
-        cfg = build_config(args.preset, args.config, overrides)
+        if args.resume and args.overwrite:
+            raise ValueError("--resume and --overwrite contradict each other")
+        cfg = _build_cli_config(args)
         if not Path(cfg.data).is_file():
             raise FileNotFoundError(f"data file not found: {cfg.data} (collect one with focuspool-collect)")
-        trainer = Trainer(cfg, resume=args.resume)
+        trainer = Trainer(cfg, resume=args.resume, overwrite=args.overwrite)
     except Exception as exc:
         print(f"focuspool-train: error: {exc}", file=sys.stderr)
         return 2
     result = trainer.fit()
     print(json.dumps(result))
+    if result.get("interrupted"):
+        print(f"focuspool-train: stopped at step {result['step']}; continue with --resume --out {cfg.out}", file=sys.stderr)
+        return 130
     return 0
 
 
