@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from model.config import HeadConfig, PolicyConfig
 from model.policy import FocusPoolPolicy
@@ -71,3 +72,9 @@ def test_eval_cli_refuses_a_sampler_that_does_not_fit_the_head(tmp_path, capsys)
     ckpt = save_checkpoint(tmp_path / "best", _tiny_policy(), {"step": 1})
     assert main(["--ckpt", str(ckpt), "--sampler", "flow"]) == 2
     assert "does not fit a diffusion head" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_a_simulator_that_cannot_start_fails_the_evaluation_instead_of_hanging(tmp_path):
+    with pytest.raises(Exception, match="no_such_task"):
+        evaluate_policy(_tiny_policy(), "no_such_task", "Panda", episodes=2, workers=2, max_steps=2)

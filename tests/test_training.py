@@ -111,11 +111,19 @@ def test_corrupt_or_truncated_checkpoint_is_refused(demo_file, tmp_path):
         load_policy(ckpt)
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def test_ddp_two_gloo_processes_run_two_steps(demo_file, tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [
-        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29531",
+        sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_port()),
         "-m", "training.train", "--preset", "smoke", "--data", str(demo_file), "--out", str(out),
         "--set", "max_steps=2", "--batch-size", "4",
     ]
@@ -180,13 +188,17 @@ def test_a_checkpoint_moved_aside_by_a_dead_save_is_recovered(tmp_path):
 
     ckpt = save_checkpoint(tmp_path / "latest", FocusPoolPolicy(build_config("smoke").policy), {"step": 4})
     # The writer died after moving `latest` aside and before renaming the new one in;
-    # it also left a half-built temporary directory.
-    ckpt.rename(tmp_path / ".latest.old-999")
-    (tmp_path / ".latest.tmp-998").mkdir()
+    # an earlier death left a half-built temporary directory.
+    ckpt.rename(tmp_path / ".latest.old-999-abcd")
+    (tmp_path / ".latest.tmp-998-ef01").mkdir()
+    # Readers fall back to the aside copy without renaming it.
     assert read_meta(tmp_path / "latest")["step"] == 4
-    assert not (tmp_path / ".latest.old-999").exists()
+    assert load_policy(tmp_path / "latest")[1]["step"] == 4
+    assert (tmp_path / ".latest.old-999-abcd").is_dir() and not (tmp_path / "latest").exists()
+    # The next save (the writer) puts it back first, then replaces it and sweeps the leftovers.
     save_checkpoint(tmp_path / "latest", load_policy(tmp_path / "latest")[0], {"step": 5})
-    assert not (tmp_path / ".latest.tmp-998").exists() and read_meta(tmp_path / "latest")["step"] == 5
+    assert read_meta(tmp_path / "latest")["step"] == 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latest"]
 
 
 def test_a_failing_evaluation_is_logged_and_training_goes_on(demo_file, tmp_path):
@@ -205,12 +217,17 @@ def test_sigterm_saves_latest_and_the_run_resumes_from_its_own_config(demo_file,
            "--set", "max_steps=400", "--set", "checkpoint_every_steps=1000", "--set", "epochs=100"]
     proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = out / "metrics.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and not (log.exists() and log.read_text().count('"loss"') >= 3):
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    try:
+        log = out / "metrics.jsonl"
+        deadline = time.time() + 240
+        while not (log.exists() and log.read_text().count('"loss"') >= 3):
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            assert time.time() < deadline, "the run logged no steps in 240 s"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
     assert proc.returncode == 130, err[-2000:]
     stopped = read_meta(out / "latest")["step"]
     assert 3 <= stopped < 400  # saved at the signal, not at a checkpoint interval (every 1000)
@@ -220,3 +237,35 @@ def test_sigterm_saves_latest_and_the_run_resumes_from_its_own_config(demo_file,
     assert resumed.step == stopped and resumed.cfg.preset == "smoke" and resumed.cfg.epochs == 100
     resumed.fit()
     assert read_meta(out / "latest")["step"] == stopped + 2
+
+
+def _one_batch_per_epoch(demo_file, out, **extra):
+    """Epoch == step, with a 2-step simulator evaluation after every one."""
+    windows = len(Trainer(smoke_cfg(demo_file, out / "probe")).dataset)
+    return smoke_cfg(demo_file, out, batch_size=windows, epochs=3, **{"eval.every_epochs": 1, "eval.episodes": 1,
+                                                                      "eval.max_steps": 2, **extra})
+
+
+def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unchanged(demo_file, tmp_path):
+    straight = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "a", max_steps=3))
+    straight.fit()
+    stopped = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3))
+    stopped._signal = signal.SIGTERM  # as if the handler had run during step 1
+    assert stopped.fit()["interrupted"] and read_meta(tmp_path / "b/latest")["step"] == 1
+    assert not [r for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
+    resumed = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3), resume=True)
+    resumed.fit()
+    evals = [r["step"] for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
+    assert evals == [1, 2, 3]  # the evaluation the stop skipped ran first
+    # A run that ended right after an evaluation (its `latest` saved just before it) and
+    # resumed: the evaluation drew sampling noise, which must not have moved the training RNG.
+    after_eval = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "c", max_steps=3))
+    after_eval.fit(until_step=1)
+    assert [r["step"] for r in read_metrics(tmp_path / "c/metrics.jsonl") if r.get("event") == "eval"] == [1]
+    after_eval = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "c", max_steps=3), resume=True)
+    after_eval.fit()
+    a = _params(straight.policy)
+    for other in (resumed, after_eval):
+        b = _params(other.policy)
+        for k in a:
+            assert torch.allclose(a[k], b[k], atol=1e-6), k

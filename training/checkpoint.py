@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -59,12 +60,14 @@ def save_checkpoint(
     meta: dict[str, Any],
     train_state: dict[str, Any] | None = None,
 ) -> Path:
+    """Only one process writes a given checkpoint (rank 0 of a run)."""
     directory = Path(directory)
-    # Leftovers of a writer that died mid-save (any process) are never a checkpoint.
-    for stale in directory.parent.glob(f".{directory.name}.tmp-*"):
-        shutil.rmtree(stale, ignore_errors=True)
     recover_checkpoint(directory)
-    tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
+    # Leftovers of a writer that died mid-save are never the checkpoint.
+    for stale in [*directory.parent.glob(f".{directory.name}.tmp-*"), *directory.parent.glob(f".{directory.name}.old-*")]:
+        shutil.rmtree(stale, ignore_errors=True)
+    suffix = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = directory.with_name(f".{directory.name}.tmp-{suffix}")
     tmp.mkdir(parents=True)
     weights = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
     save_file(weights, tmp / POLICY_FILE)
@@ -82,8 +85,9 @@ def save_checkpoint(
     for name in [*files, META_FILE]:
         _fsync(tmp / name)
     # Swap in: move the old checkpoint aside, then rename the new one into place. A crash
-    # between the two renames leaves only the aside copy, which recover_checkpoint puts back.
-    old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
+    # between the two renames leaves only the aside copy: readers fall back to it and the
+    # next save puts it back first.
+    old = directory.with_name(f".{directory.name}.old-{suffix}")
     if directory.exists():
         directory.rename(old)
     tmp.rename(directory)
@@ -92,24 +96,33 @@ def save_checkpoint(
     return directory
 
 
-def recover_checkpoint(directory: str | Path) -> None:
-    """If a save died between moving the old checkpoint aside and renaming the new one in,
-    put the newest whole aside copy back under its name."""
+def _aside_copy(directory: Path) -> Path | None:
+    """The newest whole copy that a save moved aside, when the checkpoint itself is gone."""
+    candidates = sorted(directory.parent.glob(f".{directory.name}.old-*"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for aside in candidates:
+        if (aside / META_FILE).is_file():
+            return aside
+    return None
+
+
+def resolve_checkpoint(directory: str | Path) -> Path:
+    """Where to read a checkpoint from: itself, or, if a save died between its two renames,
+    the copy it moved aside. Reading never renames anything (several readers may race)."""
     directory = Path(directory)
     if directory.exists():
-        return
-    for aside in sorted(directory.parent.glob(f".{directory.name}.old-*"), key=lambda p: p.stat().st_mtime, reverse=True):
-        try:
-            read_meta(aside)
-        except CheckpointError:
-            continue
+        return directory
+    return _aside_copy(directory) or directory
+
+
+def recover_checkpoint(directory: str | Path) -> None:
+    """For the writer: put an aside copy back under the checkpoint's name."""
+    directory = Path(directory)
+    if not directory.exists() and (aside := _aside_copy(directory)) is not None:
         aside.rename(directory)
-        return
 
 
 def read_meta(directory: str | Path) -> dict[str, Any]:
-    directory = Path(directory)
-    recover_checkpoint(directory)
+    directory = resolve_checkpoint(directory)
     meta_path = directory / META_FILE
     if not meta_path.is_file():
         raise CheckpointError(f"{directory} is not a checkpoint: {META_FILE} is missing")
@@ -128,9 +141,10 @@ def read_meta(directory: str | Path) -> dict[str, Any]:
 
 def load_policy(directory: str | Path) -> tuple[FocusPoolPolicy, dict[str, Any]]:
     """The EMA policy of a checkpoint, in eval mode, and its metadata."""
+    directory = resolve_checkpoint(directory)
     meta = read_meta(directory)
     policy = FocusPoolPolicy(PolicyConfig.model_validate(meta["policy_config"]))
-    weights = load_file(str(Path(directory) / POLICY_FILE))
+    weights = load_file(str(directory / POLICY_FILE))
     missing, unexpected = policy.load_state_dict(weights, strict=False)
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {directory} does not fit its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
@@ -138,8 +152,9 @@ def load_policy(directory: str | Path) -> tuple[FocusPoolPolicy, dict[str, Any]]
 
 
 def load_train_state(directory: str | Path) -> dict[str, Any]:
+    directory = resolve_checkpoint(directory)
     read_meta(directory)
-    path = Path(directory) / STATE_FILE
+    path = directory / STATE_FILE
     if not path.is_file():
         raise CheckpointError(f"checkpoint {directory} has no training state to resume from")
     return torch.load(path, map_location="cpu", weights_only=True)

@@ -136,11 +136,15 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     return loaded or {}
 
 
-def config_from_dict(base: dict[str, Any], overrides: list[dict[str, Any]] | None = None) -> TrainConfig:
+def merge_overrides(base: dict[str, Any], overrides: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     data = dict(base)
     for o in overrides or []:
         data = _merge(data, o)
-    return TrainConfig.model_validate(data)
+    return data
+
+
+def config_from_dict(base: dict[str, Any], overrides: list[dict[str, Any]] | None = None) -> TrainConfig:
+    return TrainConfig.model_validate(merge_overrides(base, overrides))
 
 
 def preset_dict(preset: str = "custom", file: str | Path | None = None) -> dict[str, Any]:

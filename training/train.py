@@ -24,8 +24,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from model.policy import FocusPoolPolicy
 
-from .checkpoint import CheckpointError, load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig, config_from_dict, load_config_file, parse_override, preset_dict
+from .checkpoint import CheckpointError, load_train_state, read_meta, resolve_checkpoint, save_checkpoint
+from .config import TrainConfig, config_from_dict, load_config_file, merge_overrides, parse_override, preset_dict
 from .data.dataset import DemoDataset
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
@@ -121,6 +121,12 @@ def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
+def _ignore_sigint(_worker_id: int) -> None:
+    """DataLoader workers: Ctrl-C reaches the whole process group, and the main process,
+    not its workers, decides when to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _to_device(batch: Any, device: torch.device) -> Any:
     if isinstance(batch, dict):
         return {k: _to_device(v, device) for k, v in batch.items()}
@@ -134,6 +140,16 @@ _COLLECTIVE_TIMEOUT = timedelta(hours=4)
 # What a resumed run must share with the run that wrote the checkpoint: these fix the data
 # order, the crops and the step <-> epoch mapping.
 _RESUME_FIXED = ("seed", "batch_size")
+
+
+_RUN_ARTIFACTS = ("latest", "best", "metrics.jsonl", "config.json", "plots", "evals")
+
+
+def _run_artifacts(out: Path) -> list[Path]:
+    """What a run writes into its directory, half-finished checkpoint saves included."""
+    if not out.is_dir():
+        return []
+    return [p for p in out.iterdir() if p.name in _RUN_ARTIFACTS or p.name.startswith((".latest.", ".best."))]
 
 
 def _seed_all(seed: int) -> None:
@@ -203,25 +219,27 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg.optim.warmup_steps, self.total_steps))
         self.step = 0
         self._saved_step = -1
-        self._stop_signal: int | None = None
+        self._signal: int | None = None  # set by the handler, this process only
+        self._stopped = False  # all ranks agreed to stop at this step
+        self._pending_eval = -1  # an evaluation a stop skipped, run first on resume
         self.best_success: float | None = None
         if resume:
             self._resume()
 
     def _claim_out_dir(self, overwrite: bool) -> None:
-        """A fresh run must not mix its log and checkpoints with an earlier run's."""
-        held = [name for name in ("latest", "best", "metrics.jsonl") if (self.out / name).exists()]
-        if not held:
-            return
-        if not overwrite:
+        """A fresh run must not mix its log, checkpoints or evaluations with an earlier run's.
+        Only what a run writes is considered (and deleted with --overwrite); other files stay."""
+        held = sorted(p.name for p in _run_artifacts(self.out))
+        if self.world > 1:  # every rank has looked before rank 0 deletes anything
+            torch.distributed.barrier()
+        if held and not overwrite:
             raise FileExistsError(
                 f"{self.out} already holds a run ({', '.join(held)}); pass --resume to continue it "
                 "or --overwrite to delete it and start over"
             )
-        if self.rank == 0:
-            for name in ("latest", "best", "plots"):
-                shutil.rmtree(self.out / name, ignore_errors=True)
-            (self.out / "metrics.jsonl").unlink(missing_ok=True)
+        if held and self.rank == 0:
+            for path in _run_artifacts(self.out):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
         if self.world > 1:
             torch.distributed.barrier()
 
@@ -262,6 +280,7 @@ class Trainer:
             "step": self.step,
             "best_success": -1.0 if self.best_success is None else self.best_success,
             "rng": ranks,
+            "pending_eval": self._pending_eval,
         }
         save_checkpoint(self.out / "latest", self._eval_policy(), self._meta(), state)
 
@@ -290,7 +309,7 @@ class Trainer:
         if self.ema is not None:
             from safetensors.torch import load_file
 
-            self.ema.model.load_state_dict(load_file(str(latest / "policy.safetensors")))
+            self.ema.model.load_state_dict(load_file(str(resolve_checkpoint(latest) / "policy.safetensors")))
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
@@ -298,10 +317,13 @@ class Trainer:
         best = float(state["best_success"])
         # `best` may have been written after `latest` (an evaluation right before a crash).
         try:
-            best = max(best, float(read_meta(self.out / "best").get("best_success") or -1.0))
+            saved_best = read_meta(self.out / "best").get("best_success")
+            if saved_best is not None:
+                best = max(best, float(saved_best))
         except CheckpointError:
             pass
         self.best_success = None if best < 0 else best
+        self._pending_eval = int(state.get("pending_eval", -1))
         rng = state["rng"]
         _set_rng_state(rng[self.rank] if isinstance(rng, list) else rng, self.device)
         self._log({"event": "resumed", "step": self.step})
@@ -337,8 +359,8 @@ class Trainer:
             if progress is not None:
                 progress.close()
         self.save_latest()
-        if self._stop_signal is not None:
-            self._log({"event": "interrupted", "step": self.step, "signal": self._stop_signal})
+        if self._stopped:
+            self._log({"event": "interrupted", "step": self.step, "signal": self._signal})
             return {"step": self.step, **last, "best_success": self.best_success, "interrupted": True}
         if self.rank == 0 and self.step >= self.total_steps:
             if not (self.out / "best").exists():
@@ -347,30 +369,32 @@ class Trainer:
         return {"step": self.step, **last, "best_success": self.best_success}
 
     def _catch_stop_signals(self) -> dict[int, Any]:
-        """SIGINT/SIGTERM stop the run at the next step boundary with `latest` saved; a
-        second one aborts at once."""
+        """SIGINT/SIGTERM stop the run at the next step boundary (after an evaluation in
+        progress) with `latest` saved; a second one aborts at once."""
         if threading.current_thread() is not threading.main_thread():
             return {}
 
         def on_signal(signum: int, _frame: Any) -> None:
-            if self._stop_signal is not None:
+            if self._signal is not None:
                 raise KeyboardInterrupt
-            self._stop_signal = signum
-            if self.rank == 0:
-                print(f"\nfocuspool-train: signal {signum}: saving {self.out / 'latest'} after this step "
-                      "(send it again to abort without saving)", file=sys.stderr)
+            self._signal = signum
+            if self.rank == 0:  # os.write: print() may be interrupted mid-write by this very signal
+                os.write(2, f"\nfocuspool-train: signal {signum}: saving {self.out / 'latest'} after this step "
+                            "(send it again to abort without saving)\n".encode())
 
         return {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _should_stop(self) -> bool:
-        stop = self._stop_signal is not None
-        if self.world > 1:  # every rank must stop at the same step
+        stop = self._signal is not None
+        if self.world > 1:  # every rank must stop at the same step, whichever was signalled
             flag = torch.tensor([float(stop)], device=self.device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             stop = bool(flag.item())
-            if stop and self._stop_signal is None:
-                self._stop_signal = -1  # stopped because another rank was signalled
         return stop
+
+    def _eval_due(self, epochs_done: int) -> bool:
+        every = self.cfg.eval.every_epochs
+        return every > 0 and (epochs_done % every == 0 or self.step >= self.total_steps)
 
     def _loop(self, stop_at: int, progress: Any) -> dict[str, float]:
         cfg = self.cfg
@@ -381,6 +405,9 @@ class Trainer:
         autocast = (
             torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else contextlib.nullcontext()
         )
+        if self._pending_eval >= 0:
+            epochs_done, self._pending_eval = self._pending_eval, -1
+            self._end_of_epoch(epochs_done)
         samples_seen, wait_time, step_time, window_start = 0, 0.0, 0.0, time.perf_counter()
         last = {}
         while self.step < stop_at:
@@ -395,6 +422,7 @@ class Trainer:
                 # Its own generator: the loader must not draw from the global RNG, or a
                 # run resumed mid-epoch would drift from an uninterrupted one.
                 generator=torch.Generator().manual_seed(cfg.seed),
+                worker_init_fn=_ignore_sigint if cfg.num_workers > 0 else None,
                 **loader_kwargs,
             )
             self.model.train()
@@ -435,19 +463,24 @@ class Trainer:
                     progress.update(1)
                 if self.step % cfg.checkpoint_every_steps == 0:
                     self.save_latest()
-                if self.step >= stop_at or self._should_stop():
+                if self.step >= stop_at:
+                    break
+                if self._should_stop():
+                    self._stopped = True
                     break
                 fetch_start = time.perf_counter()
-            if self._stop_signal is not None:
+            epochs_done = -(-self.step // per_epoch)
+            closes_epoch = self.step % per_epoch == 0 or self.step >= self.total_steps
+            if self._stopped:
+                if closes_epoch and self._eval_due(epochs_done):
+                    self._pending_eval = epochs_done
                 break
-            if self.step % per_epoch == 0 or self.step >= self.total_steps:
-                self._end_of_epoch(-(-self.step // per_epoch))
+            if closes_epoch:
+                self._end_of_epoch(epochs_done)
         return last
 
     def _end_of_epoch(self, epochs_done: int) -> None:
-        every = self.cfg.eval.every_epochs
-        finished = self.step >= self.total_steps
-        if every == 0 or not (epochs_done % every == 0 or finished):
+        if not self._eval_due(epochs_done):
             return
         # Saved first: a simulator failure during the evaluation must not cost the training.
         self.save_latest()
@@ -460,6 +493,9 @@ class Trainer:
         from .evaluate import evaluate_policy
 
         e = self.cfg.eval
+        # Sampling noise in the evaluation must not move the training RNG: `latest` was saved
+        # before it, and a run resumed from there must continue exactly as this one does.
+        rng = _rng_state(self.device)
         try:
             result = evaluate_policy(
                 self._eval_policy(), e.task, e.robot, e.episodes, seed_start=e.seed_start, workers=e.workers,
@@ -469,6 +505,8 @@ class Trainer:
             print(f"focuspool-train: evaluation at epoch {epochs_done} failed: {exc!r}", file=sys.stderr)
             self._log({"event": "eval_failed", "step": self.step, "epoch": epochs_done, "error": repr(exc)})
             return
+        finally:
+            _set_rng_state(rng, self.device)
         summary = result.summary()
         self._log({"event": "eval", "step": self.step, "epoch": epochs_done, **summary})
         if self.best_success is None or summary["success_rate"] > self.best_success:
@@ -504,12 +542,12 @@ def _build_cli_config(args: argparse.Namespace) -> TrainConfig:
         if args.preset and file_preset and args.preset != file_preset:
             raise ValueError(f"--preset {args.preset} conflicts with 'preset: {file_preset}' in {args.config}")
         base = preset_dict(args.preset or file_preset or "cpu", args.config)
-    cfg = config_from_dict(base, overrides)
-    if args.head and args.head != cfg.policy.head.kind:
+    kind = merge_overrides(base, overrides).get("policy", {}).get("head", {}).get("kind", "diffusion")
+    if args.head and args.head != kind:
         # Switching the head kind needs a sampler of that kind; keeping the kind keeps the sampler.
         sampler = "flow" if args.head == "flow" else "ddim"
-        cfg = config_from_dict(base, [{"policy": {"head": {"kind": args.head, "sampler": sampler}}}, *overrides])
-    return cfg
+        overrides.insert(0, {"policy": {"head": {"kind": args.head, "sampler": sampler}}})
+    return config_from_dict(base, overrides)
 
 
 def _parser() -> argparse.ArgumentParser:
