@@ -249,11 +249,12 @@ def _one_batch_per_epoch(demo_file, out, **extra):
 def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unchanged(demo_file, tmp_path):
     straight = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "a", max_steps=3))
     straight.fit()
-    stopped = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3))
+    # Step 1 is also a checkpoint step: the stop must rewrite `latest` with the evaluation pending.
+    stopped = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1))
     stopped._signal = signal.SIGTERM  # as if the handler had run during step 1
     assert stopped.fit()["interrupted"] and read_meta(tmp_path / "b/latest")["step"] == 1
     assert not [r for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
-    resumed = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3), resume=True)
+    resumed = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1), resume=True)
     resumed.fit()
     evals = [r["step"] for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
     assert evals == [1, 2, 3]  # the evaluation the stop skipped ran first

@@ -6,8 +6,9 @@ import argparse
 import json
 import math
 import multiprocessing as mp
-import signal
+import os
 import sys
+import traceback
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -157,23 +158,24 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(cfg_json: dict, weights: dict, task: str, robot: str) -> None:
-    # Ctrl-C reaches the whole process group; the parent stops the pool.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Out of the parent's process group: Ctrl-C or a group SIGTERM would kill a worker
+    # mid-episode and leave the pool waiting for its result. The parent stops the pool.
+    os.setpgid(0, 0)
     torch.set_num_threads(1)
     try:
         policy = FocusPoolPolicy(PolicyConfig.model_validate(cfg_json))
         policy.load_state_dict(weights)
         _WORKER["runner"] = TorchPolicyRunner(policy)
         _WORKER["env"] = make_env(task, robot, render=True)  # lives as long as the worker
-    except Exception as exc:
-        # Raised from the initializer, the pool would start a new worker forever; the
-        # first episode reports it instead.
-        _WORKER["error"] = exc
+    except Exception:
+        # Raised from the initializer, the pool would start a new worker forever; the first
+        # episode reports it instead, as text, since not every exception survives pickling.
+        _WORKER["error"] = traceback.format_exc()
 
 
 def _worker_episode(job: tuple[int, int | None, str | None]) -> EpisodeResult:
     if "error" in _WORKER:
-        raise _WORKER["error"]
+        raise RuntimeError(f"simulator worker failed to start:\n{_WORKER['error']}")
     seed, max_steps, video = job
     return run_episode(_WORKER["runner"], _WORKER["env"], seed, max_steps, video)
 

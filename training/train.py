@@ -121,10 +121,10 @@ def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
-def _ignore_sigint(_worker_id: int) -> None:
-    """DataLoader workers: Ctrl-C reaches the whole process group, and the main process,
-    not its workers, decides when to stop."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _own_process_group(_worker_id: int) -> None:
+    """DataLoader workers leave the process group: Ctrl-C, and a SIGTERM sent to the group
+    (timeout, a batch scheduler), must reach only the main process, which stops the run."""
+    os.setpgid(0, 0)
 
 
 def _to_device(batch: Any, device: torch.device) -> Any:
@@ -228,20 +228,26 @@ class Trainer:
 
     def _claim_out_dir(self, overwrite: bool) -> None:
         """A fresh run must not mix its log, checkpoints or evaluations with an earlier run's.
-        Only what a run writes is considered (and deleted with --overwrite); other files stay."""
-        held = sorted(p.name for p in _run_artifacts(self.out))
-        if self.world > 1:  # every rank has looked before rank 0 deletes anything
-            torch.distributed.barrier()
-        if held and not overwrite:
-            raise FileExistsError(
-                f"{self.out} already holds a run ({', '.join(held)}); pass --resume to continue it "
-                "or --overwrite to delete it and start over"
-            )
-        if held and self.rank == 0:
-            for path in _run_artifacts(self.out):
-                shutil.rmtree(path) if path.is_dir() else path.unlink()
+        Only what a run writes is considered (and deleted with --overwrite); other files stay.
+        Rank 0 decides and tells the others, so that no rank waits on one that failed."""
+        verdict: list[str | None] = [None]
+        if self.rank == 0:
+            held = _run_artifacts(self.out)
+            if held and not overwrite:
+                verdict[0] = (
+                    f"{self.out} already holds a run ({', '.join(sorted(p.name for p in held))}); "
+                    "pass --resume to continue it or --overwrite to delete it and start over"
+                )
+            for path in held if overwrite else []:
+                try:
+                    shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+                except OSError as exc:
+                    verdict[0] = f"--overwrite could not delete {path}: {exc}"
+                    break
         if self.world > 1:
-            torch.distributed.barrier()
+            torch.distributed.broadcast_object_list(verdict, src=0)
+        if verdict[0] is not None:
+            raise FileExistsError(verdict[0])
 
     # -- checkpoints ---------------------------------------------------------------
     def _eval_policy(self) -> FocusPoolPolicy:
@@ -360,7 +366,8 @@ class Trainer:
                 progress.close()
         self.save_latest()
         if self._stopped:
-            self._log({"event": "interrupted", "step": self.step, "signal": self._signal})
+            # signal -1: another rank was signalled
+            self._log({"event": "interrupted", "step": self.step, "signal": -1 if self._signal is None else self._signal})
             return {"step": self.step, **last, "best_success": self.best_success, "interrupted": True}
         if self.rank == 0 and self.step >= self.total_steps:
             if not (self.out / "best").exists():
@@ -408,6 +415,9 @@ class Trainer:
         if self._pending_eval >= 0:
             epochs_done, self._pending_eval = self._pending_eval, -1
             self._end_of_epoch(epochs_done)
+            if self._should_stop():
+                self._stopped = True
+                return {}
         samples_seen, wait_time, step_time, window_start = 0, 0.0, 0.0, time.perf_counter()
         last = {}
         while self.step < stop_at:
@@ -422,7 +432,7 @@ class Trainer:
                 # Its own generator: the loader must not draw from the global RNG, or a
                 # run resumed mid-epoch would drift from an uninterrupted one.
                 generator=torch.Generator().manual_seed(cfg.seed),
-                worker_init_fn=_ignore_sigint if cfg.num_workers > 0 else None,
+                worker_init_fn=_own_process_group if cfg.num_workers > 0 else None,
                 **loader_kwargs,
             )
             self.model.train()
@@ -474,9 +484,13 @@ class Trainer:
             if self._stopped:
                 if closes_epoch and self._eval_due(epochs_done):
                     self._pending_eval = epochs_done
+                    self._saved_step = -1  # `latest` may hold this step already, without the pending evaluation
                 break
             if closes_epoch:
                 self._end_of_epoch(epochs_done)
+                if self._should_stop():  # a signal during the evaluation
+                    self._stopped = True
+                    break
         return last
 
     def _end_of_epoch(self, epochs_done: int) -> None:
