@@ -144,11 +144,16 @@ def load_policy(directory: str | Path) -> tuple[FocusPoolPolicy, dict[str, Any]]
     directory = resolve_checkpoint(directory)
     meta = read_meta(directory)
     policy = FocusPoolPolicy(PolicyConfig.model_validate(meta["policy_config"]))
-    weights = load_file(str(directory / POLICY_FILE))
-    missing, unexpected = policy.load_state_dict(weights, strict=False)
+    missing, unexpected = policy.load_state_dict(load_policy_weights(directory), strict=False)
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {directory} does not fit its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
     return policy.eval(), meta
+
+
+def load_policy_weights(directory: str | Path) -> dict[str, torch.Tensor]:
+    """The EMA weights of a checkpoint, without building a policy (a resume loads them into
+    its own EMA model)."""
+    return load_file(str(resolve_checkpoint(directory) / POLICY_FILE))
 
 
 def load_train_state(directory: str | Path) -> dict[str, Any]:

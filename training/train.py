@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from model.policy import FocusPoolPolicy
 
-from .checkpoint import CheckpointError, load_train_state, read_meta, resolve_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
 from .config import TrainConfig, config_from_dict, load_config_file, merge_overrides, parse_override, preset_dict
 from .data.dataset import DemoDataset
 from .data.stats import stats_to_lists
@@ -291,8 +291,8 @@ class Trainer:
         save_checkpoint(self.out / "latest", self._eval_policy(), self._meta(), state)
 
     def save_best(self, evaluation: dict | None) -> None:
-        if self.rank == 0:
-            save_checkpoint(self.out / "best", self._eval_policy(), self._meta(evaluation))
+        """Rank 0 only (it alone evaluates)."""
+        save_checkpoint(self.out / "best", self._eval_policy(), self._meta(evaluation))
 
     def _resume(self) -> None:
         latest = self.out / "latest"
@@ -313,9 +313,7 @@ class Trainer:
             print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
         self.policy.load_state_dict(state["model"])
         if self.ema is not None:
-            from safetensors.torch import load_file
-
-            self.ema.model.load_state_dict(load_file(str(resolve_checkpoint(latest) / "policy.safetensors")))
+            self.ema.model.load_state_dict(load_policy_weights(latest))
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
