@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from training.sim.env import ROBOTS, TASKS, make_env  # noqa: E402
+from clients.sim.env import ROBOTS, TASKS, make_env  # noqa: E402
 from training.sim.experts import run_episode  # noqa: E402
 
 

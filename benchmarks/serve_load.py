@@ -138,8 +138,10 @@ def percentiles(values, ps=(50, 90, 99)) -> dict:
 
 
 def robot_main(a) -> int:
-    from service import protocol as P
-    from service.errors import ServiceError
+    from clients import protocol as P
+    from clients.errors import ServiceError
+    from clients.http_client import HttpPolicyClient
+    from clients.zenoh_client import ZenohPolicyClient
 
     rng = np.random.default_rng(abs(hash(a.robot_id)) % 2**32)
     frames = [{c: rng.integers(0, 256, (84, 84, 3), dtype=np.uint8) for c in ("agentview", "robot0_eye_in_hand")}
@@ -155,9 +157,9 @@ def robot_main(a) -> int:
         out.write(json.dumps(row) + "\n")
 
     if a.transport == "http":
-        client = P.HttpPolicyClient(a.http_url, token=TOKEN, timeout=REPLY_TIMEOUT_S)
+        client = HttpPolicyClient(a.http_url, token=TOKEN, timeout=REPLY_TIMEOUT_S)
     else:
-        client = P.ZenohPolicyClient([a.zenoh_endpoint], namespace="default", token=TOKEN, timeout=REPLY_TIMEOUT_S)
+        client = ZenohPolicyClient([a.zenoh_endpoint], namespace="default", token=TOKEN, timeout=REPLY_TIMEOUT_S)
     chunks: queue.Queue = queue.Queue()
     if a.mode == "stream":
         client.on_action(a.robot_id, lambda resp, err: chunks.put((resp, err)))
@@ -217,7 +219,7 @@ def wait_chunk(chunks: queue.Queue, frame_id: int, deadline: float):
 
 def die_mid_request(a, client, images, state) -> None:
     """Send a request and SIGKILL this process before the reply can arrive."""
-    from service import protocol as P
+    from clients import protocol as P
 
     req = P.ActRequest(a.robot_id, images, state, timestamp=time.time(), frame_id=10**6)
     if a.transport == "http":

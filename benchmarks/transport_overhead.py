@@ -28,7 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from serve_load import ServerProcess, make_bundle, percentiles  # noqa: E402
-from service import protocol as P  # noqa: E402
+from clients import protocol as P  # noqa: E402
+from clients.http_client import HttpPolicyClient  # noqa: E402
+from clients.zenoh_client import ZenohPolicyClient  # noqa: E402
 
 TARGETS_MS = {"zenoh": 1.0, "http": 3.0}
 
@@ -74,7 +76,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     results = {"ready_s": round(ready_s, 2), "bundle": str(bundle)}
     try:
-        z = P.ZenohPolicyClient([server.zenoh_endpoint], namespace="default", token="overhead-token")
+        z = ZenohPolicyClient([server.zenoh_endpoint], namespace="default", token="overhead-token")
         deadline = time.time() + 10
         while True:  # until the peer link and the queryable are up
             try:
@@ -85,9 +87,9 @@ def main(argv=None) -> int:
                     raise
         results["zenoh"] = measure(z, args.n, args.warmup, rng)
         z.close()
-        h = P.HttpPolicyClient(server.http_url, token="overhead-token")
+        h = HttpPolicyClient(server.http_url, token="overhead-token")
         results["http"] = measure(h, args.n, args.warmup, rng)
-        hj = P.HttpPolicyClient(server.http_url, token="overhead-token", fmt="json")
+        hj = HttpPolicyClient(server.http_url, token="overhead-token", fmt="json")
         results["http_json"] = measure(hj, max(50, args.n // 3), 10, rng)
         h.close()
         hj.close()

@@ -10,9 +10,11 @@ ENV PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1
 
 WORKDIR /src
-# Only what the server needs: the package metadata and service/ (its default bundle included).
+# Only what the server needs: the package metadata, service/ (its default bundle included)
+# and clients/, home of the wire codec, errors and rotations the server shares with robots.
 COPY pyproject.toml README.md ./
 COPY service ./service
+COPY clients ./clients
 # `pip install .` installs the base dependencies only; the train/xarm/dev extras (torch,
 # robosuite, ...) are never named. The second step proves that torch is absent.
 RUN pip install . \

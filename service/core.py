@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from .errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
+from clients.errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
 from .metrics import ServiceMetrics
-from .protocol import ActRequest, ActResponse
+from clients.protocol import ActRequest, ActResponse
 from .runtime import ActResult, Observation, PolicyRuntime
 
 log = logging.getLogger(__name__)

@@ -45,8 +45,9 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from .bundle import Bundle, Manifest, load_bundle
-from .errors import InvalidField
-from .rotation import action10_to_sim7
+from clients.errors import InvalidField
+from clients.protocol import crop_origin
+from clients.rotation import action10_to_sim7
 
 log = logging.getLogger(__name__)
 
@@ -279,7 +280,7 @@ class PolicyRuntime:
         if image.shape[:2] != (ih, iw):
             raise InvalidField(
                 f"camera {camera!r}: image must be {ih}x{iw} (H x W), got {image.shape[0]}x{image.shape[1]}", fld)
-        top, left = (ih - ch) // 2, (iw - cw) // 2
+        top, left = crop_origin((ih, iw), (ch, cw))
         crop = image[top:top + ch, left:left + cw]
         out = np.empty((3, ch, cw), np.float32)
         np.divide(crop.transpose(2, 0, 1), np.float32(255.0), out=out, dtype=np.float32)

@@ -28,11 +28,11 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from . import PROTOCOL_VERSION, __version__
-from . import protocol as P
+from clients import protocol as P
 from .bundle import BundleError
 from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
-from .errors import (BadRequest, InvalidField, NotReady, PayloadTooLarge, ServiceError, Timeout, Unauthorized,
+from clients.errors import (BadRequest, InvalidField, NotReady, PayloadTooLarge, ServiceError, Timeout, Unauthorized,
                      UnsupportedMediaType)
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime

@@ -21,9 +21,9 @@ import time
 from collections import OrderedDict
 from typing import Any, Callable
 
-from . import protocol as P
+from clients import protocol as P
 from .core import InferenceCore, Job
-from .errors import BadRequest, InvalidField, PayloadTooLarge, ServiceError, Superseded, Unauthorized
+from clients.errors import BadRequest, InvalidField, PayloadTooLarge, ServiceError, Superseded, Unauthorized
 
 log = logging.getLogger(__name__)
 

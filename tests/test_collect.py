@@ -138,7 +138,7 @@ def test_camera_geometry_puts_the_cube_on_its_pixels(collected):
     """World -> pixel with the stored K and E lands on the cube in the stored
     images. The cube's pixels come from a segmentation render of the stored MuJoCo
     state, which must reproduce the stored image, and agree with its red pixels."""
-    from training.sim.env import make_env_from_args
+    from clients.sim.env import make_env_from_args
 
     with h5py.File(collected["out"], "r") as f:
         env = make_env_from_args(f["data"].attrs["env_args"])

@@ -6,8 +6,9 @@ import pytest
 from model.config import HeadConfig, PolicyConfig
 from model.policy import FocusPoolPolicy
 from training.checkpoint import load_policy, save_checkpoint
-from training.evaluate import evaluate_policy, main, wilson_interval
-from training.visualize import overlay_attention
+from clients.stats import wilson_interval
+from training.evaluate import evaluate_policy, main
+from clients.sim.video import overlay_attention
 
 
 def test_wilson_interval_bounds():

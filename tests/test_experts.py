@@ -57,7 +57,7 @@ def test_expert_succeeds(runs, task, robot):
 def test_expert_actions_are_absolute_and_vary_between_episodes():
     """The expert's action is the 10-d absolute target (near the hand, gripper in
     [-1, 1], rot6d rows orthonormal), and two seeds give different motions."""
-    from training.sim.env import make_env
+    from clients.sim.env import make_env
     from training.sim.experts import make_expert
 
     env = make_env("lift", "Panda", render=False)
@@ -88,7 +88,7 @@ def test_expert_actions_are_absolute_and_vary_between_episodes():
 def test_episodes_do_not_depend_on_what_ran_before():
     """Same seed, same episode: after another episode in the same env, and in a
     fresh env (what makes a resumed collection equal an uninterrupted one)."""
-    from training.sim.env import make_env
+    from clients.sim.env import make_env
     from training.sim.experts import run_episode
 
     env, fresh = make_env("lift", "XArm7", render=False), make_env("lift", "XArm7", render=False)

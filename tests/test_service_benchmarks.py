@@ -32,3 +32,16 @@ def test_serve_load_runs(tmp_path):
         assert r["all_resumed"], (name, r["recovery_after_kill_s"])
     assert report["events"]["victim_http_exit"] == -9 and report["events"]["victim_zenoh_exit"] == -9
     assert proc.returncode == 0, proc.stdout[-2000:]
+
+
+def test_sim_client_benchmark_runs(tmp_path):
+    out = tmp_path / "sim.json"
+    proc = subprocess.run([sys.executable, "benchmarks/sim_client.py", "--episodes", "1", "--max-steps", "20",
+                           "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    runs = json.loads(out.read_text())["runs"]
+    assert len(runs) == 4 and "http, wall clock" in runs and "zenoh stream, wall clock" in runs
+    for name, s in runs.items():
+        ex = s["executor"]
+        assert s["failed_episodes"] == 0 and ex["chunks"] >= 2 and ex["round_trip_ms"]["p50"] > 0, name
+    assert "underruns/min" in proc.stdout

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from service.core import InferenceCore, ReloadError
-from service.errors import Overloaded, StaleRequest
-from service.protocol import ActRequest
+from clients.errors import Overloaded, StaleRequest
+from clients.protocol import ActRequest
 from service.runtime import PolicyRuntime
 from test_service_support import random_images, random_state, write_test_bundle
 

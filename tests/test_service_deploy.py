@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import yaml
 
-from service import protocol as P
+from clients import protocol as P
+from clients.http_client import HttpPolicyClient
 from service.config import DEFAULT_BUNDLE_DIR, SettingsError, load_settings
 from test_service_support import free_port, random_images, random_state, write_test_bundle
 
@@ -203,7 +204,7 @@ def test_dockerfile():
     assert hc and "/healthz" in text
     assert lines[-1] == 'ENTRYPOINT ["focuspool-serve"]'
     ignore = (DOCKER / "Dockerfile.dockerignore").read_text()
-    assert "!service/" in ignore
+    assert "!service/" in ignore and "!clients/" in ignore  # the server imports the wire codec from clients/
 
 
 def test_entry_command_serves_reloads_and_stops(tmp_path):
@@ -231,11 +232,11 @@ def test_entry_command_serves_reloads_and_stops(tmp_path):
             time.sleep(0.1)
         assert httpx.get(url + "/readyz").status_code == 200
         rng = np.random.default_rng(0)
-        c = P.HttpPolicyClient(url, token="entry-token")
+        c = HttpPolicyClient(url, token="entry-token")
         resp = c.act(P.ActRequest("entry", random_images(tb, rng), random_state(tb, rng)))
         assert resp.action.shape == (16, 10)
         with pytest.raises(Exception) as exc:
-            P.HttpPolicyClient(url).act(P.ActRequest("entry", random_images(tb, rng), random_state(tb, rng)))
+            HttpPolicyClient(url).act(P.ActRequest("entry", random_images(tb, rng), random_state(tb, rng)))
         assert getattr(exc.value, "code", None) == "unauthorized"
         # replace the bundle on disk, SIGHUP: the server reloads it
         write_test_bundle(tb.path, name="after_sighup")
@@ -271,7 +272,8 @@ def test_service_imports_no_torch():
         sys.meta_path.insert(0, Blocker())
         import service
         assert not [m for m in sys.modules if m.split(".")[0] in BLOCK]
-        from service import bundle, runtime, protocol, rotation, server, zenoh_transport, cli, config, core
+        from service import bundle, runtime, server, zenoh_transport, cli, config, core, local_policy
+        from clients import protocol, rotation, errors
         from service.config import load_settings
         srv = server.PolicyServer(load_settings({"bundle": sys.argv[1]}, config_file=None))
         srv.load()

@@ -9,7 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from service import protocol as P
+from clients import protocol as P
+from clients.http_client import HttpPolicyClient
 from test_service_support import RunningServer, random_images, random_state, write_test_bundle
 
 TOKEN = "s3cret-token-for-tests"
@@ -83,7 +84,7 @@ def test_json_request_returns_a_chunk(tb, client, rng):
 
 
 def test_python_client_helper(tb, srv, rng):
-    c = P.HttpPolicyClient(srv.url, token=TOKEN)
+    c = HttpPolicyClient(srv.url, token=TOKEN)
     try:
         for i in range(3):
             resp = c.act(P.ActRequest("helper", random_images(tb, rng), random_state(tb, rng), frame_id=i))

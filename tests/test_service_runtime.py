@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.errors import InvalidField
+from clients.errors import InvalidField
 from service.runtime import PolicyRuntime
 from test_service_support import random_images, random_state, write_test_bundle
 

@@ -383,6 +383,6 @@ def zenoh_peer(endpoint: str):
     """A robot-side Zenoh session: peer mode, connects to the server, multicast scouting off."""
     import zenoh
 
-    from service.protocol import zenoh_client_config
+    from clients.zenoh_client import zenoh_client_config
 
     return zenoh.open(zenoh_client_config([endpoint]))

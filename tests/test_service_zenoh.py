@@ -8,7 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from service import protocol as P
+from clients import protocol as P
+from clients.http_client import HttpPolicyClient
+from clients.zenoh_client import ZenohPolicyClient
 from test_service_support import RunningServer, random_images, random_state, write_test_bundle, zenoh_peer
 
 TOKEN = "zenoh-token-for-tests"
@@ -76,14 +78,14 @@ def test_query_returns_a_chunk(tb, session, rng):
 
 
 def test_client_helper_query(tb, srv, session, rng):
-    c = P.ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
+    c = ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
     for i in range(3):
         assert c.act(request(tb, rng, "helper", frame_id=i)).action.shape == (16, 10)
     assert c.model()["trained"] is False
 
 
 def test_stream_publishes_chunks_per_robot(tb, srv, session, rng):
-    c = P.ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
+    c = ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
     got = queue.Queue()
     c.on_action("arm7", lambda resp, err: got.put((resp, err)))
     time.sleep(0.3)  # subscriber declaration reaches the server
@@ -97,13 +99,13 @@ def test_stream_publishes_chunks_per_robot(tb, srv, session, rng):
         assert resp.history_started == (i == 0)
     assert rt.stats.encoder_frames - before == 5
     # the same id over HTTP continues the same history (one core for both transports)
-    h = P.HttpPolicyClient(srv.url, token=TOKEN)
+    h = HttpPolicyClient(srv.url, token=TOKEN)
     assert h.act(request(tb, rng, "arm7")).history_started is False
     h.close()
 
 
 def test_stream_errors_go_to_the_error_key(tb, srv, session, rng):
-    c = P.ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
+    c = ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
     got = queue.Queue()
     c.on_action("arm8", lambda resp, err: got.put((resp, err)))
     time.sleep(0.3)
@@ -116,7 +118,7 @@ def test_stream_errors_go_to_the_error_key(tb, srv, session, rng):
     resp, err = got.get(timeout=5)
     assert err is None and resp.action.shape == (16, 10)
     # wrong token in stream mode
-    P.ZenohPolicyClient(session=session, namespace=NS, token="nope").publish("arm8", request(tb, rng, None))
+    ZenohPolicyClient(session=session, namespace=NS, token="nope").publish("arm8", request(tb, rng, None))
     resp, err = got.get(timeout=5)
     assert err.code == "unauthorized"
     # a session_id that contradicts the key expression

@@ -10,7 +10,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from model import rotation  # noqa: E402
-from training.sim.env import (  # noqa: E402
+from clients.sim.env import (  # noqa: E402
     CAMERAS,
     TASKS,
     action10_to_raw7,

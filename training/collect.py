@@ -96,7 +96,7 @@ _WORKER_ENV = None
 def _init_worker(env_kwargs: dict) -> None:
     import torch
 
-    from training.sim.env import make_env
+    from clients.sim.env import make_env
 
     torch.set_num_threads(1)
     global _WORKER_ENV
@@ -247,7 +247,7 @@ class DemoWriter:
 
 # ---------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
-    from training.sim.env import ROBOTS, TASKS
+    from clients.sim.env import ROBOTS, TASKS
 
     p = argparse.ArgumentParser(
         prog="focuspool-collect",
@@ -272,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="render with robosuite's full quality (640x480 buffer, 4x MSAA, shadows) instead of the fast renderer")
     add("--image-size", type=int, default=84, help="camera image height and width in pixels (default 84)")
     add("--horizon", type=int, default=None,
-        help="episode step limit (default: the task's horizon in training.sim.env.DEFAULT_HORIZONS)")
+        help="episode step limit (default: the task's horizon in clients.sim.env.DEFAULT_HORIZONS)")
     add("--max-attempts", type=int, default=None,
         help="give up after this many episodes in this run (default: max(2 x episodes, episodes + 20))")
     add("--overwrite", action="store_true", help="replace an existing <out> or <out>.partial instead of refusing")
@@ -316,7 +316,7 @@ def _seeds_from(start: int) -> Iterator[int]:
 def collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from training.sim.env import canonical_robot, canonical_task, describe_env
+    from clients.sim.env import canonical_robot, canonical_task, describe_env
 
     task, robot = canonical_task(args.task), canonical_robot(args.robot)
     if args.episodes < 1:

@@ -1,2 +1,2 @@
-"""Simulation: the robosuite environment factory (``env``), the project's extra
-tasks (``tasks``) and the scripted experts (``experts``)."""
+"""The scripted experts (``experts``) that make demonstrations. The simulator they
+drive (environment factory, tasks, camera geometry) is ``clients.sim``."""

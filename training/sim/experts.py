@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from model import rotation
-from training.sim.env import SimEnv, make_env, pose_to_action10
+from clients.sim.env import SimEnv, make_env, pose_to_action10
 
 #: Grip-site orientation with the fingers pointing straight down at the robot's
 #: rest yaw (columns are the site axes in world coordinates). At yaw 0 both robots

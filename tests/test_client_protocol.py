@@ -7,8 +7,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from service import protocol as P
-from service.errors import BadRequest, InvalidField, ServiceError, UnsupportedVersion
+from clients import protocol as P
+from clients.errors import BadRequest, InvalidField, ServiceError, UnsupportedVersion
 
 
 def sample_request(**kw):

@@ -5,7 +5,8 @@ Control is robosuite's BASIC composite controller with the right arm's OSC set t
 absolute world-frame targets, so the 7-d robosuite action is
 ``pos (3) | axis-angle (3) | gripper (1)`` in the world frame. The policy speaks the
 project's 10-d action ``pos (3) | rot6d (6) | gripper (1)`` (docs/architecture.md);
-:meth:`SimEnv.step` converts with ``model.rotation``.
+:meth:`SimEnv.step` converts with ``clients.rotation`` (numpy: the simulator needs no
+torch, so a simulated robot runs with the client package and its ``sim`` extra).
 
 Observations are exactly the ``obs`` keys of the demonstration file. Images are
 rendered by this module (not by robosuite's camera observables) right after the
@@ -27,14 +28,13 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import robosuite  # noqa: E402
 import robosuite.macros as macros  # noqa: E402
-import torch  # noqa: E402
 from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from robosuite.models.grippers import XArm7Gripper  # noqa: E402
 from robosuite.utils import camera_utils  # noqa: E402
 from robosuite.utils import transform_utils as T  # noqa: E402
 
-from model import rotation  # noqa: E402
-from training.sim import tasks as _tasks  # noqa: E402,F401  (registers StackThree with robosuite)
+from clients import rotation  # noqa: E402
+from clients.sim import tasks as _tasks  # noqa: E402,F401  (registers StackThree with robosuite)
 
 # Upright images for anything that still uses robosuite's own camera observables
 # (e.g. the simulator client); this module flips its own renders explicitly.
@@ -110,41 +110,50 @@ def controller_config(robot: str) -> dict:
 
 
 # ------------------------------------------------------ action conversions
-def _as_tensor(x) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x, dtype=np.float64))
-
-
 def action10_to_raw7(action10) -> np.ndarray:
     """``pos | rot6d | gripper`` (..., 10) -> ``pos | axis-angle | gripper`` (..., 7)."""
-    a = _as_tensor(action10)
+    a = np.asarray(action10, dtype=np.float64)
     if a.shape[-1] != 10:
         raise ValueError(f"expected a 10-d action, got shape {tuple(a.shape)}")
-    axis_angle = rotation.rot6d_to_axis_angle(a[..., 3:9])
-    return torch.cat((a[..., :3], axis_angle, a[..., 9:10]), dim=-1).numpy()
+    return rotation.action10_to_sim7(a)
 
 
 def raw7_to_action10(raw7) -> np.ndarray:
     """``pos | axis-angle | gripper`` (..., 7) -> ``pos | rot6d | gripper`` (..., 10)."""
-    a = _as_tensor(raw7)
+    a = np.asarray(raw7, dtype=np.float64)
     if a.shape[-1] != 7:
         raise ValueError(f"expected a 7-d action, got shape {tuple(a.shape)}")
     rot6d = rotation.matrix_to_rot6d(rotation.axis_angle_to_matrix(a[..., 3:6]))
-    return torch.cat((a[..., :3], rot6d, a[..., 6:7]), dim=-1).numpy()
+    return np.concatenate((a[..., :3], rot6d, a[..., 6:7]), axis=-1)
 
 
 def pose_to_action10(pos, rot_matrix, gripper: float) -> np.ndarray:
     """Absolute world-frame target (position, 3x3 rotation, gripper -1..1) as a 10-d action."""
-    rot6d = rotation.matrix_to_rot6d(_as_tensor(rot_matrix)).numpy()
+    rot6d = rotation.matrix_to_rot6d(np.asarray(rot_matrix, dtype=np.float64))
     return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d, [float(gripper)]])
+
+
+#: The policy's state keys and sizes, in the order of the flat state vector; the
+#: exported bundles' manifests name the same keys (docs/architecture.md).
+STATE_KEYS: tuple[tuple[str, int], ...] = (("eef_pos", 3), ("eef_rot6d", 6), ("gripper", 1))
+
+
+def policy_state_dict(obs: dict) -> dict[str, np.ndarray]:
+    """The policy's state by key: ``eef_pos``, ``eef_rot6d`` (of the grip-site
+    quaternion) and ``gripper`` (the summed finger opening), float32."""
+    rot6d = rotation.quat_to_rot6d(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
+    gripper = np.abs(np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64)).sum(axis=-1, keepdims=True)
+    return {
+        "eef_pos": np.asarray(obs["robot0_eef_pos"], dtype=np.float64).astype(np.float32),
+        "eef_rot6d": rot6d.astype(np.float32),
+        "gripper": gripper.astype(np.float32),
+    }
 
 
 def policy_state(obs: dict) -> np.ndarray:
     """The policy's 10-d state: ``eef_pos | rot6d(eef_quat) | gripper`` as float32."""
-    rot6d = rotation.quat_to_rot6d(_as_tensor(obs["robot0_eef_quat"])).numpy()
-    gripper = np.abs(np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64)).sum(axis=-1, keepdims=True)
-    return np.concatenate([np.asarray(obs["robot0_eef_pos"], dtype=np.float64), rot6d, gripper], axis=-1).astype(
-        np.float32
-    )
+    parts = policy_state_dict(obs)
+    return np.concatenate([parts[k] for k, _ in STATE_KEYS], axis=-1)
 
 
 # ------------------------------------------------------------ XArm7 fix-up

@@ -55,3 +55,19 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) -
             path = path.with_suffix(".gif")
     imageio.mimwrite(path, list(frames), duration=1.0 / fps, loop=0)
     return path
+
+
+def attention_frame(images: dict[str, np.ndarray], attention: dict[str, np.ndarray],
+                    crop_hw: dict[str, tuple[int, int]], cameras: Sequence[str], scale: int = 3) -> np.ndarray:
+    """The cameras side by side, each with its attention (when there is one) drawn over
+    the centre crop the encoder read, upscaled ``scale`` times."""
+    from clients.protocol import crop_origin
+
+    panels = []
+    for cam in cameras:
+        img = images[cam]
+        if cam in attention and cam in crop_hw:
+            crop = crop_hw[cam]
+            img = overlay_attention(img, np.asarray(attention[cam]), crop_origin(img.shape[:2], crop), int(crop[0]))
+        panels.append(upscale(img, scale))
+    return np.concatenate(panels, axis=1)

@@ -1,36 +1,39 @@
-"""The wire protocol (docs/protocol.md), shared by the server and its clients.
+"""The wire protocol (docs/protocol.md): the one codec the server and its clients share.
 
 Bodies are msgpack (robots) or JSON (convenience): the same map, except that tensor
 bytes are msgpack ``bin`` in one and standard base64 strings in the other.
 
 Client side::
 
-    from service import protocol as P
+    from clients import protocol as P
     body = P.encode_request(P.ActRequest(session_id="robot-1", images=imgs, state=state), "msgpack")
     ... POST body to /v1/act with Content-Type: application/msgpack, or Zenoh-get it on
         P.act_key(ns) with attachment P.auth_attachment(token) ...
     resp = P.decode_response(reply_bytes, "msgpack")   # raises the server's ServiceError
     resp.action   # (horizon, 10) float32
 
-``HttpPolicyClient`` and ``ZenohPolicyClient`` wrap that for Python clients.
+``clients.http_client.HttpPolicyClient`` and ``clients.zenoh_client.ZenohPolicyClient``
+wrap that for Python clients; ``clients.remote`` turns them into policies.
+
+This module needs numpy and msgpack only (opencv for PNG/JPEG images, imported on
+use), so a robot computer installs it without the server's dependencies.
 """
 
 from __future__ import annotations
 
 import base64
-import dataclasses
 import json
 import re
-import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import msgpack
 import numpy as np
 
 from . import PROTOCOL_VERSION
-from .errors import BadRequest, InvalidField, ServiceError, Timeout, UnsupportedVersion, error_from_dict
+from .errors import BadRequest, InvalidField, ServiceError, UnsupportedVersion, error_from_dict
+
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
@@ -38,6 +41,12 @@ DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float
 SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 NAMESPACE_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 IMAGE_FORMATS = ("raw", "png", "jpeg")
+
+
+def crop_origin(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[int, int]:
+    """Top-left corner (row, col) of the centre crop ``crop_hw`` out of an ``image_hw``
+    frame, as the server and training cut it: ``((H - h) // 2, (W - w) // 2)``."""
+    return (int(image_hw[0]) - int(crop_hw[0])) // 2, (int(image_hw[1]) - int(crop_hw[1])) // 2
 
 
 def media_type(content_type: str | None) -> str | None:
@@ -404,183 +413,3 @@ def decode_response(body: bytes, fmt: str = "msgpack") -> ActResponse:
         model=obj.get("model", {}), timing=obj.get("timing", {}), encoded=obj.get("encoded", True),
         history_started=obj.get("history_started", False),
     )
-
-
-# ---------------------------------------------------------------------------------------
-# Python clients (standard library HTTP; zenoh)
-# ---------------------------------------------------------------------------------------
-
-
-class HttpPolicyClient:
-    """Keep-alive HTTP client on ``http.client`` (no extra dependency).
-
-    Not thread-safe: use one per thread / robot."""
-
-    def __init__(self, url: str, token: str | None = None, fmt: str = "msgpack", timeout: float = 5.0):
-        from urllib.parse import urlsplit
-
-        u = urlsplit(url)
-        if u.scheme not in ("http", "https"):
-            raise ValueError(f"unsupported URL {url!r}")
-        self.scheme, self.host, self.port = u.scheme, u.hostname, u.port or (443 if u.scheme == "https" else 80)
-        self.token, self.fmt, self.timeout = token, fmt, timeout
-        self._conn = None
-
-    def _connection(self):
-        import http.client
-
-        if self._conn is None:
-            cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
-            self._conn = cls(self.host, self.port, timeout=self.timeout)
-        return self._conn
-
-    def request(self, method: str, path: str, body: bytes | None = None, content_type: str | None = None,
-                retry: bool = True) -> tuple[int, str, bytes]:
-        headers = {}
-        if content_type:
-            headers["Content-Type"] = content_type
-        if self.token:
-            headers["Authorization"] = f"Bearer {self.token}"
-        try:
-            conn = self._connection()
-            conn.request(method, path, body=body, headers=headers)
-            r = conn.getresponse()
-            return r.status, r.getheader("Content-Type", ""), r.read()
-        except (ConnectionError, OSError) as exc:
-            self.close()
-            if retry and not isinstance(exc, TimeoutError):
-                return self.request(method, path, body, content_type, retry=False)
-            raise
-
-    def act(self, req: ActRequest) -> ActResponse:
-        ctype = MSGPACK if self.fmt == "msgpack" else JSON
-        status, rtype, data = self.request("POST", "/v1/act", encode_request(req, self.fmt), ctype)
-        fmt = media_type(rtype) or "json"
-        if status != 200:
-            raise decode_error(data, fmt)
-        return decode_response(data, fmt)
-
-    def model(self) -> dict:
-        status, _, data = self.request("GET", "/v1/model")
-        if status != 200:
-            raise decode_error(data, "json")
-        return json.loads(data)
-
-    def reset(self, session_id: str) -> dict:
-        status, _, data = self.request("POST", f"/v1/sessions/{session_id}/reset")
-        if status != 200:
-            raise decode_error(data, "json")
-        return json.loads(data)
-
-    def close(self) -> None:
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
-
-
-def zenoh_client_config(connect: list[str], mode: str = "peer", multicast_scouting: bool = False,
-                        listen: list[str] | None = None):
-    """A Zenoh config for a robot: peer mode, connecting to the server's endpoint(s),
-    listening nowhere, no multicast scouting. Peers reconnect by themselves when the
-    server restarts; the retry period here (0.2 s growing to 1 s) brings them back
-    within about a second of the server (Zenoh's default backoff took ~1.5 s longer)."""
-    import zenoh
-
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    cfg.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 1.5}")
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    return cfg
-
-
-class ZenohPolicyClient:
-    """Request/reply (``act``) and streaming (``publish`` + ``on_action``) over Zenoh."""
-
-    def __init__(self, connect: list[str] | None = None, namespace: str = "default", token: str | None = None,
-                 session=None, timeout: float = 5.0, config=None):
-        import zenoh
-
-        self._zenoh = zenoh
-        self.ns, self.token, self.timeout = namespace, token, timeout
-        self._own = session is None
-        self.session = session or zenoh.open(config or zenoh_client_config(connect or ["tcp/127.0.0.1:7447"]))
-        self._att = auth_attachment(token)
-        # A declared querier, no reply consolidation: the reply is handed over on arrival.
-        self._querier = self.session.declare_querier(
-            act_key(self.ns), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE,
-            priority=zenoh.Priority.REAL_TIME, express=True)
-        self._publishers: dict[str, Any] = {}
-        self._subs: list[Any] = []
-        self._lock = threading.Lock()
-
-    def act(self, req: ActRequest, timeout: float | None = None) -> ActResponse:
-        body = encode_request(req, "msgpack")
-        if timeout is None or timeout == self.timeout:
-            replies = self._querier.get(payload=body, encoding=MSGPACK, attachment=self._att)
-        else:
-            z = self._zenoh
-            replies = self.session.get(act_key(self.ns), payload=body, encoding=MSGPACK, attachment=self._att,
-                                       timeout=timeout, consolidation=z.ConsolidationMode.NONE,
-                                       priority=z.Priority.REAL_TIME, express=True)
-        last_err: ServiceError | None = None
-        for reply in replies:
-            if reply.ok is not None:
-                return decode_response(reply.ok.payload.to_bytes(), "msgpack")
-            last_err = decode_error_zenoh(reply.err.payload.to_bytes())
-        raise last_err or Timeout(f"no reply within {timeout or self.timeout} s (is a policy server running on "
-                                  f"namespace {self.ns!r}?)")
-
-    def model(self, timeout: float | None = None) -> dict:
-        for reply in self.session.get(model_key(self.ns), attachment=self._att, timeout=timeout or self.timeout):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-            raise decode_error_zenoh(reply.err.payload.to_bytes())
-        raise ServiceError("no reply")
-
-    def publish(self, robot_id: str, req: ActRequest) -> None:
-        """Stream mode: publish an observation; the chunk arrives on ``on_action``."""
-        with self._lock:
-            pub = self._publishers.get(robot_id)
-            if pub is None:
-                z = self._zenoh
-                pub = self.session.declare_publisher(obs_key(self.ns, robot_id), encoding=MSGPACK,
-                                                     congestion_control=z.CongestionControl.DROP,
-                                                     priority=z.Priority.REAL_TIME, express=True)
-                self._publishers[robot_id] = pub
-        pub.put(encode_request(dataclasses.replace(req, session_id=None), "msgpack"), attachment=self._att)
-
-    def on_action(self, robot_id: str, callback: Callable[[ActResponse | None, ServiceError | None], None]) -> None:
-        """Subscribe to a robot's chunks and errors: ``callback(response, None)`` or
-        ``callback(None, error)``, on a Zenoh thread."""
-
-        def on_chunk(sample):
-            try:
-                callback(decode_response(sample.payload.to_bytes(), "msgpack"), None)
-            except ServiceError as exc:
-                callback(None, exc)
-
-        def on_error(sample):
-            callback(None, decode_error_zenoh(sample.payload.to_bytes()))
-
-        self._subs.append(self.session.declare_subscriber(action_key(self.ns, robot_id), on_chunk))
-        self._subs.append(self.session.declare_subscriber(error_key(self.ns, robot_id), on_error))
-
-    def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        self._querier.undeclare()
-        for p in self._publishers.values():
-            p.undeclare()
-        self._subs, self._publishers = [], {}
-        if self._own:
-            self.session.close()
-
-
-def decode_error_zenoh(payload: bytes) -> ServiceError:
-    """Zenoh error replies / stream errors carry the JSON error object."""
-    try:
-        return decode_error(payload, "json")
-    except ServiceError as exc:
-        return exc

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from service.rotation import (
+from clients.rotation import (
     action10_to_sim7,
     axis_angle_to_matrix,
     matrix_to_axis_angle,

@@ -1,0 +1,196 @@
+"""The chunk executor (clients/executor.py): scheduling, latency compensation,
+blending, underruns, failures, both clocks.
+
+The policy here is a scripted one whose every action names the tick it was
+predicted for and the request that produced it, so each test can see exactly
+which prediction the executor chose for each tick."""
+
+import time
+
+import numpy as np
+import pytest
+
+from clients.executor import ChunkExecutor, ExecutorConfig, ExecutorStopped
+from clients.policy import Chunk, Observation, Policy, PolicySpec, PolicyUnavailable
+
+
+class ScriptedPolicy:
+    """Chunk of request r made at tick k: executable row i = [k + i, r, value(r)] + zeros.
+    ``start``/``n_steps`` as the server's (action_start 1 of a 16-row horizon)."""
+
+    def __init__(self, n_steps=8, sleep_s=0.0, fail=()):
+        self.n_steps, self.sleep_s, self.fail = n_steps, sleep_s, set(fail)
+        self.requests: list[int] = []  # tick of each request
+        self.resets = 0
+
+    @property
+    def spec(self):
+        return PolicySpec("scripted", (), {}, {}, (("state", 10),), 16, self.n_steps)
+
+    def reset(self):
+        self.resets += 1
+
+    def close(self):
+        pass
+
+    def act(self, observation, noise=None):
+        r = len(self.requests)
+        self.requests.append(observation.frame_id)
+        if self.sleep_s:
+            time.sleep(self.sleep_s)
+        if r in self.fail:
+            raise ConnectionError(f"request {r} refused")
+        k = observation.frame_id
+        actions = np.zeros((16, 10), np.float32)
+        for i in range(self.n_steps):
+            actions[1 + i, :3] = [k + i, r, 10.0 * (r + 1)]
+        return Chunk(actions=actions, start=1, n_steps=self.n_steps, timing={"round_trip_ms": 1.0})
+
+
+class TickRobot:
+    """Observations carry the executor's tick as frame id; applied actions are kept."""
+
+    def __init__(self, ex):
+        self.ex, self.applied = ex, []
+
+    def observe(self):
+        return Observation(images={}, state=np.zeros(10, np.float32), frame_id=self.ex.tick)
+
+    def apply(self, action):
+        self.applied.append(np.asarray(action).copy())
+
+
+def run(policy, ticks, **cfg):
+    ex = ChunkExecutor(policy, ExecutorConfig(clock=cfg.pop("clock", "stepped"), rate_hz=cfg.pop("rate_hz", 20.0),
+                                              **cfg))
+    ex.reset()
+    robot = TickRobot(ex)
+    for _ in range(ticks):
+        ex.step(robot)
+    ex.close()
+    return ex, np.array(robot.applied)
+
+
+def test_scripted_policy_fits_the_interface():
+    assert isinstance(ScriptedPolicy(), Policy)
+
+
+def test_stepped_low_water_zero_replans_when_the_chunk_is_used_up():
+    policy = ScriptedPolicy()
+    ex, applied = run(policy, 20)
+    assert policy.requests == [0, 8, 16] and policy.resets == 1
+    assert applied[:, 0].tolist() == list(range(20))  # every tick ran the action meant for it
+    assert applied[:, 1].tolist() == [0] * 8 + [1] * 8 + [2] * 4
+    s = ex.stats
+    assert (s.ticks, s.chunks, s.dropped_steps, s.underruns, s.blended_steps) == (20, 3, 0, 0, 0)
+    assert s.delay_ticks == [0, 0, 0]
+
+
+def test_low_water_requests_early_and_a_new_chunk_replaces_the_queue():
+    policy = ScriptedPolicy()
+    ex, applied = run(policy, 12, low_water=3)
+    # queue of 8 from tick 0: at tick 5 three actions (5, 6, 7) remain -> request at tick 5
+    assert policy.requests[:2] == [0, 5]
+    assert applied[:, 0].tolist() == list(range(12))
+    assert applied[5:10, 1].tolist() == [1] * 5  # the newer chunk replaced the rest of the older one
+    assert policy.requests[2] == 10 and applied[10, 1] == 2
+    assert ex.stats.blended_steps == 0
+
+
+def test_late_chunk_steps_whose_time_has_passed_are_dropped():
+    policy = ScriptedPolicy()
+    ex, applied = run(policy, 14, low_water=4, delay_ticks=3)
+    # request at tick 4 (4 left: 4..7), delivered at tick 7: rows for ticks 4, 5, 6 are stale
+    assert policy.requests[:2] == [0, 4]
+    assert ex.stats.delay_ticks[:2] == [0, 3]
+    assert ex.stats.dropped_steps >= 3
+    assert applied[:7, 1].tolist() == [0] * 7
+    assert applied[7:11, 1].tolist() == [1] * 4 and applied[7:11, 0].tolist() == [7, 8, 9, 10]
+    assert applied[11, 1] == 2 and applied[11, 0] == 11  # the next chunk, late by 3 again
+    assert ex.stats.dropped_steps == 6 and ex.stats.underruns == 0
+
+
+def test_blending_weights_each_prediction_of_a_tick():
+    policy = ScriptedPolicy()
+    _, uniform = run(policy, 8, low_water=3, blend=0.0)
+    # ticks 5..7 hold predictions of request 0 (value 10) and request 1 (value 20)
+    assert uniform[:5, 2].tolist() == [10.0] * 5
+    assert uniform[5:8, 2] == pytest.approx([15.0] * 3)
+    assert uniform[:, 0].tolist() == list(range(8))  # both predicted the same tick numbers
+    ex, older = run(ScriptedPolicy(), 8, low_water=3, blend=1.0)
+    w = np.exp(-1.0)
+    assert older[5:8, 2] == pytest.approx([(10 + 20 * w) / (1 + w)] * 3)
+    assert ex.stats.blended_steps == 3
+    _, newer = run(ScriptedPolicy(), 8, low_water=3, blend=-1.0)
+    assert newer[5, 2] > 15.0
+
+
+def test_underrun_holds_the_last_action_and_is_counted():
+    policy = ScriptedPolicy(n_steps=4)
+    ex, applied = run(policy, 8, low_water=0, delay_ticks=2)
+    # chunk 0 covers ticks 0..3; request at tick 4 arrives at tick 6: ticks 4, 5 hold action 3
+    assert ex.stats.underruns == 2
+    assert applied[4, 0] == 3 and applied[5, 0] == 3
+    assert applied[6, 0] == 6 and applied[6, 1] == 1  # row for tick 6 of the late chunk
+    assert ex.stats.dropped_steps == 2
+
+
+def test_underrun_stop_raises():
+    policy = ScriptedPolicy(n_steps=4)
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped", underrun="stop", delay_ticks=1))
+    ex.reset()
+    robot = TickRobot(ex)
+    for _ in range(4):
+        ex.step(robot)
+    with pytest.raises(ExecutorStopped, match="underrun"):
+        ex.step(robot)
+    assert ex.stats.underruns == 1
+
+
+def test_a_failed_request_is_retried_and_repeated_failures_stop_the_executor():
+    policy = ScriptedPolicy(fail={1})
+    ex, applied = run(policy, 12)
+    assert ex.stats.failures == 1 and "refused" in ex.stats.last_error
+    assert policy.requests[:3] == [0, 8, 9]  # retried at the next tick; tick 8 held the last action
+    assert ex.stats.underruns == 1 and applied[8, 0] == 7
+    dead = ScriptedPolicy(fail=set(range(1, 100)))
+    with pytest.raises(PolicyUnavailable, match="3 chunk requests failed"):
+        run(dead, 30, max_failures=3)
+    startup = ScriptedPolicy(fail={0, 1, 2})
+    with pytest.raises(PolicyUnavailable):
+        run(startup, 1)
+    assert len(startup.requests) == 3
+
+
+def test_reset_starts_a_new_episode():
+    policy = ScriptedPolicy()
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped"))
+    ex.reset()
+    robot = TickRobot(ex)
+    for _ in range(5):
+        ex.step(robot)
+    ex.reset()
+    assert ex.tick == 0 and ex.queued == 0 and ex.stats.ticks == 0 and policy.resets == 2
+    ex.step(robot)
+    assert policy.requests == [0, 0]
+
+
+def test_wall_clock_requests_in_the_background_and_compensates_latency():
+    # 50 Hz and a policy that takes 3 ticks to answer: the robot keeps executing the queue
+    policy = ScriptedPolicy(sleep_s=0.06)
+    ex, applied = run(policy, 40, clock="wall", rate_hz=50.0, low_water=5)
+    s = ex.stats
+    assert s.chunks >= 3
+    assert s.dropped_steps >= 2 * (s.chunks - 1)  # late rows of every chunk after the first
+    assert min(s.delay_ticks[1:]) >= 2
+    # each applied action was predicted for the tick it ran at (ticks skipped by an
+    # overrun are not applied, so the applied ticks only increase)
+    assert np.all(np.diff(applied[:, 0]) >= 1)
+    assert s.ticks == len(applied)
+
+
+def test_config_is_checked():
+    for bad in ({"rate_hz": 0}, {"low_water": -1}, {"underrun": "coast"}, {"clock": "sundial"},
+                {"clock": "wall", "delay_ticks": 2}, {"max_failures": 0}):
+        with pytest.raises(ValueError):
+            ExecutorConfig(**bad)
