@@ -26,20 +26,31 @@ each tick executes the one meant for it:
   orthonormalises it). Without blending a new chunk replaces the queue;
 - **underrun**: a tick with no queued action either holds the last target
   (``underrun="hold"``: the last action is sent again) or stops the loop
-  (``"stop"``: :class:`ExecutorStopped`); both are counted;
+  (``"stop"``: :class:`ExecutorStopped`); both are counted. Holding is bounded:
+  after ``max_hold_s`` without a fresh action the loop stops too;
 - **clocks**: ``clock="wall"`` paces ticks on the monotonic clock (a real robot;
   ticks missed because the loop ran late are skipped and counted as
   ``overrun_ticks``); ``clock="stepped"`` is simulation, where a tick is one
   ``step`` call: the request is computed at once and its chunk delivered
   ``delay_ticks`` ticks later (0: the simulation waits for inference).
 
-A request that fails is counted and retried at the next tick while the queue runs
-dry; after ``max_failures`` failures in a row the executor raises
-:class:`clients.policy.PolicyUnavailable`.
+The first chunk of an episode is waited for (nothing is applied before it; a
+failed first request is tried again one tick later with a fresh observation). A
+request that fails for transport reasons (connection, timeout, overloaded,
+restarting, stale) is counted and sent again as soon as its failure is seen, with
+the observation of that tick; after ``max_failures`` such failures in a row, or at
+once on a refusal that would repeat (``unauthorized``, ``invalid_field``, ...), the
+executor raises :class:`clients.policy.PolicyUnavailable`. Other exceptions from a
+policy are bugs and propagate unchanged.
+
+The model's observation history advances only with the frames sent in requests,
+so ``low_water`` and the clock set the spacing of the frames the model sees (at the
+defaults, one chunk of 8 actions apart).
 """
 
 from __future__ import annotations
 
+import http.client
 import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -48,8 +59,12 @@ from typing import Callable, Literal, Protocol
 
 import numpy as np
 
+from .errors import ServiceError
 from .policy import Chunk, Observation, Policy, PolicyUnavailable
 from .stats import percentiles
+
+#: error codes worth retrying: the next request may well succeed
+TRANSIENT_CODES = frozenset({"timeout", "overloaded", "not_ready", "stale", "internal", "superseded"})
 
 
 class Robot(Protocol):
@@ -79,6 +94,8 @@ class ExecutorConfig:
     delay_ticks: int = 0
     #: consecutive failed requests before PolicyUnavailable
     max_failures: int = 3
+    #: longest the last target may be held without a fresh action (seconds; None: no limit)
+    max_hold_s: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
@@ -95,10 +112,16 @@ class ExecutorConfig:
             raise ValueError("max_failures must be at least 1")
         if self.blend is not None and not math.isfinite(self.blend):
             raise ValueError("blend must be a finite number or None")
+        if self.max_hold_s is not None and not self.max_hold_s > 0:
+            raise ValueError("max_hold_s must be a positive number of seconds or None")
 
     @property
     def dt(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def max_hold_ticks(self) -> int | None:
+        return None if self.max_hold_s is None else max(1, math.ceil(self.max_hold_s * self.rate_hz - 1e-9))
 
 
 @dataclass
@@ -111,6 +134,8 @@ class ExecutorStats:
     dropped_steps: int = 0
     blended_steps: int = 0
     overrun_ticks: int = 0
+    #: ticks of the episode's start that went by without a first chunk (nothing applied)
+    startup_ticks: int = 0
     round_trip_ms: list[float] = field(default_factory=list)
     delay_ticks: list[int] = field(default_factory=list)
     delay_ms: list[float] = field(default_factory=list)
@@ -163,27 +188,33 @@ class ChunkExecutor:
         self._pending: _Pending | None = None
         self._started = False
         self._consecutive_failures = 0
+        self._held = 0
         self._last_action: np.ndarray | None = None
         self._t0 = 0.0
         self.tick = 0
 
     # -- episode --------------------------------------------------------------------------
     def reset(self) -> None:
-        """New episode: the policy's history, the queue, the tick count and the stats."""
+        """New episode: the policy's history, the queue, the tick count and the stats.
+        A request still in flight is waited for first (at most the policy's own
+        timeout): a policy serves one caller at a time."""
         self._drain()
         self.policy.reset()
         self._queue.clear()
         self._pending = None
         self._started = False
         self._consecutive_failures = 0
+        self._held = 0
         self._last_action = None
         self.last_chunk = None
         self.stats = ExecutorStats()
         self.tick = 0
 
     def close(self) -> None:
+        """Wait for a request in flight (so the policy is free again), stop the worker."""
+        self._drain()
         if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool.shutdown(wait=True)
             self._pool = None
 
     def __enter__(self) -> "ChunkExecutor":
@@ -201,21 +232,34 @@ class ChunkExecutor:
     def in_flight(self) -> bool:
         return self._pending is not None
 
+    @property
+    def started(self) -> bool:
+        """True once the episode's first chunk has arrived."""
+        return self._started
+
     # -- the loop -------------------------------------------------------------------------
-    def step(self, robot: Robot) -> np.ndarray:
-        """One control tick: wait for its time (wall clock), observe, act, apply."""
-        if self.config.clock == "wall" and self._started:
-            self._wait_for_tick()
+    def step(self, robot: Robot) -> np.ndarray | None:
+        """One control tick: wait for its time (wall clock), observe, act, apply.
+        Returns the action applied, or None while the episode's first chunk has not
+        come (nothing is applied then; the next attempt observes afresh)."""
+        if self.config.clock == "wall":
+            if self._started:
+                self._wait_for_tick()
+            elif self.stats.startup_ticks:
+                time.sleep(self.config.dt)  # a failed first request: try again a tick later
         obs = robot.observe()
         action = self.act_tick(obs)
-        robot.apply(action)
+        if action is not None:
+            robot.apply(action)
         return action
 
-    def act_tick(self, obs: Observation) -> np.ndarray:
-        """The action for the current tick given its observation; advances the tick."""
+    def act_tick(self, obs: Observation) -> np.ndarray | None:
+        """The action for the current tick given its observation; advances the tick.
+        None (and no tick) while the episode's first chunk is still missing."""
         j = self.tick
         if not self._started:
-            self._startup(obs)
+            if not self._startup(obs):
+                return None
         else:
             self._collect(j)
             if self._pending is None and self.queued <= self.config.low_water:
@@ -228,29 +272,35 @@ class ChunkExecutor:
         self.tick = j + 1
         if slot is None:
             self.stats.underruns += 1
+            self._held += 1
             if self.config.underrun == "stop" or self._last_action is None:
                 raise ExecutorStopped(f"no action queued for tick {j} (underrun)")
+            limit = self.config.max_hold_ticks
+            if limit is not None and self._held > limit:
+                raise ExecutorStopped(f"held the last target for {self._held} ticks without a fresh action "
+                                      f"(max_hold_s {self.config.max_hold_s}); last error: {self.stats.last_error}")
             return self._last_action.copy()
+        self._held = 0
         action = (slot[0] / slot[1]).astype(np.float32)
         self._last_action = action
         return action.copy()
 
     # -- internals ------------------------------------------------------------------------
-    def _startup(self, obs: Observation) -> None:
-        """The first chunk of an episode is waited for: the robot has not moved yet."""
-        while True:
-            t0 = time.perf_counter()
-            try:
-                chunk, back = self._call(obs, self.tick)
-            except PolicyUnavailable:
-                raise
-            except Exception as exc:
-                self._failed(exc)
-                continue
-            self._arrived(chunk, self.tick, self.tick, t0, back)
-            break
+    def _startup(self, obs: Observation) -> bool:
+        """The first chunk of an episode is waited for: the robot has not moved yet. One
+        attempt per tick, each with a fresh observation (a retried old one would be
+        refused as stale)."""
+        t0 = time.perf_counter()
+        try:
+            chunk, back = self._call(obs, self.tick)
+        except Exception as exc:
+            self.stats.startup_ticks += 1
+            self._failed(exc)
+            return False
+        self._arrived(chunk, self.tick, self.tick, t0, back)
         self._started = True
         self._t0 = time.monotonic() - self.tick * self.config.dt
+        return True
 
     def _call(self, obs: Observation, tick: int) -> tuple[Chunk, float]:
         """The policy's chunk and the perf_counter time it came back."""
@@ -292,8 +342,16 @@ class ChunkExecutor:
         self._arrived(chunk, p.obs_tick, now, p.sent, back)
 
     def _failed(self, exc: BaseException) -> None:
+        """Count a failed request. Transport trouble (connection, timeout, an
+        overloaded or restarting server, a stale frame) is retried; a refusal that
+        would repeat (bad token, invalid field, ...) ends the loop at once; anything
+        else is a bug and propagates unchanged."""
+        if not isinstance(exc, (ServiceError, OSError, http.client.HTTPException)):
+            raise exc
         self.stats.failures += 1
         self.stats.last_error = f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, ServiceError) and exc.code not in TRANSIENT_CODES:
+            raise PolicyUnavailable(f"the policy server refused the request ({exc.code}): {exc}") from exc
         self._consecutive_failures += 1
         if self._consecutive_failures >= self.config.max_failures:
             raise PolicyUnavailable(f"{self._consecutive_failures} chunk requests failed in a row; "

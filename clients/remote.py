@@ -15,7 +15,6 @@ comma-separated.
 from __future__ import annotations
 
 import queue
-import threading
 import time
 from typing import Any
 
@@ -116,24 +115,28 @@ class ZenohStreamPolicy(_RemotePolicy):
     The robot id is the session id. Chunks of other frames (a late reply to an
     earlier, timed-out observation) are discarded."""
 
-    #: seconds without a chunk before the frame is published again (at most timeout / 3)
-    REPUBLISH_S = 1.0
+    #: seconds without a chunk before the frame is published again (at most timeout / 3);
+    #: under the server's default max_age_s (1 s), so the repeat is not refused as stale
+    REPUBLISH_S = 0.4
 
     def __init__(self, connect: list[str], session_id: str = "robot", namespace: str = "default",
                  token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None):
         from .zenoh_client import ZenohPolicyClient
 
         client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session)
-        super().__init__(client, session_id, attention)
-        self.timeout = float(timeout)
-        self.republished = 0
-        self._inbox: queue.Queue = queue.Queue()
-        self._lock = threading.Lock()
-        self.client.on_action(self.session_id, lambda resp, err: self._inbox.put((resp, err)))
-        # The model query is a round trip through the server: once its reply is here,
-        # the subscriber declarations made before it have reached the server too, so
-        # the first chunk cannot be published before anyone listens for it.
-        _ = self.spec
+        try:
+            super().__init__(client, session_id, attention)
+            self.timeout = float(timeout)
+            self.republished = 0
+            self._inbox: queue.Queue = queue.Queue()
+            self.client.on_action(self.session_id, lambda resp, err: self._inbox.put((resp, err)))
+            # The model query is a round trip through the server: once its reply is here,
+            # the subscriber declarations made before it have reached the server too, so
+            # the first chunk cannot be published before anyone listens for it.
+            _ = self.spec
+        except BaseException:
+            client.close()
+            raise
 
     def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
         req = self._request(observation, noise, None)
@@ -163,9 +166,11 @@ class ZenohStreamPolicy(_RemotePolicy):
                 resp, err = self._inbox.get(timeout=max(0.0, min(deadline, next_publish) - now))
             except queue.Empty:
                 continue
-            if err is not None:
+            if err is not None:  # errors name no frame: one arriving now is taken as this frame's
                 raise err
-            if resp.frame_id == req.frame_id:
+            # the frame id restarts with each episode; the echoed timestamp tells this
+            # observation's chunk from a late one of an earlier frame with the same id
+            if resp.frame_id == req.frame_id and resp.timestamp == req.timestamp:
                 break
         rtt = (time.perf_counter() - t0) * 1e3
         self._reset_next = False

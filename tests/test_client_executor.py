@@ -48,26 +48,35 @@ class ScriptedPolicy:
 
 
 class TickRobot:
-    """Observations carry the executor's tick as frame id; applied actions are kept."""
+    """Observations carry the executor's tick as frame id; applied actions are kept
+    with the tick they were applied at and whether that tick was an underrun."""
 
     def __init__(self, ex):
-        self.ex, self.applied = ex, []
+        self.ex, self.applied, self.ticks, self.held = ex, [], [], []
+        self._underruns = 0
 
     def observe(self):
         return Observation(images={}, state=np.zeros(10, np.float32), frame_id=self.ex.tick)
 
     def apply(self, action):
         self.applied.append(np.asarray(action).copy())
+        self.ticks.append(self.ex.tick - 1)  # act_tick has moved on to the next tick
+        self.held.append(self.ex.stats.underruns > self._underruns)
+        self._underruns = self.ex.stats.underruns
 
 
-def run(policy, ticks, **cfg):
+def run(policy, ticks, robot_out=None, **cfg):
     ex = ChunkExecutor(policy, ExecutorConfig(clock=cfg.pop("clock", "stepped"), rate_hz=cfg.pop("rate_hz", 20.0),
                                               **cfg))
     ex.reset()
     robot = TickRobot(ex)
-    for _ in range(ticks):
-        ex.step(robot)
-    ex.close()
+    if robot_out is not None:
+        robot_out.append(robot)
+    try:
+        for _ in range(ticks):
+            ex.step(robot)
+    finally:
+        ex.close()
     return ex, np.array(robot.applied)
 
 
@@ -155,11 +164,46 @@ def test_a_failed_request_is_retried_and_repeated_failures_stop_the_executor():
     assert ex.stats.underruns == 1 and applied[8, 0] == 7
     dead = ScriptedPolicy(fail=set(range(1, 100)))
     with pytest.raises(PolicyUnavailable, match="3 chunk requests failed"):
-        run(dead, 30, max_failures=3)
-    startup = ScriptedPolicy(fail={0, 1, 2})
+        run(dead, 30, max_failures=3, max_hold_s=None)
+
+
+def test_startup_applies_nothing_until_the_first_chunk_and_observes_afresh():
+    policy = ScriptedPolicy(fail={0, 1})
+    robots = []
+    ex, applied = run(policy, 6, robot_out=robots)
+    # two failed first requests: nothing applied, the tick did not advance; the third works
+    assert ex.stats.startup_ticks == 2 and ex.stats.failures == 2
+    assert len(applied) == 4 and robots[0].ticks == [0, 1, 2, 3] and applied[:, 0].tolist() == [0, 1, 2, 3]
     with pytest.raises(PolicyUnavailable):
-        run(startup, 1)
-    assert len(startup.requests) == 3
+        run(ScriptedPolicy(fail={0, 1, 2}), 5)
+
+
+def test_a_refusal_that_would_repeat_stops_at_once_and_bugs_propagate():
+    from clients.errors import Unauthorized
+
+    class Refusing(ScriptedPolicy):
+        def act(self, observation, noise=None):
+            if self.requests:
+                self.requests.append(observation.frame_id)
+                raise Unauthorized("invalid token")
+            return super().act(observation, noise)
+
+    with pytest.raises(PolicyUnavailable, match="refused the request \\(unauthorized\\)"):
+        run(Refusing(), 20)
+
+    class Buggy(ScriptedPolicy):
+        def act(self, observation, noise=None):
+            raise KeyError("agentview")
+
+    with pytest.raises(KeyError):
+        run(Buggy(), 3)
+
+
+def test_holding_the_last_target_is_bounded():
+    # chunks of 4, every request after the first lost in transit: the robot holds, then stops
+    policy = ScriptedPolicy(n_steps=4, fail=set(range(1, 1000)))
+    with pytest.raises(ExecutorStopped, match="held the last target for 11 ticks"):
+        run(policy, 100, max_hold_s=0.5, max_failures=1000)  # 0.5 s at 20 Hz = 10 ticks
 
 
 def test_reset_starts_a_new_episode():
@@ -178,19 +222,34 @@ def test_reset_starts_a_new_episode():
 def test_wall_clock_requests_in_the_background_and_compensates_latency():
     # 50 Hz and a policy that takes 3 ticks to answer: the robot keeps executing the queue
     policy = ScriptedPolicy(sleep_s=0.06)
-    ex, applied = run(policy, 40, clock="wall", rate_hz=50.0, low_water=5)
+    robots = []
+    ex, applied = run(policy, 40, robot_out=robots, clock="wall", rate_hz=50.0, low_water=5, max_hold_s=None)
     s = ex.stats
     assert s.chunks >= 3
     assert s.dropped_steps >= 2 * (s.chunks - 1)  # late rows of every chunk after the first
     assert min(s.delay_ticks[1:]) >= 2
-    # each applied action was predicted for the tick it ran at (ticks skipped by an
-    # overrun are not applied, so the applied ticks only increase)
-    assert np.all(np.diff(applied[:, 0]) >= 1)
+    # every action that was not a hold was the one predicted for the tick it ran at
+    robot = robots[0]
+    fresh = [i for i, h in enumerate(robot.held) if not h]
+    assert len(fresh) >= 30
+    assert applied[fresh, 0].tolist() == [robot.ticks[i] for i in fresh]
     assert s.ticks == len(applied)
+
+
+def test_close_waits_for_the_request_in_flight():
+    policy = ScriptedPolicy(sleep_s=0.3)
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="wall", rate_hz=50.0, low_water=7))
+    ex.reset()
+    robot = TickRobot(ex)
+    ex.step(robot)
+    ex.step(robot)  # 7 left: a request goes out on the worker thread
+    assert ex.in_flight
+    ex.close()
+    assert not ex.in_flight and len(policy.requests) == 2
 
 
 def test_config_is_checked():
     for bad in ({"rate_hz": 0}, {"low_water": -1}, {"underrun": "coast"}, {"clock": "sundial"},
-                {"clock": "wall", "delay_ticks": 2}, {"max_failures": 0}):
+                {"clock": "wall", "delay_ticks": 2}, {"max_failures": 0}, {"max_hold_s": 0}):
         with pytest.raises(ValueError):
             ExecutorConfig(**bad)

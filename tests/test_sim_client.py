@@ -107,7 +107,15 @@ def _serve_subprocess(http_port, zenoh_port):
         time.sleep(0.2)
 
 
-@pytest.mark.parametrize("transport", ["zenoh_query", "http"])
+def _served_ok(http_port) -> int:
+    import httpx
+
+    text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=2).text
+    return int(sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+                   if line.startswith("focuspool_requests_total{") and 'outcome="ok"' in line))
+
+
+@pytest.mark.parametrize("transport", ["zenoh_query", "zenoh_stream", "http"])
 def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, tmp_path, capsys):
     http_port, zenoh_port = free_port(), free_port()
     proc = _serve_subprocess(http_port, zenoh_port)
@@ -115,15 +123,24 @@ def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, t
     killed = threading.Event()
 
     def kill_after_first_chunks():
-        # kill -9 once the client has been served for a while (mid-episode: Lift runs 200 steps)
-        time.sleep(4.0)
+        # kill -9 once the client has been served 3 chunks (the first episode runs up to
+        # 200 steps, 25 chunks, with the untrained default: mid-episode)
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                if _served_ok(http_port) >= 4:  # the probe's model query is not an act request
+                    break
+            except Exception:
+                pass
+            time.sleep(0.05)
         os.killpg(proc.pid, signal.SIGKILL)
         killed.set()
 
     killer = threading.Thread(target=kill_after_first_chunks, daemon=True)
     try:
         killer.start()
-        rc, s, _ = _sim(["--server", address, "--episodes", "3", "--timeout", "1"], tmp_path)
+        args = ["--server", address, "--episodes", "3", "--timeout", "1"]
+        rc, s, _ = _sim(args + (["--stream"] if transport == "zenoh_stream" else []), tmp_path)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -133,7 +150,7 @@ def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, t
     assert "became unavailable" in capsys.readouterr().err
     assert s["aborted"] and "PolicyUnavailable" in s["aborted"]
     broken = [r for r in s["per_seed"] if r["error"]]
-    assert len(broken) == 1 and broken[0]["chunks"] >= 1 and broken[0]["steps"] > 0
+    assert len(broken) == 1 and broken[0]["chunks"] >= 3 and broken[0]["steps"] > 0
     assert s["executor"]["failures"] >= 3
 
 

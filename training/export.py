@@ -195,6 +195,40 @@ def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, 
     return worst
 
 
+def _dataset_record(path: str, expected_sha: str | None) -> dict[str, Any]:
+    """File name, sha256 and demo count of the demonstration file."""
+    import h5py
+
+
+    digest = sha256_file(path)
+    if expected_sha and digest != expected_sha:
+        raise ValueError(f"--data {path} has sha256 {digest[:16]}..., the checkpoint was trained on "
+                         f"{expected_sha[:16]}...")
+    with h5py.File(path, "r") as f:
+        demos = len([k for k in f["data"].keys() if k.startswith("demo_")])
+    return {"file": Path(path).name, "sha256": digest, "demos": demos}
+
+
+def _evaluation_record(path: str) -> dict[str, Any]:
+    """The closed-loop results of a summary.json or parity.json, without per-seed rows."""
+    obj = json.loads(Path(path).read_text())
+
+    def compact(s: dict) -> dict:
+        seeds = s.get("seeds") or ([s["per_seed"][0]["seed"], s["per_seed"][-1]["seed"]] if s.get("per_seed") else None)
+        return {k: s.get(k) for k in ("successes", "episodes", "success_rate", "ci95")} | {"seeds": seeds}
+
+    if "free_noise" in obj:  # python -m training.parity
+        return {"kind": "parity", "task": obj.get("task"), "robot": obj.get("robot"),
+                "noise_stream": obj.get("noise_stream"),
+                "like_for_like": {w: compact(r) | {k: r[k] for k in ("same_as_torch",) if k in r}
+                                  for w, r in obj["like_for_like"].items()},
+                "free_noise": {w: compact(r) for w, r in obj["free_noise"].items()}}
+    if "successes" in obj:
+        return {"kind": "summary", "task": obj.get("task"), "robot": obj.get("robot"),
+                "transport": obj.get("transport", "torch"), **compact(obj)}
+    raise ValueError(f"{path} is neither a summary.json nor a parity.json")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="focuspool-export",
@@ -209,6 +243,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's)")
     parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the checkpoint's)")
     parser.add_argument("--name", help="bundle name (default: the output directory's name)")
+    parser.add_argument("--data", help="the demonstration file the checkpoint was trained on: its demo count is "
+                        "recorded (its sha256 must match the checkpoint's)")
+    parser.add_argument("--evaluation", help="closed-loop results to record in the manifest: a focuspool-sim or "
+                        "focuspool-eval summary.json, or the parity.json of python -m training.parity")
+    parser.add_argument("--training-commit", help="the source commit the checkpoint was trained with")
     args = parser.parse_args(argv)
     try:
         if args.untrained:
@@ -228,9 +267,12 @@ def main(argv: list[str] | None = None) -> int:
             provenance={
                 "checkpoint": str(args.ckpt) if args.ckpt else f"untrained {args.untrained} preset",
                 "dataset_sha256": meta.get("dataset_sha256"),
+                "dataset": _dataset_record(args.data, meta.get("dataset_sha256")) if args.data else None,
                 "training_config": meta.get("train_config"),
+                "training_commit": args.training_commit,
                 "step": meta.get("step"),
                 "evaluation": meta.get("evaluation"),
+                "closed_loop": _evaluation_record(args.evaluation) if args.evaluation else None,
             },
             normalizer_stats=meta.get("normalizer_stats"),
         )

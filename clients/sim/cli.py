@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
+import socket
 import sys
 from functools import partial
 from pathlib import Path
@@ -67,7 +69,9 @@ def _parser() -> argparse.ArgumentParser:
                    "runs against different servers or bundles are like for like (default: the server draws it)")
     p.add_argument("--videos", type=int, default=0, help="record the first N episodes as MP4 with attention overlays")
     p.add_argument("--out", default="runs/sim", help="where summary.json and videos/ go (default runs/sim)")
-    p.add_argument("--session-prefix", default="sim", help="session ids are PREFIX-<worker> (default sim)")
+    p.add_argument("--session-prefix", default="sim-" + re.sub(r"[^A-Za-z0-9_.:-]", "-", socket.gethostname())[:40],
+                   help="session ids are PREFIX-<pid of the simulator process> (default sim-HOSTNAME), so that "
+                   "concurrent runs never share a session")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -99,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                       args.session_prefix, True)
     # Fail fast, with the server's own words, when it cannot be reached or refuses us.
     try:
-        probe = factory("probe")
+        probe = factory(f"probe{os.getpid()}")
         try:
             spec = probe.spec
         finally:
@@ -157,6 +161,8 @@ def report(s: dict) -> str:
         f"  underruns {ex['underruns']} ({(ex.get('underruns_per_min') or 0):.1f}/min at {s['rate_hz']:g} Hz), "
         f"failed requests {ex['failures']}, overrun ticks {ex['overrun_ticks']}",
     ]
+    if s.get("stopped_episodes"):
+        lines.append(f"  {s['stopped_episodes']} episode(s) stopped by the executor (counted as failures)")
     if s.get("failed_episodes"):
         lines.append(f"  {s['failed_episodes']} episode(s) ended by an error (not counted): {s['aborted']}")
     return "\n".join(lines)

@@ -76,13 +76,17 @@ class EpisodeResult:
     success: bool
     steps: int
     video: str | None = None
-    #: why the episode ended early: the policy became unavailable, or the executor stopped
+    #: the policy became unavailable: the episode is not counted, the run stops
     error: str | None = None
+    #: the executor stopped the episode (underrun with ``underrun="stop"``, or the last
+    #: target held too long): counted as a failure
+    stopped: str | None = None
     executor: ExecutorStats = field(default_factory=ExecutorStats, repr=False)
 
     def row(self) -> dict:
         return {"seed": self.seed, "success": self.success, "steps": self.steps, "video": self.video,
-                "error": self.error, "chunks": self.executor.chunks, "underruns": self.executor.underruns}
+                "error": self.error, "stopped": self.stopped, "chunks": self.executor.chunks,
+                "underruns": self.executor.underruns}
 
 
 def run_episode(policy: Policy, env: SimEnv, seed: int, *, config: ExecutorConfig | None = None,
@@ -103,20 +107,22 @@ def run_episode(policy: Policy, env: SimEnv, seed: int, *, config: ExecutorConfi
             crop_hw = dict(policy.spec.crop_hw)
         except Exception:  # a policy without a spec still records plain frames
             crop_hw = {}
-    error = None
+    error = stopped = None
     with ChunkExecutor(policy, config, noise_fn=noise_fn) as ex:
         ex.reset()
         try:
             while robot.steps < limit and not robot.success and not robot.done:
-                ex.step(robot)
-                if video_path is not None:
+                if ex.step(robot) is not None and video_path is not None:
                     att = ex.last_chunk.attention if ex.last_chunk is not None else {}
-                    frames.append(attention_frame(robot.observe().images, att, crop_hw, robot.cameras))
-        except (PolicyUnavailable, ExecutorStopped) as exc:
+                    images = {c: robot.obs[f"{c}_image"] for c in robot.cameras}
+                    frames.append(attention_frame(images, att, crop_hw, robot.cameras))
+        except PolicyUnavailable as exc:
             error = f"{type(exc).__name__}: {exc}"
+        except ExecutorStopped as exc:
+            stopped = str(exc)
         stats = ex.stats
     written = str(write_video(frames, video_path)) if video_path and frames else None
-    return EpisodeResult(seed, robot.success, robot.steps, written, error, stats)
+    return EpisodeResult(seed, robot.success, robot.steps, written, error, stopped, stats)
 
 
 @dataclass
@@ -147,6 +153,7 @@ class EpisodesResult:
             "mean_steps_success": float(np.mean([e.steps for e in done if e.success])) if k else None,
             "steps": percentiles(lengths, (0, 50, 100)),
             "failed_episodes": len(self.episodes) - n,
+            "stopped_episodes": sum(e.stopped is not None for e in done),
             "aborted": self.aborted,
             "executor": stats.summary(self.rate_hz),
             "per_seed": [e.row() for e in sorted(self.episodes, key=lambda e: e.seed)],
@@ -215,7 +222,7 @@ def run_episodes(factory: PolicyFactory, task: str, robot: str, seeds: Iterable[
 
     try:
         if workers <= 1 or len(jobs) <= 1:
-            policy = factory("0")
+            policy = factory(str(os.getpid()))
             try:
                 with make_env(task, robot, render=True) as env:
                     for job in jobs:
