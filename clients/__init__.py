@@ -13,6 +13,7 @@ cheap; the submodules are imported on use:
 - ``clients.remote``        that interface over HTTP, Zenoh query and Zenoh stream
 - ``clients.executor``      ``ChunkExecutor``: fixed-rate control loop between a policy and a robot
 - ``clients.stats``         success intervals and percentiles for reports
+- ``clients.lifetime``      worker processes that die with their parent
 - ``clients.sim``           the robosuite simulator (``sim`` extra) and ``focuspool-sim``
 """
 

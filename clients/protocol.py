@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import re
 import time
 from dataclasses import dataclass, field
@@ -41,6 +42,11 @@ DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float
 SESSION_ID_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
 NAMESPACE_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 IMAGE_FORMATS = ("raw", "png", "jpeg")
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+#: timestamps are Unix seconds; integers beyond this cannot be one (and overflow floats)
+MAX_TIMESTAMP = 10**12
+#: integer state values beyond this are refused before float conversion
+MAX_STATE_INT = 10**15
 
 
 def crop_origin(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[int, int]:
@@ -161,7 +167,7 @@ def decode_tensor(obj: Any, fmt: str, fld: str, *, image: bool = False) -> np.nd
         raise InvalidField(f"shape must be a list of non-negative integers, got {shape!r}", f"{fld}.shape")
     raw = _bytes_field(obj.get("data"), fmt, f"{fld}.data")
     dt = np.dtype(dtype).newbyteorder("<")
-    need = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    need = math.prod(shape) * dt.itemsize  # Python integers: no int64 overflow to wrap around
     if len(raw) != need:
         raise InvalidField(f"{len(raw)} bytes of data, but shape {list(shape)} of {dtype} needs {need}", f"{fld}.data")
     arr = np.frombuffer(raw, dtype=dt).reshape(shape)
@@ -262,7 +268,7 @@ def _load(body: bytes, fmt: str) -> Any:
 
 def _check_version(obj: Mapping) -> None:
     v = obj.get("v", PROTOCOL_VERSION)
-    if v != PROTOCOL_VERSION or isinstance(v, bool):
+    if type(v) is not int or v != PROTOCOL_VERSION:  # not 1.0, not true
         raise UnsupportedVersion(f"protocol version {v!r} is not supported (this server speaks {PROTOCOL_VERSION})",
                                  "v")
 
@@ -282,16 +288,17 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     if sid is None:
         if require_session:
             raise InvalidField("session_id is required", "session_id")
-    elif not isinstance(sid, str) or not SESSION_ID_RE.match(sid):
+    elif not isinstance(sid, str) or not SESSION_ID_RE.fullmatch(sid):
         raise InvalidField("session_id must be 1-128 characters of A-Z a-z 0-9 _ . : -", "session_id")
     ts = obj.get("timestamp")
     if ts is None:
         raise InvalidField("timestamp (client wall clock, unix seconds) is required", "timestamp")
-    if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not np.isfinite(ts):
+    if (isinstance(ts, bool) or not isinstance(ts, (int, float)) or (isinstance(ts, int) and abs(ts) > MAX_TIMESTAMP)
+            or not math.isfinite(ts)):
         raise InvalidField("timestamp must be a finite number (unix seconds)", "timestamp")
     fid = obj.get("frame_id")
-    if fid is not None and (isinstance(fid, bool) or not isinstance(fid, int)):
-        raise InvalidField("frame_id must be an integer", "frame_id")
+    if fid is not None and (isinstance(fid, bool) or not isinstance(fid, int) or not INT64_MIN <= fid <= INT64_MAX):
+        raise InvalidField("frame_id must be an integer in the signed 64-bit range", "frame_id")
     for flag in ("reset", "attention", "sim7"):
         if flag in obj and not isinstance(obj[flag], bool):
             raise InvalidField(f"{flag} must be true or false", flag)
@@ -327,6 +334,8 @@ def _number_list(value: Any, fld: str) -> np.ndarray:
         value = [value]
     if not isinstance(value, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
         raise InvalidField("must be a list of numbers (or a tensor map)", fld)
+    if any(isinstance(x, int) and abs(x) > MAX_STATE_INT for x in value):  # float() of a 400-digit int overflows
+        raise InvalidField(f"integers must be within +-{MAX_STATE_INT:.0e}", fld)
     return np.asarray(value, dtype=np.float64)
 
 

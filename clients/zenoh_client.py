@@ -10,9 +10,8 @@ import json
 import threading
 from typing import Any, Callable
 
-from .errors import ServiceError, Timeout
-from .protocol import (MSGPACK, ActRequest, ActResponse, act_key, action_key, auth_attachment, decode_error,
-                       decode_response, encode_request, error_key, model_key, obs_key)
+from .errors import ServiceError, Timeout, error_from_dict
+from .protocol import (MSGPACK, ActRequest, ActResponse, act_key, action_key, auth_attachment, decode_response, encode_request, error_key, model_key, obs_key)
 
 
 def zenoh_client_config(connect: list[str], mode: str = "peer", multicast_scouting: bool = False,
@@ -116,8 +115,15 @@ class ZenohPolicyClient:
 
 
 def decode_error_zenoh(payload: bytes) -> ServiceError:
-    """Zenoh error replies / stream errors carry the JSON error object."""
+    """Zenoh error replies / stream errors carry the JSON error object. An error reply
+    that is not one came from Zenoh itself (its query timeout, for one)."""
     try:
-        return decode_error(payload, "json")
-    except ServiceError as exc:
-        return exc
+        obj = json.loads(payload)
+    except ValueError:
+        obj = None
+    if isinstance(obj, dict) and isinstance(obj.get("error"), dict):
+        return error_from_dict(obj["error"])
+    text = bytes(payload[:300]).decode("utf-8", "replace")
+    if "timeout" in text.lower():
+        return Timeout(f"no reply in time (Zenoh: {text})")
+    return ServiceError(f"Zenoh error reply: {text}")

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
 
 FORMAT = "focuspool-bundle"
 SUPPORTED_FORMAT_VERSIONS = (1,)
@@ -112,7 +112,7 @@ class Manifest(_Model):
     format: Literal["focuspool-bundle"]
     format_version: int
     name: str = Field(min_length=1)
-    trained: bool
+    trained: StrictBool  # "yes" or 1 is a malformed manifest, not a trained model
     created: str | None = None
     cameras: list[CameraSpec] = Field(min_length=1)
     state: list[KeyDim] = Field(min_length=1)

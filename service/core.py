@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from clients.errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
 from .metrics import ServiceMetrics
 from clients.protocol import ActRequest, ActResponse
@@ -252,6 +254,11 @@ class InferenceCore:
         for job, res in zip(ready, results):
             m.stage_latency.observe(job.dequeued - job.enqueued, "queue")
             m.stage_latency.observe(res.timing["preprocess_ms"] / 1e3, "preprocess")
+            if not (np.isfinite(res.action).all() and (res.action_sim7 is None or np.isfinite(res.action_sim7).all())):
+                # never send a robot NaN or infinity; the request is answered `internal`
+                log.error("model %s produced non-finite actions for session %s", rt.version, job.session_id)
+                self._finish(job, None, InternalError("the model produced non-finite actions"))
+                continue
             self._finish(job, res, None)
 
     def _finish(self, job: Job, result: ActResult | None, error: ServiceError | None) -> None:

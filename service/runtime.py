@@ -51,6 +51,10 @@ from clients.rotation import action10_to_sim7
 
 log = logging.getLogger(__name__)
 
+#: Largest |value| accepted in client noise: the sampler's initial sample is standard
+#: normal, and a draw beyond 50 has probability below 1e-500.
+NOISE_LIMIT = 50.0
+
 #: Serialises graph execution of every runtime in the process (see module docstring).
 PROCESS_RUN_LOCK = threading.Lock()
 
@@ -347,6 +351,9 @@ class PolicyRuntime:
             if nz.shape != (self.horizon, self.action_dim):
                 raise InvalidField(f"noise must have shape {[self.horizon, self.action_dim]}, got {list(nz.shape)}",
                                    "noise")
+            if np.abs(nz).max(initial=0.0) > NOISE_LIMIT:
+                # finite but huge noise (3e38) drives the sampler to NaN actions
+                raise InvalidField(f"noise must be standard-normal draws: every |value| <= {NOISE_LIMIT:g}", "noise")
         if frame_id is not None and (isinstance(frame_id, bool) or not isinstance(frame_id, (int, np.integer))):
             raise InvalidField("frame_id must be an integer", "frame_id")
         return Observation(session_id, crops, vec, None if frame_id is None else int(frame_id), nz, bool(reset),

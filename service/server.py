@@ -410,7 +410,7 @@ def create_app(server: PolicyServer) -> FastAPI:
               responses={401: _ERR, 422: _ERR, 503: _ERR})
     async def reset(session_id: str, request: Request):
         authorize(request)
-        if not P.SESSION_ID_RE.match(session_id):
+        if not P.SESSION_ID_RE.fullmatch(session_id):
             raise InvalidField("session_id must be 1-128 characters of A-Z a-z 0-9 _ . : -", "session_id")
         return {"session_id": session_id, "existed": core.reset(session_id)}
 

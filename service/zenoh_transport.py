@@ -202,7 +202,7 @@ class ZenohTransport:
     def _on_obs(self, sample) -> None:
         t_recv, t_wall = time.perf_counter(), time.time()
         robot_id = P.robot_id_from_key(str(sample.key_expr))
-        if robot_id is None or not P.SESSION_ID_RE.match(robot_id):
+        if robot_id is None or not P.SESSION_ID_RE.fullmatch(robot_id):
             log.warning("ignoring observation on %s (robot id must match %s)", sample.key_expr,
                         P.SESSION_ID_RE.pattern)
             return

@@ -53,8 +53,13 @@ def test_simulator_client_imports_no_torch_and_no_server():
 @pytest.mark.timeout(600)
 def test_client_distribution_declares_only_the_light_dependencies(tmp_path):
     """`pip install ./clients` builds a wheel of the clients package alone."""
+    import shutil
+
+    # built from a copy: pip builds in the source tree and would leave build/ behind
+    src = tmp_path / "src" / "clients"
+    shutil.copytree(ROOT / "clients", src, ignore=shutil.ignore_patterns("__pycache__", "build", "*.egg-info"))
     out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path),
-                          str(ROOT / "clients")], capture_output=True, text=True, timeout=600)
+                          str(src)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     (wheel,) = tmp_path.glob("focuspool_client-*.whl")
     with zipfile.ZipFile(wheel) as z:

@@ -96,8 +96,10 @@ _WORKER_ENV = None
 def _init_worker(env_kwargs: dict) -> None:
     import torch
 
+    from clients.lifetime import die_with_parent
     from clients.sim.env import make_env
 
+    die_with_parent()  # after kill -9 of focuspool-collect, its workers go too
     torch.set_num_threads(1)
     global _WORKER_ENV
     _WORKER_ENV = make_env(**env_kwargs)

@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from ..lifetime import die_with_parent
 from ..executor import ChunkExecutor, ExecutorConfig, ExecutorStats, ExecutorStopped
 from ..policy import Observation, Policy, PolicyUnavailable, noise_stream
 from ..stats import percentiles, wilson_interval
@@ -169,6 +170,7 @@ def _init_worker(factory: PolicyFactory, task: str, robot: str) -> None:
     # Out of the parent's process group: Ctrl-C or a group SIGTERM would kill a worker
     # mid-episode and leave the pool waiting for its result. The parent stops the pool.
     os.setpgid(0, 0)
+    die_with_parent()  # ... but not outlive it: kill -9 of the parent takes the workers too
     try:
         _WORKER["policy"] = factory(str(os.getpid()))
         _WORKER["env"] = make_env(task, robot, render=True)  # lives as long as the worker

@@ -1,0 +1,212 @@
+"""Hostile and malformed input (issue 12, the items fixed so far): each gets the
+documented JSON error with the right code and status, nothing is answered with a
+plain-text 500, the keep-alive connection survives, and a well-behaved client on the
+same connection is served right after."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+
+from clients import protocol as P
+from clients.zenoh_client import ZenohPolicyClient
+from service.bundle import BundleError, load_bundle
+from test_service_support import RunningServer, random_images, random_state, read_manifest, write_manifest, \
+    write_test_bundle
+
+TOKEN = "hostile-token"
+MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}
+JSN = {"Content-Type": "application/json", "Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture(scope="module")
+def tb(tmp_path_factory):
+    return write_test_bundle(tmp_path_factory.mktemp("hostile") / "bundle")
+
+
+@pytest.fixture(scope="module")
+def srv(tb):
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def client(srv):
+    with httpx.Client(base_url=srv.url, timeout=10) as c:
+        yield c
+
+
+def good_body(tb, fmt="msgpack", sid="well-behaved"):
+    rng = np.random.default_rng(1)
+    req = P.ActRequest(session_id=sid, images=random_images(tb, rng), state=random_state(tb, rng))
+    return P.encode_request(req, fmt)
+
+
+def body_dict(tb, fmt="json", **changes):
+    obj = json.loads(good_body(tb, "json", sid="hostile")) if fmt == "json" else \
+        msgpack.unpackb(good_body(tb, "msgpack", sid="hostile"), raw=False)
+    obj.update(changes)
+    return obj
+
+
+def metric(client, code: str) -> float:
+    text = client.get("/metrics").text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+               if line.startswith("focuspool_requests_total{") and f'outcome="{code}"' in line)
+
+
+def post(client, tb, obj, fmt="json", accept=None):
+    headers = dict(JSN if fmt == "json" else MSG)
+    if accept:
+        headers["Accept"] = accept
+    content = json.dumps(obj).encode() if fmt == "json" else msgpack.packb(obj, use_bin_type=True)
+    return client.post("/v1/act", content=content, headers=headers)
+
+
+def assert_refused(client, tb, r, status, code, field=None):
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/json")
+    err = r.json()["error"]
+    assert err["code"] == code and (field is None or err["field"] == field), err
+    # the same keep-alive connection serves a well-behaved request right after
+    ok = client.post("/v1/act", content=good_body(tb), headers=MSG)
+    assert ok.status_code == 200
+
+
+@pytest.mark.parametrize("sid", ["r\n", "robot\n", "a" * 129, "", "a b"])
+def test_session_ids_must_match_in_full(client, tb, sid):
+    r = post(client, tb, body_dict(tb, session_id=sid))
+    assert_refused(client, tb, r, 422, "invalid_field", "session_id")
+    assert client.post(f"/v1/sessions/{sid}x\n/reset".replace("\n", "%0A"),
+                       headers={"Authorization": f"Bearer {TOKEN}"}).status_code in (404, 422)
+
+
+@pytest.mark.parametrize("v", [1.0, True, "1", 2])
+def test_only_the_integer_version_1_is_accepted(client, tb, v):
+    r = post(client, tb, body_dict(tb, v=v))
+    assert_refused(client, tb, r, 400, "unsupported_version", "v")
+
+
+def test_a_shape_whose_product_overflows_int64_is_refused_as_invalid(client, tb):
+    obj = body_dict(tb, "msgpack")
+    obj["noise"] = {"dtype": "float32", "shape": [2**62, 4], "data": b"\0" * 16}
+    r = post(client, tb, obj, "msgpack")
+    assert_refused(client, tb, r, 422, "invalid_field", "noise.data")
+    obj["noise"] = {"dtype": "uint8", "shape": [2**32, 2**32, 2**32], "data": b""}
+    assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "noise.data")
+
+
+def test_huge_json_integers_are_range_checked(client, tb):
+    big = int("9" * 400)
+    assert_refused(client, tb, post(client, tb, body_dict(tb, timestamp=big)), 422, "invalid_field", "timestamp")
+    obj = body_dict(tb)
+    obj["state"]["eef_pos"] = [big, 0, 0]
+    assert_refused(client, tb, post(client, tb, obj), 422, "invalid_field", "state.eef_pos")
+
+
+def test_a_frame_id_beyond_int64_is_refused_before_inference(client, tb):
+    # JSON in, msgpack out: a reply that msgpack could not encode is refused up front
+    ok_before = metric(client, "ok")
+    r = post(client, tb, body_dict(tb, frame_id=2**70), "json", accept="application/msgpack")
+    assert r.status_code == 422 and r.json()["error"]["field"] == "frame_id"
+    assert metric(client, "ok") == ok_before  # refused, not counted as served
+    assert_refused(client, tb, r, 422, "invalid_field", "frame_id")
+    r = post(client, tb, body_dict(tb, "msgpack", frame_id=2**63), "msgpack")  # a msgpack uint64
+    assert_refused(client, tb, r, 422, "invalid_field", "frame_id")
+
+
+def test_implausible_client_noise_is_refused(client, tb):
+    obj = body_dict(tb, "msgpack")
+    obj["noise"] = P.encode_tensor(np.full((16, 10), 3e38, np.float32))
+    assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "noise")
+    obj["noise"] = P.encode_tensor(np.full((16, 10), 51.0, np.float32))
+    assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "noise")
+
+
+def test_non_finite_actions_are_never_served(client, tb):
+    # finite float32 state that the graphs blow up to infinity
+    internal_before = metric(client, "internal")
+    obj = body_dict(tb)
+    obj["state"]["eef_pos"] = [3e38, 3e38, 3e38]
+    r = post(client, tb, obj)
+    assert r.status_code == 500 and r.json()["error"]["code"] == "internal"
+    assert "non-finite" in r.json()["error"]["message"]
+    assert metric(client, "internal") == internal_before + 1
+    assert_refused(client, tb, r, 500, "internal")
+
+
+def test_a_manifest_must_say_trained_as_a_boolean(tmp_path):
+    b = write_test_bundle(tmp_path / "b")
+    m = read_manifest(b.path)
+    m["trained"] = "yes"
+    write_manifest(b.path, m)
+    with pytest.raises(BundleError, match="trained"):
+        load_bundle(b.path)
+
+
+def test_the_zenoh_client_reports_its_own_timeout_as_timeout():
+    import zenoh
+
+    from test_service_support import free_port
+
+    port = free_port()
+    cfg = zenoh.Config()
+    cfg.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    server = zenoh.open(cfg)
+    held = []  # a queryable that never answers
+    q = server.declare_queryable(P.act_key("hang"), held.append)
+    c = ZenohPolicyClient([f"tcp/127.0.0.1:{port}"], namespace="hang", timeout=0.5)
+    try:
+        time.sleep(0.3)
+        rng = np.random.default_rng(0)
+        with pytest.raises(Exception) as exc:
+            c.act(P.ActRequest("x", {"agentview": rng.integers(0, 255, (4, 4, 3), dtype=np.uint8)}, [0.0]))
+        assert getattr(exc.value, "code", None) == "timeout"
+    finally:
+        c.close()
+        q.undeclare()
+        server.close()
+
+
+def test_pool_workers_die_with_their_parent():
+    """What focuspool-collect's and the simulator's workers call first: after kill -9
+    of the parent, the worker goes too."""
+    code = textwrap.dedent("""
+        import os, subprocess, sys, time
+        child = subprocess.Popen([sys.executable, "-c",
+            "from clients.lifetime import die_with_parent; die_with_parent(); import time; time.sleep(60)"])
+        print(child.pid, flush=True)
+        time.sleep(60)
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              cwd=os.path.dirname(os.path.dirname(__file__)))
+    child_pid = int(parent.stdout.readline())
+    time.sleep(1.0)  # the child has made its prctl call
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline:
+        try:
+            os.kill(child_pid, 0)
+        except ProcessLookupError:
+            break
+        # a zombie (reaped by init later) no longer runs: check its state
+        try:
+            with open(f"/proc/{child_pid}/stat") as f:
+                if f.read().split()[2] == "Z":
+                    break
+        except FileNotFoundError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child_pid, signal.SIGKILL)
+        pytest.fail("the worker outlived its parent")
