@@ -63,6 +63,14 @@ class Unauthorized(ServiceError):
     http_status = 401
 
 
+class Forbidden(ServiceError):
+    """Authenticated, but this token may not do this (the admin API with a robot token),
+    or the admin API is off."""
+
+    code = "forbidden"
+    http_status = 403
+
+
 class PayloadTooLarge(ServiceError):
     code = "payload_too_large"
     http_status = 413
@@ -101,7 +109,7 @@ class InternalError(ServiceError):
 
 
 ERROR_CLASSES = {cls.code: cls for cls in (
-    BadRequest, InvalidField, StaleRequest, UnsupportedVersion, Unauthorized, PayloadTooLarge,
+    BadRequest, InvalidField, StaleRequest, UnsupportedVersion, Unauthorized, Forbidden, PayloadTooLarge,
     UnsupportedMediaType, Overloaded, NotReady, Superseded, Timeout, InternalError,
 )}
 

@@ -213,7 +213,7 @@ def read_manifest(bundle_dir: str | os.PathLike) -> tuple[Manifest, bytes]:
         raise BundleError(f"{MANIFEST} must hold a JSON object")
     # Say "wrong format" plainly before listing field errors of a format we do not read.
     if data.get("format") != FORMAT:
-        raise BundleError(f"{MANIFEST}: format is {data.get('format')!r}, expected {FORMAT!r}")
+        raise BundleError(f"{MANIFEST}: not a {FORMAT!r} manifest (its format field differs)")
     if data.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
         raise BundleError(
             f"{MANIFEST}: format_version {data.get('format_version')!r} is not supported "

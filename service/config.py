@@ -112,6 +112,12 @@ class ServeSettings(BaseSettings):
     token: SecretStr | None = Field(None, description="If set, every request needs it (HTTP bearer token, "
                                                       "Zenoh attachment)")
     metrics_require_token: bool = Field(False, description="Also require the token on /metrics")
+    admin_token: SecretStr | None = Field(None, description="Token of the admin API (POST /v1/admin/reload); "
+                                                            "unset: the admin API is off over the network "
+                                                            "(SIGHUP still reloads). Must differ from token")
+    bundle_roots: Annotated[list[Path], NoDecode] = Field([], description="Directories a hot reload may load "
+                                                                          "bundles from (default: the "
+                                                                          "directory holding the bundle)")
 
     # HTTP
     http_enabled: bool = Field(True, description="Serve HTTP")
@@ -148,7 +154,12 @@ class ServeSettings(BaseSettings):
                 raise ValueError(f"{e!r} is not a Zenoh endpoint (like tcp/127.0.0.1:7447)")
         return v
 
-    @field_validator("token")
+    @field_validator("bundle_roots", mode="before")
+    @classmethod
+    def _roots(cls, v: Any) -> Any:
+        return _split_list(v)
+
+    @field_validator("token", "admin_token")
     @classmethod
     def _token(cls, v: SecretStr | None) -> SecretStr | None:
         if v is not None:
@@ -168,6 +179,9 @@ class ServeSettings(BaseSettings):
     def _something_served(self):
         if not self.http_enabled and not self.zenoh_enabled:
             raise ValueError("http_enabled and zenoh_enabled are both false: nothing would be served")
+        if self.admin_token is not None and self.token is not None and \
+                self.admin_token.get_secret_value() == self.token.get_secret_value():
+            raise ValueError("admin_token must differ from token (a robot's token must not reload bundles)")
         return self
 
     @classmethod
@@ -184,9 +198,20 @@ class ServeSettings(BaseSettings):
     def token_value(self) -> str | None:
         return None if self.token is None else self.token.get_secret_value()
 
+    @property
+    def admin_token_value(self) -> str | None:
+        return None if self.admin_token is None else self.admin_token.get_secret_value()
+
+    @property
+    def reload_roots(self) -> list[Path]:
+        """Where a hot reload may load from: ``bundle_roots``, else the served bundle's parent."""
+        roots = self.bundle_roots or [self.bundle_dir.parent]
+        return [Path(r).resolve() for r in roots]
+
     def public_dict(self) -> dict:
         d = self.model_dump(mode="json")
         d["token"] = "***" if self.token else None
+        d["admin_token"] = "***" if self.admin_token else None
         return d
 
 
@@ -206,7 +231,7 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: str | os
             loc = ".".join(str(x) for x in err["loc"]) or "settings"
             if loc == "settings":
                 parts.append(err["msg"])
-            elif loc == "token":
+            elif loc in ("token", "admin_token"):
                 parts.append(f"{loc}: {err['msg']}")  # never echo a secret
             else:
                 parts.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")

@@ -341,7 +341,9 @@ class InferenceCore:
                 self.metrics.reloads.inc("failed")
                 self.metrics.last_reload_ok.set(0)
                 self.metrics.last_reload_error.clear()
-                self.metrics.last_reload_error.set(1, msg[:300])
+                # a fixed kind, never the message: /metrics may be public and the message
+                # can quote file contents
+                self.metrics.last_reload_error.set(1, type(exc).__name__)
                 log.error("reload of %s failed, still serving %s: %s", path, None if cur is None else cur.version, msg)
                 raise ReloadError(msg) from None
             old = self.install(new)

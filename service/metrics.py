@@ -171,6 +171,7 @@ class ServiceMetrics:
         self.reloads = r.counter("focuspool_reloads_total", "Hot reloads by outcome.", ("outcome",))
         self.last_reload_ok = r.gauge("focuspool_last_reload_success", "1 if the last reload succeeded, "
                                       "0 if it failed (the old model kept serving).")
-        self.last_reload_error = r.gauge("focuspool_last_reload_error_info", "The last failed reload's error "
-                                         "(value 1), until a reload succeeds.", ("error",))
+        self.last_reload_error = r.gauge("focuspool_last_reload_error_info", "The kind of the last failed "
+                                         "reload's error (value 1), until a reload succeeds; the message itself "
+                                         "is in the authenticated /v1/model.", ("kind",))
         self.ready = r.gauge("focuspool_ready", "1 when a model is loaded and warmed.")

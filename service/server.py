@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import os
 import signal
 import threading
 import time
@@ -32,8 +33,8 @@ from clients import protocol as P
 from .bundle import BundleError
 from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
-from clients.errors import (BadRequest, InvalidField, NotReady, PayloadTooLarge, ServiceError, Timeout, Unauthorized,
-                     UnsupportedMediaType)
+from clients.errors import (BadRequest, Forbidden, InvalidField, NotReady, PayloadTooLarge, ServiceError, Timeout,
+                            Unauthorized, UnsupportedMediaType)
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime
 
@@ -318,6 +319,7 @@ def create_app(server: PolicyServer) -> FastAPI:
     settings = server.settings
     core = server.core
     token = settings.token_value
+    admin_token = settings.admin_token_value
 
     app = FastAPI(
         title="focuspool policy server",
@@ -336,6 +338,31 @@ def create_app(server: PolicyServer) -> FastAPI:
             raise Unauthorized("a bearer token is required (Authorization: Bearer <token>)")
         if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
             raise Unauthorized("invalid token")
+
+    def authorize_admin(request: Request) -> None:
+        """The admin API takes the admin token only; without one configured it is off."""
+        if admin_token is None:
+            raise Forbidden("the admin API is off (no admin_token configured); SIGHUP reloads the bundle from disk")
+        h = request.headers.get("authorization", "")
+        scheme, _, value = h.partition(" ")
+        if not h:
+            raise Unauthorized("the admin token is required (Authorization: Bearer <admin token>)")
+        given = value.strip().encode()
+        if scheme.lower() != "bearer" or not hmac.compare_digest(given, admin_token.encode()):
+            if token is not None and scheme.lower() == "bearer" and hmac.compare_digest(given, token.encode()):
+                raise Forbidden("this token may not use the admin API")
+            raise Unauthorized("invalid admin token")
+
+    def reload_path(raw: str) -> Path:
+        """A reload target under the configured bundle roots, decided on the path alone,
+        so the answer says nothing about what exists elsewhere on disk."""
+        path = Path(raw)
+        if not path.is_absolute():
+            raise InvalidField("bundle must be an absolute path", "bundle")
+        resolved = Path(os.path.normpath(path))
+        if not any(resolved == r or r in resolved.parents for r in settings.reload_roots):
+            raise Forbidden("bundle is not under a configured bundle root (bundle_roots)", "bundle")
+        return resolved
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
@@ -415,12 +442,14 @@ def create_app(server: PolicyServer) -> FastAPI:
         return {"session_id": session_id, "existed": core.reset(session_id)}
 
     @app.post("/v1/admin/reload", summary="Hot reload: load + verify + warm a bundle, then swap",
-              description="Body (optional JSON): {\"bundle\": \"/path/to/bundle\"}; default: the served "
-                          "bundle's directory, re-read from disk. On failure the old model keeps serving; "
-                          "the reason is in the response, in /v1/model (last_reload) and in /metrics.",
-              responses={401: _ERR, 409: _ERR, 422: _ERR})
+              description="Needs the admin token (admin_token; the robot token gets 403, and without an "
+                          "admin token the admin API is off). Body (optional JSON): {\"bundle\": "
+                          "\"/abs/path\"} under a configured bundle root; default: the served bundle's "
+                          "directory, re-read from disk. On failure the old model keeps serving; the reason "
+                          "is in the response and in /v1/model (last_reload).",
+              responses={401: _ERR, 403: _ERR, 409: _ERR, 422: _ERR})
     async def admin_reload(request: Request):
-        authorize(request)
+        authorize_admin(request)
         body = await _read_body(request, 64 * 1024)
         path = None
         if body.strip():
@@ -433,6 +462,8 @@ def create_app(server: PolicyServer) -> FastAPI:
             if not isinstance(obj, dict) or not isinstance(obj.get("bundle", ""), str):
                 raise InvalidField("bundle must be a path string", "bundle")
             path = obj.get("bundle") or None
+            if path is not None:
+                path = reload_path(path)
         try:
             result = await run_in_threadpool(server.reload, path)
         except ReloadInProgress as exc:

@@ -84,7 +84,7 @@ def test_missing_or_broken_manifest(bundle, tmp_path):
 
 
 @pytest.mark.parametrize("edit,needles", [
-    (lambda m: m.update(format="other"), ["format", "other"]),
+    (lambda m: m.update(format="other"), ["format", "focuspool-bundle"]),  # the foreign value is not echoed
     (lambda m: m.update(format_version=2), ["format_version", "2"]),
     (lambda m: m.pop("horizon"), ["horizon", "Field required"]),
     (lambda m: m["cameras"][0].update(crop_hw=[90, 90]), ["cameras.0", "crop_hw"]),

@@ -210,3 +210,47 @@ def test_pool_workers_die_with_their_parent():
     else:
         os.kill(child_pid, signal.SIGKILL)
         pytest.fail("the worker outlived its parent")
+
+
+def test_the_admin_api_takes_the_admin_token_only_and_reloads_only_under_the_roots(tb, tmp_path):
+    roots = tmp_path / "bundles"
+    inside = write_test_bundle(roots / "next", name="next_model")
+    outside = write_test_bundle(tmp_path / "elsewhere", name="outside_model")
+    with RunningServer(tb.path, token=TOKEN, admin_token="admin-" + TOKEN, bundle_roots=[str(roots)],
+                       zenoh_enabled=False) as s, httpx.Client(base_url=s.url, timeout=30) as c:
+        robot = {"Authorization": f"Bearer {TOKEN}"}
+        admin = {"Authorization": f"Bearer admin-{TOKEN}"}
+        r = c.post("/v1/admin/reload", headers=robot, json={"bundle": str(inside.path)})
+        assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
+        assert c.post("/v1/admin/reload", json={"bundle": str(inside.path)}).status_code == 401
+        for probe in (str(outside.path), "/etc", "/nonexistent/dir", str(roots / ".." / "elsewhere")):
+            r = c.post("/v1/admin/reload", headers=admin, json={"bundle": probe})
+            # the same answer whether the directory exists or not: no probing of the file system
+            assert r.status_code == 403 and r.json()["error"]["field"] == "bundle", (probe, r.text)
+        assert c.post("/v1/admin/reload", headers=admin, json={"bundle": "relative/dir"}).status_code == 422
+        r = c.post("/v1/admin/reload", headers=admin, json={"bundle": str(inside.path)})
+        assert r.status_code == 200 and r.json()["ok"] is True
+        assert c.get("/v1/model", headers=robot).json()["model"]["name"] == "next_model"
+
+
+def test_a_foreign_manifest_is_not_quoted_in_errors_or_metrics(tb, tmp_path):
+    roots = tmp_path / "bundles"
+    foreign = write_test_bundle(roots / "foreign")
+    m = read_manifest(foreign.path)
+    m["format"] = "SECRET-CONTENT-OF-SOME-FILE"
+    write_manifest(foreign.path, m)
+    with RunningServer(tb.path, token=TOKEN, admin_token="admin-" + TOKEN, bundle_roots=[str(roots)],
+                       zenoh_enabled=False) as s, httpx.Client(base_url=s.url, timeout=30) as c:
+        r = c.post("/v1/admin/reload", headers={"Authorization": f"Bearer admin-{TOKEN}"},
+                   json={"bundle": str(foreign.path)})
+        assert r.status_code == 422 and "SECRET" not in r.text
+        metrics = c.get("/metrics").text  # unauthenticated
+        assert "SECRET" not in metrics and 'focuspool_last_reload_error_info{kind="ReloadError"}' not in metrics
+        assert "focuspool_last_reload_success 0" in metrics
+
+
+def test_admin_token_must_differ_from_the_robot_token():
+    from service.config import SettingsError, load_settings
+
+    with pytest.raises(SettingsError, match="admin_token must differ"):
+        load_settings({"token": "same-token", "admin_token": "same-token"}, config_file=None)

@@ -185,7 +185,8 @@ def test_token_is_required(tb, client, rng, auth):
     for path in ("/v1/model",):
         assert client.get(path, headers={k: v for k, v in headers.items() if k != "Content-Type"}).status_code == 401
     assert client.post("/v1/sessions/x/reset").status_code == 401
-    assert client.post("/v1/admin/reload").status_code == 401
+    r = client.post("/v1/admin/reload")  # no admin token configured: the admin API is off
+    assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
     assert client.get("/healthz").status_code == 200 and client.get("/readyz").status_code == 200
 
 
@@ -275,7 +276,9 @@ def test_hot_reload_good_and_broken(tb, tmp_path, rng):
     other = write_test_bundle(tmp_path / "v2", name="second_model", seed=3)
     broken = write_test_bundle(tmp_path / "broken", name="broken_model")
     (broken.path / "sampler.onnx").write_bytes(b"garbage")
-    with RunningServer(tb.path, zenoh_enabled=False) as s, httpx.Client(base_url=s.url, timeout=30) as c:
+    admin = {"Authorization": "Bearer admin-secret"}
+    with RunningServer(tb.path, zenoh_enabled=False, admin_token="admin-secret", bundle_roots=[str(tmp_path)]) as s, \
+            httpx.Client(base_url=s.url, timeout=30, headers=admin) as c:
         v1 = c.get("/v1/model").json()["model"]["version"]
         data, _ = body(tb, rng, "reloaded")
         assert c.post("/v1/act", content=data, headers=MSG).status_code == 200
@@ -289,7 +292,7 @@ def test_hot_reload_good_and_broken(tb, tmp_path, rng):
         assert "sampler.onnx" in info["last_reload"]["error"]
         metrics = c.get("/metrics").text
         assert "focuspool_last_reload_success 0" in metrics and 'focuspool_reloads_total{outcome="failed"} 1' in metrics
-        assert "sampler.onnx" in metrics
+        assert "sampler.onnx" not in metrics and 'focuspool_last_reload_error_info{kind="BundleError"} 1' in metrics
         assert c.post("/v1/act", content=data, headers=MSG).status_code == 200  # old model still serves
         r = c.post("/v1/admin/reload", json={"bundle": str(other.path)})
         assert r.status_code == 200 and r.json()["ok"] is True, r.text
