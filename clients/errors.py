@@ -71,6 +71,16 @@ class Forbidden(ServiceError):
     http_status = 403
 
 
+class NotFound(ServiceError):
+    code = "not_found"
+    http_status = 404
+
+
+class MethodNotAllowed(ServiceError):
+    code = "method_not_allowed"
+    http_status = 405
+
+
 class PayloadTooLarge(ServiceError):
     code = "payload_too_large"
     http_status = 413
@@ -109,7 +119,7 @@ class InternalError(ServiceError):
 
 
 ERROR_CLASSES = {cls.code: cls for cls in (
-    BadRequest, InvalidField, StaleRequest, UnsupportedVersion, Unauthorized, Forbidden, PayloadTooLarge,
+    BadRequest, InvalidField, StaleRequest, UnsupportedVersion, Unauthorized, Forbidden, NotFound, MethodNotAllowed, PayloadTooLarge,
     UnsupportedMediaType, Overloaded, NotReady, Superseded, Timeout, InternalError,
 )}
 

@@ -232,6 +232,12 @@ def verify_files(bundle_dir: str | os.PathLike, manifest: Manifest) -> None:
     present = set()
     for root, dirs, names in os.walk(bundle_dir):
         dirs.sort()
+        # os.walk does not descend into linked directories: whatever they hold would go
+        # unverified, so a bundle holds plain files and directories only
+        links = [n for n in dirs + names if (Path(root) / n).is_symlink()]
+        if links:
+            rel = ", ".join((Path(root) / n).relative_to(bundle_dir).as_posix() for n in sorted(links))
+            raise BundleError(f"symbolic link in bundle (bundles hold plain files only): {rel}")
         for n in names:
             rel = (Path(root) / n).relative_to(bundle_dir).as_posix()
             if rel != MANIFEST:

@@ -224,6 +224,9 @@ class InferenceCore:
         ready: list[Job] = []
         for job in batch:
             job.dequeued = time.perf_counter()
+            if job.cancelled:  # timed out while queued: no inference, the history stays put
+                job.finished = True
+                continue
             try:
                 self.check_fresh(job.request, now_wall, queued=True)
                 if job.runtime is not rt:  # a reload happened since submit: validate for the new model
@@ -265,6 +268,8 @@ class InferenceCore:
         if job.finished:
             return
         job.finished = True
+        if job.cancelled:  # the transport gave up (HTTP 504) and counted it already
+            return
         self.metrics.requests.inc(job.transport, "ok" if error is None else error.code)
         self.metrics.request_latency.observe(time.perf_counter() - job.received, job.transport)
         try:

@@ -27,14 +27,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import PROTOCOL_VERSION, __version__
 from clients import protocol as P
 from .bundle import BundleError
 from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
-from clients.errors import (BadRequest, Forbidden, InvalidField, NotReady, PayloadTooLarge, ServiceError, Timeout,
-                            Unauthorized, UnsupportedMediaType)
+from clients.errors import (BadRequest, Forbidden, InvalidField, MethodNotAllowed, NotFound, NotReady,
+                            PayloadTooLarge, ServiceError, Timeout, Unauthorized, UnsupportedMediaType)
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime
 
@@ -370,6 +371,18 @@ def create_app(server: PolicyServer) -> FastAPI:
         if exc.http_status == 503:
             headers = {"Retry-After": "1"}
         return _error_response(exc, headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        # routing errors get the protocol's error object too, not FastAPI's {"detail": ...}
+        if exc.status_code == 404:
+            err: ServiceError = NotFound(f"no route {request.url.path}", "path")
+        elif exc.status_code == 405:
+            err = MethodNotAllowed(f"{request.method} is not allowed on {request.url.path}", "method")
+        else:
+            err = ServiceError(str(exc.detail))
+            err.code, err.http_status = "http_error", exc.status_code
+        return _error_response(err, dict(exc.headers or {}) or None)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):

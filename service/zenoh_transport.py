@@ -203,6 +203,8 @@ class ZenohTransport:
         t_recv, t_wall = time.perf_counter(), time.time()
         robot_id = P.robot_id_from_key(str(sample.key_expr))
         if robot_id is None or not P.SESSION_ID_RE.fullmatch(robot_id):
+            # no error key to answer on (the id is what is wrong): counted and logged only
+            self.core.count_error("zenoh_stream", InvalidField("invalid robot id in the key expression", "key"))
             log.warning("ignoring observation on %s (robot id must match %s)", sample.key_expr,
                         P.SESSION_ID_RE.pattern)
             return

@@ -254,3 +254,61 @@ def test_admin_token_must_differ_from_the_robot_token():
 
     with pytest.raises(SettingsError, match="admin_token must differ"):
         load_settings({"token": "same-token", "admin_token": "same-token"}, config_file=None)
+
+
+def test_unknown_routes_and_methods_get_the_error_object(client, tb):
+    r = client.get("/v2/act")
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+    r = client.get("/v1/act")
+    assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
+    assert "allow" in {k.lower() for k in r.headers}
+    assert client.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+
+
+def test_a_symlinked_directory_in_a_bundle_is_refused(tmp_path):
+    b = write_test_bundle(tmp_path / "b")
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "payload.bin").write_bytes(b"x")
+    (b.path / "extra").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    with pytest.raises(BundleError, match="symbolic link in bundle.*extra"):
+        load_bundle(b.path)
+
+
+def test_stream_observations_on_an_invalid_robot_id_are_counted(tb):
+    import zenoh
+
+    from test_service_support import zenoh_peer
+
+    with RunningServer(tb.path, token=TOKEN) as s, httpx.Client(base_url=s.url, timeout=10) as c:
+        session = zenoh_peer(s.zenoh_endpoint)
+        try:
+            time.sleep(0.5)
+            # a robot id with a space: routed by the wildcard subscription, refused by the server
+            session.put("focuspool/test/robots/bad id/obs", good_body(tb))
+            deadline = time.time() + 10
+            while time.time() < deadline:
+                text = c.get("/metrics").text
+                if 'focuspool_requests_total{transport="zenoh_stream",outcome="invalid_field"} 1' in text:
+                    break
+                time.sleep(0.1)
+            else:
+                pytest.fail("the refused stream observation was not counted")
+        finally:
+            session.close()
+
+
+def test_a_timed_out_http_request_is_counted_once_and_does_not_advance_the_history(tb):
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False, request_timeout_s=0.05) as s, \
+            httpx.Client(base_url=s.url, timeout=10) as c:
+        core = s.server.core
+        core._batch_lock.acquire()  # the inference worker stalls: the request times out while queued
+        try:
+            r = c.post("/v1/act", content=good_body(tb, sid="slow"), headers=MSG)
+            assert r.status_code == 504 and r.json()["error"]["code"] == "timeout"
+        finally:
+            core._batch_lock.release()
+        time.sleep(0.5)  # the worker now takes the cancelled job
+        text = c.get("/metrics").text
+        assert 'focuspool_requests_total{transport="http",outcome="timeout"} 1' in text
+        assert 'outcome="ok"' not in text
+        assert core.runtime.session_frames("slow") == 0  # never ran
