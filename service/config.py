@@ -104,6 +104,9 @@ class ServeSettings(BaseSettings):
     max_sessions: int = Field(1024, ge=1, description="Session histories kept (least recently used evicted)")
     session_ttl_s: float = Field(600.0, ge=0, description="A session idle this long is forgotten (0: never)")
     request_timeout_s: float = Field(5.0, gt=0, le=600, description="HTTP: longest wait for a result")
+    shutdown_timeout_s: float = Field(10.0, ge=0, le=600, description="On SIGTERM: longest wait for the requests "
+                                                                     "in flight to finish (readyz is 503 and new "
+                                                                     "requests are refused meanwhile)")
 
     # validation / security
     max_age_s: float = Field(1.0, ge=0, description="Refuse requests whose client timestamp is older (or "

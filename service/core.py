@@ -84,6 +84,8 @@ class InferenceCore:
         self._reload_lock = threading.Lock()
         self._last_seen: dict[str, float] = {}
         self._stopping = False
+        self._draining = False
+        self._running = 0  # jobs taken from the queue and not finished yet
         self._thread: threading.Thread | None = None
         self.last_reload: dict | None = None
         self.batches = 0
@@ -116,7 +118,27 @@ class InferenceCore:
     @property
     def ready(self) -> bool:
         rt = self._runtime
-        return rt is not None and rt.warmed and self._thread is not None and not self._stopping
+        return (rt is not None and rt.warmed and self._thread is not None and not self._stopping
+                and not self._draining)
+
+    @property
+    def draining(self) -> bool:
+        return self._draining
+
+    def drain(self, timeout: float) -> bool:
+        """Stop taking requests (``not_ready``), then wait up to ``timeout`` s for the
+        queued and running ones to finish. True if everything finished."""
+        with self._cond:
+            self._draining = True
+            self._cond.notify_all()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._cond:
+                if not self._queue and not self._running:
+                    return True
+            time.sleep(0.01)
+        with self._cond:
+            return not self._queue and not self._running
 
     def queue_depth(self) -> int:
         return len(self._queue)
@@ -146,6 +168,8 @@ class InferenceCore:
         if received_wall is not None:
             job.received_wall = received_wall
         rt = self._runtime
+        if self._draining:
+            raise NotReady("server is shutting down")
         if rt is None or self._thread is None or self._stopping:
             raise NotReady("no model is loaded yet" if rt is None else "server is not running")
         self.check_fresh(request, job.received_wall)
@@ -214,10 +238,15 @@ class InferenceCore:
                             break
                         self._cond.wait(remaining)
                 batch = self._take_batch()
+                self._running += len(batch)
                 self.metrics.queue_depth.set(len(self._queue))
             if batch:
-                with self._batch_lock:
-                    self._run(batch, self._runtime)
+                try:
+                    with self._batch_lock:
+                        self._run(batch, self._runtime)
+                finally:
+                    with self._cond:
+                        self._running -= len(batch)
 
     def _run(self, batch: list[Job], rt: PolicyRuntime) -> None:
         now_wall = time.time()

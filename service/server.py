@@ -216,13 +216,24 @@ class PolicyServer:
                 raise RuntimeError(f"cannot start Zenoh (listen {self.settings.zenoh_listen}): {exc}") from None
             self.zenoh = transport
 
+    def drain(self) -> bool:
+        """The shutdown sequence's first half: ``/readyz`` turns 503 and new requests are
+        refused (``not_ready``), then the requests in flight finish, for at most
+        ``shutdown_timeout_s``. True if all of them finished."""
+        self.metrics.ready.set(0)
+        done = self.core.drain(self.settings.shutdown_timeout_s)
+        if not done:
+            log.warning("shutdown: requests still in flight after %.1f s; stopping anyway",
+                        self.settings.shutdown_timeout_s)
+        return done
+
     def _uvicorn_server(self):
         import uvicorn
 
         s = self.settings
         cfg = uvicorn.Config(self.app, host=s.http_host, port=s.http_port, log_level=s.log_level,
                              access_log=False, lifespan="off", server_header=False, timeout_keep_alive=30)
-        return uvicorn.Server(cfg)
+        return _DrainingServer(cfg, self)
 
     def run(self) -> None:
         """Serve until SIGINT/SIGTERM; SIGHUP reloads the bundle from disk."""
@@ -233,8 +244,11 @@ class PolicyServer:
         # uvicorn installs its own SIGINT/SIGTERM handlers while serving and, once shut
         # down, restores these and re-raises the signal: with these in place the process
         # then returns here and closes Zenoh and the core instead of dying on the signal.
+        def on_stop(*_):  # Zenoh only (uvicorn handles the signals while HTTP runs)
+            threading.Thread(target=lambda: (self.drain(), stop.set()), daemon=True).start()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+            signal.signal(sig, on_stop)
         try:
             if self.settings.http_enabled:
                 self._uvicorn = self._uvicorn_server()
@@ -287,6 +301,33 @@ class PolicyServer:
             self.zenoh.stop()
             self.zenoh = None
         self.core.stop()
+
+
+class _DrainingServer:
+    """uvicorn's server with the shutdown sequence in front of its own: on the first
+    SIGTERM/SIGINT the policy server drains (readyz 503, new requests refused, those in
+    flight finish, bounded), then uvicorn closes its connections and exits. A second
+    signal stops at once."""
+
+    def __new__(cls, config, policy_server: "PolicyServer"):
+        import uvicorn
+
+        class Server(uvicorn.Server):
+            _drain_started = False
+
+            def handle_exit(self, sig, frame):
+                if self._drain_started or self.should_exit:
+                    self.force_exit = True
+                    return super().handle_exit(sig, frame)
+                self._drain_started = True
+
+                def drain_then_exit():
+                    policy_server.drain()
+                    uvicorn.Server.handle_exit(self, sig, frame)
+
+                threading.Thread(target=drain_then_exit, name="focuspool-drain", daemon=True).start()
+
+        return Server(config)
 
 
 # ---------------------------------------------------------------------------------------
@@ -492,6 +533,8 @@ def create_app(server: PolicyServer) -> FastAPI:
 
     @app.get("/readyz", summary="Readiness: a model is loaded and warmed", responses={503: _ERR})
     async def readyz():
+        if core.draining:
+            raise NotReady("shutting down")
         if not core.ready:
             raise NotReady("model not loaded or not warmed yet")
         rt = core.runtime

@@ -312,3 +312,37 @@ def test_a_timed_out_http_request_is_counted_once_and_does_not_advance_the_histo
         assert 'focuspool_requests_total{transport="http",outcome="timeout"} 1' in text
         assert 'outcome="ok"' not in text
         assert core.runtime.session_frames("slow") == 0  # never ran
+
+
+def test_shutdown_turns_readyz_503_refuses_new_requests_and_finishes_those_in_flight(tb):
+    import threading
+
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False, shutdown_timeout_s=20) as s, \
+            httpx.Client(base_url=s.url, timeout=20) as c:
+        core = s.server.core
+        core._batch_lock.acquire()  # the request in flight stays in flight until released
+        result, drained = {}, {}
+        t = threading.Thread(target=lambda: result.setdefault(
+            "r", httpx.post(s.url + "/v1/act", content=good_body(tb, sid="inflight"), headers=MSG, timeout=20)))
+        t.start()
+        deadline = time.time() + 10
+        while not core._running:
+            assert time.time() < deadline, "the request never reached the worker"
+            time.sleep(0.01)
+        d = threading.Thread(target=lambda: drained.setdefault("ok", s.server.drain()))
+        d.start()
+        try:
+            while not core.draining:
+                time.sleep(0.01)
+            r = c.get("/readyz")
+            assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready"
+            r = c.post("/v1/act", content=good_body(tb, sid="late"), headers=MSG)
+            assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready"
+            assert "shutting down" in r.json()["error"]["message"]
+            time.sleep(0.3)
+            assert d.is_alive()  # still waiting for the request in flight
+        finally:
+            core._batch_lock.release()
+        t.join(20)
+        d.join(20)
+        assert result["r"].status_code == 200 and drained["ok"] is True
