@@ -15,7 +15,7 @@ Client side::
 ``clients.http_client.HttpPolicyClient`` and ``clients.zenoh_client.ZenohPolicyClient``
 wrap that for Python clients; ``clients.remote`` turns them into policies.
 
-This module needs numpy and msgpack only (opencv for PNG/JPEG images, imported on
+This module needs numpy and msgpack only (Pillow for PNG/JPEG images, imported on
 use), so a robot computer installs it without the server's dependencies.
 """
 
@@ -150,15 +150,27 @@ def _bytes_field(value: Any, fmt: str, fld: str) -> bytes:
         raise BadRequest("is not valid base64", fld) from None
 
 
-def decode_tensor(obj: Any, fmt: str, fld: str, *, image: bool = False) -> np.ndarray:
-    """Inverse of ``encode_tensor``; images may also be ``{"format": "png"|"jpeg", "data"}``."""
+@dataclass
+class ImageFile:
+    """A PNG/JPEG image map whose bytes are not decoded yet (see ``decode_image_files``)."""
+
+    data: bytes
+    fld: str
+
+
+def decode_tensor(obj: Any, fmt: str, fld: str, *, image: bool = False,
+                  image_hw: tuple[int, int] | None = None, decode_files: bool = True) -> np.ndarray | ImageFile:
+    """Inverse of ``encode_tensor``; images may also be ``{"format": "png"|"jpeg", "data"}``,
+    decoded here (``decode_files``) or left as an ``ImageFile`` for later. ``image_hw``
+    is the size an image file must declare in its header to be decoded at all."""
     if not isinstance(obj, Mapping):
         raise BadRequest("must be a tensor map {dtype, shape, data}", fld)
     form = obj.get("format", "raw")
     if image and form != "raw":
         if form not in IMAGE_FORMATS:
             raise InvalidField(f"image format must be one of {list(IMAGE_FORMATS)}, got {form!r}", f"{fld}.format")
-        return _decode_image_file(_bytes_field(obj.get("data"), fmt, f"{fld}.data"), fld)
+        data = _bytes_field(obj.get("data"), fmt, f"{fld}.data")
+        return decode_image_file(data, fld, image_hw) if decode_files else ImageFile(data, fld)
     dtype, shape = obj.get("dtype"), obj.get("shape")
     if dtype not in DTYPES:
         raise InvalidField(f"dtype must be one of {list(DTYPES)}, got {dtype!r}", f"{fld}.dtype")
@@ -174,25 +186,66 @@ def decode_tensor(obj: Any, fmt: str, fld: str, *, image: bool = False) -> np.nd
     return arr if dt.isnative else arr.astype(dt.newbyteorder("="))
 
 
-def _decode_image_file(data: bytes, fld: str) -> np.ndarray:
-    import cv2  # opencv-python-headless, imported only when a client sends PNG/JPEG
+#: Without an expected size, the largest image file decoded (pixels).
+MAX_IMAGE_PIXELS = 4096 * 4096
 
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InvalidField("cannot decode the PNG/JPEG data", f"{fld}.data")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+def decode_image_file(data: bytes, fld: str, image_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """A PNG/JPEG file as RGB uint8 (H, W, 3), with Pillow. The size is read from the
+    file's header first and anything but ``image_hw`` (or more than
+    ``MAX_IMAGE_PIXELS`` without one) is refused before a pixel is decoded, so a
+    small file that declares a huge image (a decompression bomb) costs nothing."""
+    import io
+
+    from PIL import Image
+
+    try:
+        im = Image.open(io.BytesIO(data))  # reads the header only
+    except Exception:
+        raise InvalidField("cannot read the PNG/JPEG data", f"{fld}.data") from None
+    with im:
+        if im.format not in ("PNG", "JPEG"):
+            raise InvalidField(f"image data must be PNG or JPEG, got {im.format or 'unknown'}", f"{fld}.data")
+        w, h = im.size
+        if image_hw is not None and (h, w) != tuple(image_hw):
+            raise InvalidField(f"the image file declares {h}x{w} (H x W); this camera's frames are "
+                               f"{image_hw[0]}x{image_hw[1]}", f"{fld}.data")
+        if h * w > MAX_IMAGE_PIXELS:
+            raise InvalidField(f"the image file declares {h}x{w}, more than {MAX_IMAGE_PIXELS} pixels", f"{fld}.data")
+        try:
+            rgb = np.asarray(im.convert("RGB"), dtype=np.uint8)
+        except Exception:
+            raise InvalidField("cannot decode the PNG/JPEG data", f"{fld}.data") from None
+    return rgb
+
+
+def decode_image_files(req: "ActRequest", image_hw: Mapping[str, tuple[int, int]] | None = None) -> "ActRequest":
+    """Decode the ``ImageFile`` entries a ``decode_request(..., decode_files=False)`` left."""
+    for cam, img in list(req.images.items()):
+        if isinstance(img, ImageFile):
+            req.images[cam] = decode_image_file(img.data, img.fld, (image_hw or {}).get(cam))
+    return req
+
+
+def has_image_files(req: "ActRequest") -> bool:
+    return any(isinstance(img, ImageFile) for img in req.images.values())
 
 
 def encode_image_file(image: np.ndarray, form: str = "png", quality: int = 95) -> dict:
-    """Client helper: an RGB uint8 image as a PNG (lossless) or JPEG image map."""
-    import cv2
+    """Client helper: an RGB uint8 image as a PNG (lossless) or JPEG image map (Pillow)."""
+    import io
 
-    bgr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
-    ext, params = (".png", []) if form == "png" else (".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    ok, buf = cv2.imencode(ext, bgr, params)
-    if not ok:
-        raise ValueError("image encoding failed")
-    return {"format": form, "data": buf.tobytes()}
+    from PIL import Image
+
+    buf = io.BytesIO()
+    im = Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8), "RGB")
+    if form == "png":
+        im.save(buf, "PNG")
+    elif form == "jpeg":
+        im.save(buf, "JPEG", quality=int(quality))
+    else:
+        raise ValueError(f"image format must be 'png' or 'jpeg', not {form!r}")
+    return {"format": form, "data": buf.getvalue()}
 
 
 # ---------------------------------------------------------------------------------------
@@ -273,9 +326,14 @@ def _check_version(obj: Mapping) -> None:
                                  "v")
 
 
-def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool = True) -> ActRequest:
+def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool = True,
+                   image_hw: Mapping[str, tuple[int, int]] | None = None, decode_files: bool = True) -> ActRequest:
     """Parse and type-check a request body. Model-specific checks (camera set, image
-    sizes, state keys and dims) are the runtime's (``PolicyRuntime.prepare``)."""
+    sizes, state keys and dims) are the runtime's (``PolicyRuntime.prepare``), except
+    that with ``image_hw`` (camera -> (H, W)) an image file is refused unless its
+    header declares its camera's size, and a camera not in it is refused before any
+    decoding. ``decode_files=False`` leaves PNG/JPEG maps as ``ImageFile`` for
+    ``decode_image_files`` (the server decodes them off its event loop)."""
     obj = _load(body, fmt)
     if not isinstance(obj, dict):
         raise BadRequest("body must be a map")
@@ -309,7 +367,10 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     for cam, img in images.items():
         if not isinstance(cam, str):
             raise InvalidField("camera names must be strings", "images")
-        decoded[cam] = decode_tensor(img, fmt, f"images.{cam}", image=True)
+        if image_hw is not None and cam not in image_hw:
+            raise InvalidField(f"unknown camera {cam!r} (this model takes {sorted(image_hw)})", f"images.{cam}")
+        decoded[cam] = decode_tensor(img, fmt, f"images.{cam}", image=True,
+                                     image_hw=None if image_hw is None else image_hw[cam], decode_files=decode_files)
     state = obj.get("state")
     if state is None:
         raise InvalidField("state is required", "state")

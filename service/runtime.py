@@ -228,6 +228,11 @@ class PolicyRuntime:
         return [c for c, _, _ in self._cams]
 
     @property
+    def image_hw(self) -> dict[str, tuple[int, int]]:
+        """camera -> the (H, W) of the frames it takes."""
+        return {c: hw for c, hw, _ in self._cams}
+
+    @property
     def state_dim(self) -> int:
         return self.manifest.state_dim
 

@@ -450,7 +450,13 @@ def create_app(server: PolicyServer) -> FastAPI:
                                            "content-type")
             body = await _read_body(request, settings.max_payload_bytes)
             t_recv, t_wall = time.perf_counter(), time.time()
-            req = P.decode_request(body, fmt)
+            rt = core.runtime
+            image_hw = None if rt is None else rt.image_hw
+            # PNG/JPEG files are sized from their headers here and decoded on a worker
+            # thread, so no image ever stalls the event loop the other clients share
+            req = P.decode_request(body, fmt, image_hw=image_hw, decode_files=False)
+            if P.has_image_files(req):
+                req = await run_in_threadpool(P.decode_image_files, req, image_hw)
             loop = asyncio.get_running_loop()
             fut = loop.create_future()
 

@@ -111,6 +111,10 @@ class ZenohTransport:
                                   limit=self.max_payload)
         return zbytes.to_bytes()
 
+    def _image_hw(self) -> dict | None:
+        rt = self.core.runtime
+        return None if rt is None else rt.image_hw
+
     @staticmethod
     def _err_bytes(exc: ServiceError) -> bytes:
         return P.encode_error(exc, "json")
@@ -121,7 +125,7 @@ class ZenohTransport:
         try:
             self._authorize(query.attachment)
             body = self._payload(query.payload)
-            req = P.decode_request(body, "msgpack")
+            req = P.decode_request(body, "msgpack", image_hw=self._image_hw())
             self.core.submit(req, "zenoh_query", self._reply_query(query), received=t_recv, received_wall=t_wall)
         except ServiceError as exc:
             self.core.count_error("zenoh_query", exc)
@@ -211,7 +215,7 @@ class ZenohTransport:
         try:
             self._authorize(sample.attachment)
             body = self._payload(sample.payload)
-            req = P.decode_request(body, "msgpack", require_session=False)
+            req = P.decode_request(body, "msgpack", require_session=False, image_hw=self._image_hw())
             if req.session_id is not None and req.session_id != robot_id:
                 raise InvalidField(f"session_id {req.session_id!r} differs from the robot id {robot_id!r} of the "
                                    "key expression (leave it out in stream mode)", "session_id")

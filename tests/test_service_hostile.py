@@ -346,3 +346,100 @@ def test_shutdown_turns_readyz_503_refuses_new_requests_and_finishes_those_in_fl
         t.join(20)
         d.join(20)
         assert result["r"].status_code == 200 and drained["ok"] is True
+
+
+def _png_bomb(h=10000, w=10000) -> bytes:
+    """A PNG that declares h x w RGB pixels of zeros: a few hundred KB on the wire,
+    about 300 MB once decoded. Written row by row, so making it costs no memory."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    comp, row, parts = zlib.compressobj(9), b"\0" * (1 + 3 * w), []
+    for _ in range(h):
+        parts.append(comp.compress(row))
+    parts.append(comp.flush())
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", b"".join(parts)) + chunk(b"IEND", b"")
+
+
+def test_image_files_are_sized_from_their_header_and_decoded_exactly(client, tb):
+    rng = np.random.default_rng(3)
+    obj = body_dict(tb, "msgpack")
+    img = rng.integers(0, 256, (84, 84, 3), dtype=np.uint8)
+    obj["images"]["agentview"] = P.encode_image_file(img, "png")
+    assert post(client, tb, obj, "msgpack").status_code == 200
+    small = P.encode_image_file(img[:64, :64], "png")
+    obj["images"]["agentview"] = small
+    r = post(client, tb, obj, "msgpack")
+    assert_refused(client, tb, r, 422, "invalid_field", "images.agentview.data")
+    assert "declares 64x64" in r.json()["error"]["message"]
+    obj["images"]["agentview"] = {"format": "png", "data": b"GIF89a not a png"}
+    assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "images.agentview.data")
+    # lossless PNG decodes to the very pixels sent
+    np.testing.assert_array_equal(P.decode_image_file(P.encode_image_file(img, "png")["data"], "x"), img)
+
+
+def test_a_decompression_bomb_costs_the_server_no_memory_and_others_are_served(tb, tmp_path):
+    import threading
+
+    from test_service_support import free_port
+
+    bomb = _png_bomb()
+    assert len(bomb) < 1_000_000
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "--bundle", str(tb.path), "--http-port", str(port),
+                             "--no-zenoh-enabled", "--token", TOKEN, "--log-level", "warning"], env=env,
+                            cwd=os.path.dirname(os.path.dirname(__file__)))
+
+    def peak_rss_kb():
+        with open(f"/proc/{proc.pid}/status") as f:
+            return int(next(line for line in f if line.startswith("VmHWM")).split()[1])
+
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 60
+        while True:
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.time() < deadline and proc.poll() is None
+            time.sleep(0.1)
+        with httpx.Client(base_url=url, timeout=30) as c:
+            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+            before = peak_rss_kb()
+            obj = body_dict(tb, "msgpack")
+            obj["images"]["agentview"] = {"format": "png", "data": bomb}
+            payload = msgpack.packb(obj, use_bin_type=True)
+            statuses = []
+
+            def attacker():
+                with httpx.Client(base_url=url, timeout=30) as a:
+                    for _ in range(3):
+                        statuses.append(a.post("/v1/act", content=payload, headers=MSG))
+
+            attackers = [threading.Thread(target=attacker) for _ in range(3)]
+            for t in attackers:
+                t.start()
+            served = [c.post("/v1/act", content=good_body(tb), headers=MSG).status_code for _ in range(10)]
+            for t in attackers:
+                t.join()
+            assert served == [200] * 10
+            assert len(statuses) == 9
+            for r in statuses:
+                assert r.status_code == 422 and r.json()["error"]["field"] == "images.agentview.data"
+                assert "declares 10000x10000" in r.json()["error"]["message"]
+            grown_mb = (peak_rss_kb() - before) / 1024
+            assert grown_mb < 50, f"peak memory grew by {grown_mb:.0f} MB"  # decoding one would take ~300 MB
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
