@@ -20,12 +20,12 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -48,27 +48,35 @@ log = logging.getLogger(__name__)
 # ---------------------------------------------------------------------------------------
 
 
-class TensorJSON(BaseModel):
+class _Strict(BaseModel):
+    """The schema states what the server enforces: unknown keys are refused."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class TensorJSON(_Strict):
     dtype: Literal["uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float16", "float32", "float64",
                    "bool"]
-    shape: list[int]
+    shape: list[Annotated[int, Field(ge=0)]] = Field(max_length=8)
     data: str = Field(description="The array's bytes, C order, little-endian, standard base64 (msgpack: bin)")
 
 
-class ImageFileJSON(BaseModel):
+class ImageFileJSON(_Strict):
     format: Literal["png", "jpeg"]
     data: str = Field(description="The PNG/JPEG file, base64 (msgpack: bin); RGB after decoding")
 
 
-class ActRequestJSON(BaseModel):
-    v: int = Field(PROTOCOL_VERSION, description="Protocol version")
+class ActRequestJSON(_Strict):
+    v: Literal[1] = Field(PROTOCOL_VERSION, description="Protocol version")
     session_id: str = Field(description="Session (robot/episode) whose observation history this extends",
                             pattern=P.SESSION_ID_RE.pattern)
     timestamp: float = Field(description="Client wall clock when the observation was taken, unix seconds")
-    frame_id: int | None = Field(None, description="Camera frame counter; a repeat of the last one is not "
-                                                   "re-encoded and does not advance the history")
+    frame_id: int | None = Field(None, ge=-(2**63), le=2**63 - 1,
+                                 description="Camera frame counter; a repeat of the last one is not "
+                                             "re-encoded and does not advance the history")
     reset: bool = Field(False, description="Start the session's history afresh with this frame")
-    images: dict[str, TensorJSON | ImageFileJSON] = Field(description="camera -> uint8 (H, W, 3) RGB image")
+    images: dict[str, TensorJSON | ImageFileJSON] = Field(min_length=1,
+                                                          description="camera -> uint8 (H, W, 3) RGB image")
     state: dict[str, list[float]] | list[float] = Field(description="state key -> values (manifest order), "
                                                                     "or the flat vector")
     noise: TensorJSON | None = Field(None, description="float32 (horizon, action_dim) initial sample")
@@ -114,6 +122,7 @@ class ErrorBodyJSON(BaseModel):
     code: str
     message: str
     field: str | None
+    details: dict[str, Any] | None = None
 
 
 class ErrorJSON(BaseModel):
@@ -439,7 +448,7 @@ def create_app(server: PolicyServer) -> FastAPI:
             "application/json": {"schema": {"$ref": "#/components/schemas/ActRequestJSON"}},
         }}},
         responses={200: {"model": ActResponseJSON, "content": {"application/msgpack": {}}},
-                   400: _ERR, 401: _ERR, 413: _ERR, 415: _ERR, 422: _ERR, 503: _ERR, 504: _ERR},
+                   400: _ERR, 401: _ERR, 413: _ERR, 415: _ERR, 422: _ERR, 500: _ERR, 503: _ERR, 504: _ERR},
     )
     async def act(request: Request):
         try:
