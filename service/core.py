@@ -289,7 +289,9 @@ class InferenceCore:
             if not (np.isfinite(res.action).all() and (res.action_sim7 is None or np.isfinite(res.action_sim7).all())):
                 # never send a robot NaN or infinity; the request is answered `internal`
                 log.error("model %s produced non-finite actions for session %s", rt.version, job.session_id)
-                self._finish(job, None, InternalError("the model produced non-finite actions"))
+                rt.reset(job.session_id)  # the frame's features are in its history: start that afresh
+                self._finish(job, None, InternalError("the model produced non-finite actions; the session's "
+                                                      "history was reset"))
                 continue
             self._finish(job, res, None)
 

@@ -141,6 +141,8 @@ def test_non_finite_actions_are_never_served(client, tb):
     assert "non-finite" in r.json()["error"]["message"]
     assert metric(client, "internal") == internal_before + 1
     assert_refused(client, tb, r, 500, "internal")
+    # the poisoned frame does not stay in the session's history
+    assert post(client, tb, body_dict(tb)).status_code == 200
 
 
 def test_a_manifest_must_say_trained_as_a_boolean(tmp_path):
