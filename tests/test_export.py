@@ -112,3 +112,42 @@ def test_a_ddpm_policy_is_refused_before_anything_is_written(tmp_path):
     with pytest.raises(ValueError, match="DDPM .* cannot be exported"):
         export_bundle(policy, tmp_path / "b", name="b", trained=False)
     assert not (tmp_path / "b").exists()
+
+
+def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
+    """focuspool-export --data/--training-commit/--evaluation, and --annotate afterwards."""
+    import json
+
+    import h5py
+
+    from service.bundle import load_bundle
+    from training.checkpoint import sha256_file
+    from training.export import main
+
+    data = tmp_path / "demos.hdf5"
+    with h5py.File(data, "w") as f:
+        for k in range(3):
+            f.create_group(f"data/demo_{k}")
+    policy = FocusPoolPolicy(PolicyConfig(head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2, sampler="ddim")))
+    ckpt = save_checkpoint(tmp_path / "best", policy, {"step": 5, "dataset_sha256": sha256_file(data)})
+    summary = {"task": "lift", "robot": "Panda", "transport": "zenoh_query", "episodes": 20, "successes": 17,
+               "success_rate": 0.85, "ci95": [0.64, 0.95], "per_seed": [{"seed": 7}, {"seed": 26}]}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    out = tmp_path / "bundle"
+    assert main(["--ckpt", str(ckpt), "--out", str(out), "--data", str(data), "--training-commit", "abc123",
+                 "--evaluation", str(tmp_path / "summary.json")]) == 0
+    prov = json.loads((out / "manifest.json").read_text())["provenance"]
+    assert prov["dataset"] == {"file": "demos.hdf5", "sha256": sha256_file(data), "demos": 3}
+    assert prov["training_commit"] == "abc123" and prov["step"] == 5
+    assert prov["closed_loop"]["successes"] == 17 and prov["closed_loop"]["seeds"] == [7, 26]
+    files_before = {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"}
+    summary["successes"] = 18
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    assert main(["--annotate", str(out), "--evaluation", str(tmp_path / "summary.json")]) == 0
+    assert json.loads((out / "manifest.json").read_text())["provenance"]["closed_loop"]["successes"] == 18
+    assert {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"} == files_before
+    load_bundle(out)  # still a whole, verifiable bundle
+    other = tmp_path / "other.hdf5"
+    with h5py.File(other, "w") as f:
+        f.create_group("data/demo_0")
+    assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 1  # wrong data

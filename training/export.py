@@ -195,6 +195,21 @@ def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, 
     return worst
 
 
+def annotate_bundle(bundle: str | Path, closed_loop: dict[str, Any]) -> Path:
+    """Set ``provenance.closed_loop`` in a bundle's manifest, atomically. The graph files
+    and their hashes are untouched (the bundle's version, the manifest's hash, changes)."""
+    path = Path(bundle) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    if manifest.get("format") != "focuspool-bundle":
+        raise ValueError(f"{path} is not a focuspool bundle manifest")
+    manifest.setdefault("provenance", {})["closed_loop"] = closed_loop
+    # written beside the bundle, not in it: a leftover would be an unlisted file
+    tmp = path.parent.parent / f".{path.parent.name}.manifest.json.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, path)
+    return path
+
+
 def _dataset_record(path: str, expected_sha: str | None) -> dict[str, Any]:
     """File name, sha256 and demo count of the demonstration file."""
     import h5py
@@ -236,10 +251,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--ckpt", help="checkpoint directory (e.g. runs/NAME/best)")
+    source.add_argument("--annotate", metavar="BUNDLE",
+                        help="record --evaluation in an exported bundle's manifest (provenance.closed_loop), "
+                             "leaving its graphs as they are: the results were measured on those very files")
     source.add_argument("--untrained", metavar="PRESET", choices=["paper", "cpu", "smoke"],
                         help="export a randomly initialised policy of a preset's architecture, marked "
                              "untrained in its manifest (the server's built-in default bundle)")
-    parser.add_argument("--out", required=True, help="bundle directory to write (replaced if it exists)")
+    parser.add_argument("--out", help="bundle directory to write (replaced if it exists)")
     parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's)")
     parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the checkpoint's)")
     parser.add_argument("--name", help="bundle name (default: the output directory's name)")
@@ -249,6 +267,18 @@ def main(argv: list[str] | None = None) -> int:
                         "focuspool-eval summary.json, or the parity.json of python -m training.parity")
     parser.add_argument("--training-commit", help="the source commit the checkpoint was trained with")
     args = parser.parse_args(argv)
+    if args.annotate:
+        try:
+            if not args.evaluation:
+                raise ValueError("--annotate needs --evaluation FILE")
+            annotate_bundle(args.annotate, _evaluation_record(args.evaluation))
+        except Exception as exc:
+            print(f"focuspool-export: error: {exc}", file=sys.stderr)
+            return 1
+        print(f"recorded {args.evaluation} in {Path(args.annotate) / 'manifest.json'}")
+        return 0
+    if not args.out:
+        parser.error("--out is required")
     try:
         if args.untrained:
             from .config import build_config
