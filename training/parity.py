@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--free-episodes", type=int, default=100, help="free-noise episodes per way (default 100)")
     p.add_argument("--noise-stream", type=int, default=1)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-steps", type=int, help="step limit per episode (default: the task's horizon)")
     p.add_argument("--out", default="runs/parity")
     a = p.parse_args(argv)
     out = Path(a.out)
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, factory in ways.items():
                 t0 = time.time()
                 res = run_episodes(factory, a.task, a.robot, seeds, workers=a.workers, config=cfg, noise=noise,
-                                   progress=True)
+                                   max_steps=a.max_steps, progress=True)
                 report[phase][name] = _row(res) | {"wall_s": round(time.time() - t0, 1),
                                                    "seeds": [seeds[0], seeds[-1]]}
                 (out / "parity.json").write_text(json.dumps(report, indent=2))
