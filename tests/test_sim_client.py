@@ -56,7 +56,9 @@ def test_focuspool_sim_completes_episodes(server, transport, tmp_path, capsys):
     ex = s["executor"]
     assert ex["chunks"] == 4 and ex["underruns"] == 0 and ex["dropped_steps"] == 0 and ex["failures"] == 0
     assert 0 < ex["round_trip_ms"]["p50"] <= ex["round_trip_ms"]["p99"]
-    assert s["model"]["trained"] is False and s["ci95"][0] == 0.0
+    shipped = json.loads((DEFAULT_BUNDLE_DIR / "manifest.json").read_text())
+    assert s["model"]["trained"] is shipped["trained"] and s["model"]["name"] == shipped["name"]
+    assert s["ci95"][0] == 0.0  # 12 steps are too few to lift the cube, trained or not
     printed = capsys.readouterr().out
     assert "success 0/2" in printed and "round trip p50" in printed
     if transport == "zenoh_query":
