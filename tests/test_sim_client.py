@@ -21,7 +21,7 @@ from clients.sim.env import make_env
 from clients.sim.episodes import run_episode, sim_executor_config
 from service.config import DEFAULT_BUNDLE_DIR
 from service.local_policy import LocalBundlePolicy
-from test_service_support import RunningServer, free_port
+from test_service_support import RunningServer, free_port, write_test_bundle
 
 TOKEN = "sim-token"
 
@@ -89,9 +89,10 @@ def test_bad_addresses_and_unreachable_servers_are_reported(tmp_path, capsys):
     assert "cannot reach a policy server" in capsys.readouterr().err
 
 
-def _serve_subprocess(http_port, zenoh_port):
+def _serve_subprocess(http_port, zenoh_port, bundle):
     env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
-    cmd = [sys.executable, "-m", "service.cli", "--http-port", str(http_port), "--http-host", "127.0.0.1",
+    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(bundle), "--http-port", str(http_port),
+           "--http-host", "127.0.0.1",
            "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-zenoh-multicast-scouting", "--token", TOKEN,
            "--namespace", "test", "--log-level", "warning"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
@@ -119,14 +120,16 @@ def _served_ok(http_port) -> int:
 
 @pytest.mark.parametrize("transport", ["zenoh_query", "zenoh_stream", "http"])
 def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, tmp_path, capsys):
+    # a test bundle, whose arbitrary actions never lift the cube: the first episode runs
+    # its full 200 steps (25 chunks), so the kill after the 3rd chunk is mid-episode
+    bundle = write_test_bundle(tmp_path / "bundle").path
     http_port, zenoh_port = free_port(), free_port()
-    proc = _serve_subprocess(http_port, zenoh_port)
+    proc = _serve_subprocess(http_port, zenoh_port, bundle)
     address = f"http://127.0.0.1:{http_port}" if transport == "http" else f"tcp/127.0.0.1:{zenoh_port}"
     killed = threading.Event()
 
     def kill_after_first_chunks():
-        # kill -9 once the client has been served 3 chunks (the first episode runs up to
-        # 200 steps, 25 chunks, with the untrained default: mid-episode)
+        # kill -9 once the client has been served 3 chunks
         deadline = time.time() + 120
         while time.time() < deadline:
             try:
