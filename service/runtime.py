@@ -207,6 +207,7 @@ class PolicyRuntime:
         self.warmed = False
         self._closed = False
         self._cams = [(c.name, tuple(c.image_hw), tuple(c.crop_hw)) for c in m.cameras]
+        self._image_hw = {c: hw for c, hw, _ in self._cams}
         self._state_keys = [(s.key, s.dim) for s in m.state]
         self._attention_outputs = [f"attention_{c}" for c, _, _ in self._cams] if m.has_attention else []
         self._enc_outputs = ["features"] + self._attention_outputs
@@ -229,8 +230,8 @@ class PolicyRuntime:
 
     @property
     def image_hw(self) -> dict[str, tuple[int, int]]:
-        """camera -> the (H, W) of the frames it takes."""
-        return {c: hw for c, hw, _ in self._cams}
+        """camera -> the (H, W) of the frames it takes (built once: read on every request)."""
+        return self._image_hw
 
     @property
     def state_dim(self) -> int:
