@@ -115,3 +115,45 @@ def action10_to_sim7(action) -> np.ndarray:
     out_dtype = a.dtype if a.dtype in (np.float32, np.float64) else np.float64
     aa = rot6d_to_axis_angle(a[..., 3:9].astype(np.float64))
     return np.concatenate((a[..., 0:3], aa, a[..., 9:10]), axis=-1).astype(out_dtype)
+
+
+def rpy_to_matrix(rpy) -> np.ndarray:
+    """Fixed-axis roll (x), pitch (y), yaw (z) in radians, the convention of the
+    xArm controller and SDK: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
+    a = _as_float(rpy)
+    cr, sr = np.cos(a[..., 0]), np.sin(a[..., 0])
+    cp, sp = np.cos(a[..., 1]), np.sin(a[..., 1])
+    cy, sy = np.cos(a[..., 2]), np.sin(a[..., 2])
+    rows = (
+        cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
+        sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
+        -sp, cp * sr, cp * cr,
+    )
+    return np.stack(rows, axis=-1).reshape(*a.shape[:-1], 3, 3)
+
+
+def matrix_to_rpy(matrix) -> np.ndarray:
+    """Inverse of :func:`rpy_to_matrix`, pitch in [-pi/2, pi/2]. At gimbal lock
+    (|pitch| = pi/2) roll is set to 0 and yaw carries the whole turn about z."""
+    m = _as_float(matrix)
+    sp = np.clip(-m[..., 2, 0], -1.0, 1.0)
+    pitch = np.arcsin(sp)
+    locked = np.abs(sp) > 1 - 1e-9
+    roll = np.where(locked, 0.0, np.arctan2(m[..., 2, 1], m[..., 2, 2]))
+    yaw = np.where(locked, np.arctan2(-m[..., 0, 1], m[..., 1, 1]), np.arctan2(m[..., 1, 0], m[..., 0, 0]))
+    return np.stack((roll, pitch, yaw), axis=-1)
+
+
+def rotation_angle(a, b) -> np.ndarray:
+    """Angle (radians, in [0, pi]) of the rotation that takes matrix ``a`` to ``b``."""
+    rel = np.swapaxes(_as_float(a), -1, -2) @ _as_float(b)
+    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def interpolate_rotation(a, b, fraction: float) -> np.ndarray:
+    """The rotation ``fraction`` of the way from ``a`` to ``b`` along the shortest
+    arc (geodesic): 0 gives ``a``, 1 gives ``b``."""
+    a = _as_float(a)
+    rel = matrix_to_axis_angle(np.swapaxes(a, -1, -2) @ _as_float(b))
+    return a @ axis_angle_to_matrix(rel * float(fraction))

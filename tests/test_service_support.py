@@ -25,7 +25,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import subprocess
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -386,3 +390,34 @@ def zenoh_peer(endpoint: str):
     from clients.zenoh_client import zenoh_client_config
 
     return zenoh.open(zenoh_client_config([endpoint]))
+
+
+def serve_subprocess(http_port, zenoh_port, bundle, token):
+    """``focuspool-serve`` in its own process group (so a test can kill -9 it), ready."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
+    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(bundle), "--http-port", str(http_port),
+           "--http-host", "127.0.0.1",
+           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-zenoh-multicast-scouting", "--token", token,
+           "--namespace", "test", "--log-level", "warning"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    import httpx
+
+    deadline = time.time() + 90
+    while True:
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        try:
+            if httpx.get(f"http://127.0.0.1:{http_port}/readyz", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        assert time.time() < deadline, "server did not come up"
+        time.sleep(0.2)
+
+
+def served_ok(http_port) -> int:
+    """Act requests the server has answered with a chunk (from /metrics)."""
+    import httpx
+
+    text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=2).text
+    return int(sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+                   if line.startswith("focuspool_requests_total{") and 'outcome="ok"' in line))

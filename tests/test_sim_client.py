@@ -21,7 +21,7 @@ from clients.sim.env import make_env
 from clients.sim.episodes import run_episode, sim_executor_config
 from service.config import DEFAULT_BUNDLE_DIR
 from service.local_policy import LocalBundlePolicy
-from test_service_support import RunningServer, free_port, write_test_bundle
+from test_service_support import RunningServer, free_port, serve_subprocess, served_ok, write_test_bundle
 
 TOKEN = "sim-token"
 
@@ -89,42 +89,13 @@ def test_bad_addresses_and_unreachable_servers_are_reported(tmp_path, capsys):
     assert "cannot reach a policy server" in capsys.readouterr().err
 
 
-def _serve_subprocess(http_port, zenoh_port, bundle):
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
-    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(bundle), "--http-port", str(http_port),
-           "--http-host", "127.0.0.1",
-           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-zenoh-multicast-scouting", "--token", TOKEN,
-           "--namespace", "test", "--log-level", "warning"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    import httpx
-
-    deadline = time.time() + 90
-    while True:
-        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-        try:
-            if httpx.get(f"http://127.0.0.1:{http_port}/readyz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        assert time.time() < deadline, "server did not come up"
-        time.sleep(0.2)
-
-
-def _served_ok(http_port) -> int:
-    import httpx
-
-    text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=2).text
-    return int(sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
-                   if line.startswith("focuspool_requests_total{") and 'outcome="ok"' in line))
-
-
 @pytest.mark.parametrize("transport", ["zenoh_query", "zenoh_stream", "http"])
 def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, tmp_path, capsys):
     # a test bundle, whose arbitrary actions never lift the cube: the first episode runs
     # its full 200 steps (25 chunks), so the kill after the 3rd chunk is mid-episode
     bundle = write_test_bundle(tmp_path / "bundle").path
     http_port, zenoh_port = free_port(), free_port()
-    proc = _serve_subprocess(http_port, zenoh_port, bundle)
+    proc = serve_subprocess(http_port, zenoh_port, bundle, TOKEN)
     address = f"http://127.0.0.1:{http_port}" if transport == "http" else f"tcp/127.0.0.1:{zenoh_port}"
     killed = threading.Event()
 
@@ -133,7 +104,7 @@ def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, t
         deadline = time.time() + 120
         while time.time() < deadline:
             try:
-                if _served_ok(http_port) >= 4:  # the probe's model query is not an act request
+                if served_ok(http_port) >= 4:  # the probe's model query is not an act request
                     break
             except Exception:
                 pass

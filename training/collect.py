@@ -35,12 +35,8 @@ from typing import Iterator  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-#: demo attribute written last: the demo is fully on disk
-COMPLETE_ATTR = "complete"
-#: ``data`` attribute of a partial file: first seed not yet tried
-NEXT_SEED_ATTR = "next_seed"
-VALID_FRACTION = 0.1
-IMAGE_COMPRESSION = dict(compression="gzip", compression_opts=4)
+from clients.demo_file import DemoWriter  # noqa: E402
+
 
 
 # ------------------------------------------------------------------ episodes
@@ -126,125 +122,6 @@ class _InlineExecutor:
     def shutdown(self, wait=True, cancel_futures=False) -> None:
         if _WORKER_ENV is not None:
             _WORKER_ENV.close()
-
-
-# ------------------------------------------------------------------- writer
-class DemoWriter:
-    """Appends demos to ``<out>.partial`` and publishes the finished file."""
-
-    def __init__(self, out: Path, env_args: dict, *, resume: bool):
-        import h5py
-
-        self.out = out
-        self.partial = out.with_name(out.name + ".partial")
-        if resume and self.partial.exists():
-            try:
-                self.f = h5py.File(self.partial, "a")
-            except OSError as e:
-                raise SystemExit(
-                    f"cannot reopen {self.partial} to resume ({e}); it was probably cut off while "
-                    "being written. Delete it (or run without --resume) to start over."
-                ) from None
-            self.data = self.f.require_group("data")
-            stored = json.loads(self.data.attrs.get("env_args", "{}")).get("focuspool", {})
-            wanted = env_args["focuspool"]
-            for key in ("task", "robot", "image_size", "fast_render", "horizon"):
-                if stored.get(key) != wanted.get(key):
-                    raise SystemExit(
-                        f"{self.partial} was collected with {key}={stored.get(key)!r}, "
-                        f"this run asks for {wanted.get(key)!r}"
-                    )
-            self._drop_incomplete()
-        else:
-            self.f = h5py.File(self.partial, "w")
-            self.data = self.f.create_group("data")
-            self.data.attrs["env_args"] = json.dumps(env_args)
-            self.data.attrs["total"] = 0
-            self.f.flush()
-
-    def _drop_incomplete(self) -> None:
-        names = sorted(self.data.keys(), key=lambda n: int(n.split("_")[1]))
-        keep = [n for n in names if self.data[n].attrs.get(COMPLETE_ATTR, False)]
-        for n in names:
-            if n not in keep:
-                del self.data[n]
-        for i, n in enumerate(keep):  # keep the names contiguous: demo_0 .. demo_{n-1}
-            if n != f"demo_{i}":
-                self.data.move(n, f"demo_{i}")
-        self.data.attrs["total"] = int(sum(self.data[n].attrs["num_samples"] for n in self.demo_names()))
-        self.f.flush()
-
-    def demo_names(self) -> list[str]:
-        return sorted(self.data.keys(), key=lambda n: int(n.split("_")[1]))
-
-    @property
-    def count(self) -> int:
-        return len(self.data)
-
-    def seeds(self) -> list[int]:
-        return [int(self.data[n].attrs["seed"]) for n in self.demo_names()]
-
-    @property
-    def next_seed(self) -> int | None:
-        value = self.data.attrs.get(NEXT_SEED_ATTR)
-        return None if value is None else int(value)
-
-    def note_seed(self, next_seed: int) -> None:
-        self.data.attrs[NEXT_SEED_ATTR] = int(next_seed)
-
-    def append(self, ep: dict) -> str:
-        name = f"demo_{self.count}"
-        g = self.data.create_group(name)
-        obs = g.create_group("obs")
-        for key, value in ep["obs"].items():
-            if value.dtype == np.uint8 and value.ndim == 4:
-                obs.create_dataset(key, data=value, chunks=(1, *value.shape[1:]), **IMAGE_COMPRESSION)
-            else:
-                obs.create_dataset(key, data=value.astype(np.float64))
-        g.create_dataset("actions", data=ep["actions"].astype(np.float64))
-        g.create_dataset("states", data=ep["states"].astype(np.float64))
-        g.create_dataset("rewards", data=ep["rewards"].astype(np.float64))
-        g.create_dataset("dones", data=ep["dones"].astype(np.int64))
-        cams = g.create_group("camera")
-        for cam, E in ep["extrinsics"].items():
-            c = cams.create_group(cam)
-            c.create_dataset("intrinsics", data=np.asarray(ep["intrinsics"][cam], dtype=np.float64))
-            c.create_dataset("extrinsics", data=E.astype(np.float64))
-        g.attrs["num_samples"] = int(len(ep["actions"]))
-        g.attrs["seed"] = int(ep["seed"])
-        self.data.attrs["total"] = int(self.data.attrs["total"]) + int(len(ep["actions"]))
-        self.f.flush()
-        g.attrs[COMPLETE_ATTR] = True  # last: the demo is fully on disk
-        self.f.flush()
-        return name
-
-    def finish(self, split_seed: int) -> None:
-        """Write the train/valid masks, drop bookkeeping, close and rename."""
-        names = self.demo_names()
-        order = np.random.default_rng(split_seed).permutation(len(names))
-        n_valid = 0 if len(names) < 2 else max(1, int(round(VALID_FRACTION * len(names))))
-        valid = sorted((names[i] for i in order[:n_valid]), key=lambda n: int(n.split("_")[1]))
-        train = [n for n in names if n not in valid]
-        if "mask" in self.f:
-            del self.f["mask"]
-        mask = self.f.create_group("mask")
-        mask.create_dataset("train", data=np.array([n.encode() for n in train], dtype="S"))
-        mask.create_dataset("valid", data=np.array([n.encode() for n in valid], dtype="S"))
-        for n in names:
-            if COMPLETE_ATTR in self.data[n].attrs:
-                del self.data[n].attrs[COMPLETE_ATTR]
-        if NEXT_SEED_ATTR in self.data.attrs:
-            del self.data.attrs[NEXT_SEED_ATTR]
-        self.data.attrs["total"] = int(sum(self.data[n].attrs["num_samples"] for n in names))
-        self.f.flush()
-        self.f.close()
-        os.replace(self.partial, self.out)
-
-    def close(self) -> None:
-        try:
-            self.f.close()
-        except Exception:
-            pass
 
 
 # ---------------------------------------------------------------------- CLI

@@ -1,0 +1,306 @@
+"""``focuspool-xarm``: run a served policy on an xArm7 (real or simulated), or
+record demonstrations from it.
+
+    focuspool-xarm run --backend sim --server tcp/127.0.0.1:7447 --duration 30
+    focuspool-xarm run --backend real --ip 192.168.1.185 --cameras cameras.json \\
+        --limits limits.json --server tcp/10.0.0.2:7447 [--dry-run]
+    focuspool-xarm record --backend sim --driver waypoints --waypoints wp.json --episodes 5 --out demos.hdf5
+    focuspool-xarm record --backend real --ip 192.168.1.185 --cameras cameras.json --driver teach \\
+        --episodes 20 --out demos.hdf5
+
+The safety layer is always on; ``--limits FILE`` (JSON) and ``--set KEY=VALUE``
+change its limits (docs/xarm.md lists them with their defaults). Ctrl-C stops the
+arm, then the program. Exit codes: 0 done, 2 bad arguments or configuration,
+3 the server or the arm could not be reached, 4 the arm was stopped by the
+watchdog, the policy or an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from ..executor import ExecutorConfig
+from .backend import ArmError
+from .safety import SafetyLayer, SafetyLimits, Target
+from .streamer import ServoStreamer
+
+#: a conservative box in front of an xArm7 on a table, in its base frame (metres)
+REAL_WORKSPACE = {"workspace_min": (0.20, -0.35, 0.03), "workspace_max": (0.65, 0.35, 0.45)}
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def load_limits(backend: str, path: str | None, sets: list[str]) -> SafetyLimits:
+    """The backend's default limits, then the file, then each ``--set``; a bad or
+    unknown field fails here, naming it."""
+    data: dict = dict(REAL_WORKSPACE) if backend == "real" else {}
+    if path:
+        try:
+            data.update(json.loads(Path(path).read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"--limits {path}: {exc}") from None
+    for item in sets:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
+        data[key.strip()] = _value(val)
+    return SafetyLimits.from_dict(data)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="focuspool-xarm", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--backend", choices=["sim", "real"], default="sim",
+                       help="sim: robosuite's XArm7 on this machine (default); real: an arm through xarm-python-sdk")
+        q.add_argument("--ip", help="the arm's address (real backend)")
+        q.add_argument("--servo-rate", type=float, default=100.0,
+                       help="servo targets per second on the real arm (default 100; the sim steps at 20)")
+        q.add_argument("--no-gripper", action="store_true", help="real arm without the xArm Gripper")
+        q.add_argument("--cameras", help="JSON file: one entry per camera role (real backend; docs/xarm.md)")
+        q.add_argument("--limits", help="JSON file of safety limits (docs/xarm.md)")
+        q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="one safety limit, e.g. --set max_speed=0.1 (repeatable)")
+        q.add_argument("--rate", type=float, default=10.0, help="control rate in Hz (default 10)")
+        q.add_argument("--task", default="lift", help="sim backend: the tabletop task (default lift)")
+        q.add_argument("--seed", type=int, default=0, help="sim backend: first scene seed (default 0)")
+        q.add_argument("--episodes", type=int, default=1, help="episodes (default 1)")
+        q.add_argument("--dry-run", action="store_true",
+                       help="connect and read, but print the commands instead of sending them")
+        q.add_argument("--quiet", action="store_true", help="no per-command dry-run lines, no progress lines")
+
+    run = sub.add_parser("run", help="run a served policy on the arm")
+    common(run)
+    run.add_argument("--server", default=os.environ.get("FOCUSPOOL_SERVER", "tcp/127.0.0.1:7447"),
+                     help="policy server: http://HOST:PORT or a Zenoh locator tcp/HOST:PORT (default: "
+                     "$FOCUSPOOL_SERVER or tcp/127.0.0.1:7447)")
+    run.add_argument("--stream", action="store_true", help="Zenoh stream mode")
+    run.add_argument("--namespace", default=os.environ.get("FOCUSPOOL_NAMESPACE", "default"))
+    run.add_argument("--token", default=None, help="access token (default: $FOCUSPOOL_TOKEN)")
+    run.add_argument("--session", default="xarm", help="session id on the server (default xarm)")
+    run.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for one chunk (default 2)")
+    run.add_argument("--low-water", type=int, default=3, help="request a chunk at this many queued actions (3)")
+    run.add_argument("--duration", type=float, default=30.0, help="seconds per episode (default 30)")
+    run.add_argument("--out", help="write the run summary as JSON here")
+
+    rec = sub.add_parser("record", help="record demonstrations in the project's HDF5 layout")
+    common(rec)
+    rec.add_argument("--driver", choices=["teach", "waypoints"], default="waypoints",
+                     help="teach: guide the real arm by hand (c/o + Enter: close/open, Enter: end the episode); "
+                     "waypoints: drive it through --waypoints (default)")
+    rec.add_argument("--waypoints", help="JSON waypoints file (docs/xarm.md)")
+    rec.add_argument("--image-size", type=int, default=84, help="square image size of the recording (default 84)")
+    rec.add_argument("--max-seconds", type=float, default=60.0, help="longest episode (default 60)")
+    rec.add_argument("--out", required=True, help="the HDF5 file to write")
+    rec.add_argument("--resume", action="store_true", help="go on with OUT.partial from an interrupted recording")
+    return p
+
+
+def build_backend(args, image_hw: tuple[int, int]):
+    """(backend, cameras) for the arguments."""
+    if args.backend == "sim":
+        if image_hw[0] != image_hw[1]:
+            raise ValueError(f"the simulated cameras are square; the model wants {image_hw}")
+        from .sim import SimXArmBackend
+
+        backend = SimXArmBackend(task=args.task, image_size=image_hw[0], seed=args.seed)
+        backend.connect()
+        return backend, backend.cameras()
+    if not args.ip:
+        raise ValueError("--ip is required with --backend real")
+    if not args.cameras:
+        raise ValueError("--cameras FILE is required with --backend real (docs/xarm.md)")
+    from .cameras import camera_from_config
+    from .sdk import XArmSdkBackend
+
+    try:
+        spec = json.loads(Path(args.cameras).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--cameras {args.cameras}: {exc}") from None
+    backend = XArmSdkBackend(args.ip, servo_rate_hz=args.servo_rate, use_gripper=not args.no_gripper)
+    backend.connect()
+    cameras = {role: camera_from_config(role, cfg, image_hw) for role, cfg in spec.items()}
+    return backend, cameras
+
+
+def _log(args):
+    return (lambda msg: None) if args.quiet else (lambda msg: print(f"focuspool-xarm: {msg}", file=sys.stderr))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        limits = load_limits(args.backend, args.limits, args.set)
+        if args.episodes < 1 or not args.rate > 0:
+            raise ValueError("--episodes must be at least 1 and --rate positive")
+        if args.command == "record" and args.driver == "waypoints" and not args.waypoints:
+            raise ValueError("--driver waypoints needs --waypoints FILE")
+        if args.command == "record" and args.driver == "teach" and args.backend != "real":
+            raise ValueError("--driver teach needs the real arm (--backend real)")
+    except ValueError as exc:
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "run":
+        return _run(args, limits)
+    return _record(args, limits)
+
+
+def _run(args, limits: SafetyLimits) -> int:
+    from ..remote import connect_policy
+    from .robot import XArmRobot
+    from .run import run_policy
+
+    token = args.token if args.token is not None else os.environ.get("FOCUSPOOL_TOKEN")
+    log = _log(args)
+    try:
+        policy = connect_policy(args.server, session_id=args.session, stream=args.stream, namespace=args.namespace,
+                                token=token, timeout=args.timeout, attention=False)
+        spec = policy.spec
+    except Exception as exc:
+        print(f"focuspool-xarm: error: cannot reach a policy server at {args.server}: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        return 3
+    if spec.trained is False:
+        log(f"note: the server's model {spec.name!r} is an untrained placeholder")
+    sizes = {tuple(spec.image_hw[c]) for c in spec.cameras}
+    try:
+        if len(sizes) != 1:
+            raise ValueError(f"the model's cameras have different sizes {sizes}; one size per run is supported")
+        backend, cameras = build_backend(args, sizes.pop())
+        missing = [c for c in spec.cameras if c not in cameras]
+        if missing:
+            raise ValueError(f"the model needs camera role(s) {missing}; the cameras file has {sorted(cameras)}")
+        cameras = {c: cameras[c] for c in spec.cameras}
+    except ValueError as exc:
+        policy.close()
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return 2
+    except ArmError as exc:
+        policy.close()
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return 3
+    config = ExecutorConfig(rate_hz=args.rate, low_water=args.low_water, clock="wall")
+    summaries, code = [], 0
+    try:
+        if not args.dry_run:
+            backend.enable()
+        for episode in range(args.episodes):
+            if episode and args.backend == "sim":
+                backend.reset(args.seed + episode)
+            streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log)
+            robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
+            result = run_policy(policy, robot, config, duration_s=args.duration,
+                                until=(lambda: backend.success) if args.backend == "sim" else None)
+            s = result.summary()
+            if args.backend == "sim":
+                s["success"], s["seed"] = bool(backend.success), args.seed + episode
+            summaries.append(s)
+            ex = s["executor"]
+            print(f"episode {episode}: {result.reason}; {result.ticks} ticks, {ex['chunks']} chunks, round trip p50 "
+                  f"{ex['round_trip_ms']['p50'] or 0:.1f} ms, underruns {ex['underruns']}, safety clips "
+                  f"{s['safety']['clipped'] or 'none'}" + (f", success {s['success']}" if 'success' in s else ""))
+            if not result.completed:
+                code = 4
+                break
+            if not args.dry_run and episode + 1 < args.episodes:
+                backend.enable()
+    except ArmError as exc:
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        code = 4
+    finally:
+        backend.stop()
+        policy.close()
+        for cam in cameras.values():
+            cam.close()
+        backend.close()
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(args.out + ".partial")
+        tmp.write_text(json.dumps({"server": args.server, "backend": args.backend, "limits": limits.as_dict(),
+                                   "episodes": summaries}, indent=2, default=str))
+        tmp.replace(args.out)
+    return code
+
+
+def _record(args, limits: SafetyLimits) -> int:
+    from ..demo_file import DemoWriter
+    from .record import (KeyboardGripper, WaypointDriver, load_waypoints, record_driven, record_guided,
+                         recording_env_args)
+    from .robot import XArmRobot
+
+    log = _log(args)
+    try:
+        backend, cameras = build_backend(args, (args.image_size, args.image_size))
+    except ValueError as exc:
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return 2
+    except ArmError as exc:
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return 3
+    sim_args = backend.env.env_args() if args.backend == "sim" else None
+    env_args = recording_env_args(backend, cameras, args.image_size, args.rate, sim_args)
+    writer = DemoWriter(args.out, env_args, resume=args.resume, match_keys=("robot", "backend", "image_size",
+                                                                             "rate_hz", "cameras"))
+    code = 0
+    try:
+        if args.driver == "teach":
+            print("teach mode: guide the arm by hand; type c + Enter to close the gripper, o + Enter to open it, "
+                  "and a bare Enter to end the episode", file=sys.stderr)
+        elif not args.dry_run:
+            backend.enable()
+        start_count = writer.count
+        for episode in range(start_count, start_count + args.episodes):
+            seed = args.seed + episode
+            if args.backend == "sim":
+                backend.reset(seed)
+            if args.driver == "teach":
+                buf = record_guided(backend, cameras, KeyboardGripper(), args.rate, max_s=args.max_seconds)
+            else:
+                streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log)
+                robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
+                state = backend.state()
+                start = Target(state.pos, state.rot, -1.0)
+                waypoints, speed = load_waypoints(args.waypoints, start)
+                try:
+                    buf = record_driven(robot, WaypointDriver(waypoints, speed, args.rate, start), args.rate,
+                                        max_s=args.max_seconds)
+                finally:
+                    streamer.stop("episode recorded")
+                if not args.dry_run:
+                    backend.enable()
+            if len(buf) < 2:
+                log(f"episode {episode}: too short ({len(buf)} ticks), not kept")
+                continue
+            name = writer.append(buf.demo(seed))
+            writer.note_seed(seed + 1)
+            print(f"episode {episode}: {len(buf)} ticks written as {name}", file=sys.stderr)
+        writer.finish(split_seed=0)
+        print(f"wrote {args.out}")
+    except KeyboardInterrupt:
+        print(f"focuspool-xarm: interrupted; finished episodes are kept in {writer.partial} (--resume goes on)",
+              file=sys.stderr)
+        code = 4
+    except (ArmError, RuntimeError, ValueError) as exc:
+        print(f"focuspool-xarm: error: {exc}; finished episodes are kept in {writer.partial}", file=sys.stderr)
+        code = 4
+    finally:
+        backend.stop()
+        writer.close()
+        for cam in cameras.values():
+            cam.close()
+        backend.close()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,64 @@
+"""The arm as the chunk executor sees a robot: ``observe()`` and ``apply(action)``.
+
+:class:`XArmRobot` reads the backend's state and one frame per camera role, and
+sends every action through the safety layer to the servo streamer. Nothing here
+talks to a policy: the executor (``clients.executor``) does, and the run loop
+(``clients.xarm.run``) ties the two together with the watchdog.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import rotation
+from ..policy import Observation
+from .backend import ArmBackend, ArmState, Camera
+from .safety import SafetyLayer, Target
+from .streamer import ServoStreamer
+
+
+def state_dict(state: ArmState) -> dict[str, np.ndarray]:
+    """The policy's state keys (``clients.sim.env.STATE_KEYS``) from an arm state."""
+    return {
+        "eef_pos": np.asarray(state.pos, dtype=np.float32),
+        "eef_rot6d": rotation.matrix_to_rot6d(state.rot).astype(np.float32),
+        "gripper": np.array([state.gripper], dtype=np.float32),
+    }
+
+
+class XArmRobot:
+    def __init__(self, backend: ArmBackend, cameras: dict[str, Camera], safety: SafetyLayer,
+                 streamer: ServoStreamer):
+        self.backend = backend
+        self.cameras = dict(cameras)
+        self.safety = safety
+        self.streamer = streamer
+        self.last_state: ArmState | None = None
+        self.last_frames: dict = {}
+        self.last_target: Target | None = None
+        self.last_reasons: list[str] = []
+        self._frame_id = 0
+
+    def start(self) -> Target:
+        """Take the measured pose as the starting point of the safety layer and the
+        streamer (the first step is bounded from where the arm really is)."""
+        state = self.backend.state()
+        pose = Target(np.asarray(state.pos, dtype=np.float64), np.asarray(state.rot, dtype=np.float64), -1.0)
+        self.safety.reset(pose)
+        self.streamer.start(pose)
+        self.last_state = state
+        return pose
+
+    def observe(self) -> Observation:
+        frames = {role: cam.read() for role, cam in self.cameras.items()}
+        state = self.backend.state()
+        self.last_state, self.last_frames = state, frames
+        self._frame_id += 1
+        stamp = min([f.timestamp for f in frames.values()] + [state.timestamp])
+        return Observation(images={role: f.image for role, f in frames.items()}, state=state_dict(state),
+                           timestamp=stamp, frame_id=self._frame_id)
+
+    def apply(self, action: np.ndarray) -> None:
+        target, reasons = self.safety.filter(action)
+        self.last_target, self.last_reasons = target, reasons
+        self.streamer.set_target(target)

@@ -1,0 +1,175 @@
+"""The simulated twin: robosuite's XArm7 in a tabletop scene behind the same
+:class:`clients.xarm.backend.ArmBackend` interface as the real arm, with the same
+two camera roles (a fixed third-person view, ``agentview``, and the eye-in-hand
+view, ``robot0_eye_in_hand``).
+
+Each :meth:`SimXArmBackend.servo` call is one robosuite control step (1/20 s of
+simulated time, robosuite's control rate, which is therefore this backend's
+servo rate), so with the streamer calling it at that rate in wall-clock time the
+simulation runs in real time and the whole loop (executor, safety layer,
+watchdog) meets the same timing as on the arm. Poses are in robosuite's world
+frame and observations follow ``clients.sim.env`` exactly, so a policy trained on
+``focuspool-collect --robot XArm7`` demonstrations runs here unchanged.
+
+MuJoCo's offscreen GL context belongs to one thread, so every call into the
+simulator runs on this backend's own worker thread; readers get the state and
+frames cached after the last step.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from .. import rotation
+from .backend import ArmBackend, ArmError, ArmState, CameraFrame
+from ..sim.env import CAMERAS, CONTROL_FREQ, SimEnv, make_env, policy_state_dict
+
+
+class SimXArmBackend(ArmBackend):
+    name = "xarm7-sim"
+    servo_rate_hz = float(CONTROL_FREQ)
+    frame = "world"
+    gripper_state = "sum of |finger joint positions| (robosuite XArm7 gripper)"
+
+    def __init__(self, task: str = "lift", image_size: int = 84, seed: int = 0, horizon: int | None = None):
+        self.task = task
+        self.image_size = int(image_size)
+        self.seed = int(seed)
+        self.horizon = horizon
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="xarm-sim")
+        self._lock = threading.Lock()
+        self.env: SimEnv | None = None
+        self._obs: dict | None = None
+        self._geometry: dict = {}
+        self._gripper = -1.0
+        self._stopped = False
+        self._frame_id = 0
+        self.steps = 0
+        self.success = False
+
+    def _on_sim(self, fn, *args):
+        return self._pool.submit(fn, *args).result()
+
+    # -- ArmBackend --------------------------------------------------------------------------
+    def connect(self) -> None:
+        if self.env is None:
+            self.env = self._on_sim(lambda: make_env(self.task, "XArm7", image_size=self.image_size,
+                                                     horizon=self.horizon))
+        self.reset(self.seed)
+
+    def reset(self, seed: int) -> None:
+        """A new scene from ``seed`` (the same seed gives the same scene)."""
+        def run():
+            obs = self.env.reset(seed)
+            self._cache(obs)
+
+        self.seed = int(seed)
+        self._on_sim(run)
+        with self._lock:
+            self._stopped = False
+            self._gripper = -1.0
+            self.steps, self.success = 0, False
+
+    def enable(self) -> None:
+        if self.env is None:
+            raise ArmError("connect() first")
+        with self._lock:
+            self._stopped = False
+
+    def _cache(self, obs: dict) -> None:
+        geometry = self.env.camera_geometry()
+        with self._lock:
+            self._obs = obs
+            self._geometry = geometry
+            self._frame_id += 1
+
+    def state(self) -> ArmState:
+        with self._lock:
+            obs = self._obs
+        if obs is None:
+            raise ArmError("connect() first")
+        parts = policy_state_dict(obs)
+        return ArmState(pos=np.asarray(obs["robot0_eef_pos"], dtype=np.float64).copy(),
+                        rot=rotation.quat_to_matrix(obs["robot0_eef_quat"]),
+                        gripper=float(parts["gripper"][0]),
+                        joint_pos=np.asarray(obs["robot0_joint_pos"]).copy(),
+                        joint_vel=np.asarray(obs["robot0_joint_vel"]).copy(),
+                        timestamp=time.time())
+
+    def servo(self, pos: np.ndarray, rot: np.ndarray) -> None:
+        with self._lock:
+            if self._stopped:
+                raise ArmError("the arm is stopped; enable() it first")
+            grip = self._gripper
+        action = np.concatenate([np.asarray(pos, dtype=np.float64), rotation.matrix_to_axis_angle(rot), [grip]])
+
+        def run():
+            obs, _, _, info = self.env.step_raw7(action)
+            self._cache(obs)
+            return bool(info["success"])
+
+        success = self._on_sim(run)
+        with self._lock:
+            self.steps += 1
+            self.success = self.success or success
+
+    def gripper(self, command: float) -> None:
+        with self._lock:
+            self._gripper = float(np.clip(command, -1.0, 1.0))
+
+    def stop(self) -> None:
+        # The simulated arm stops where it is: no further steps are taken.
+        with self._lock:
+            self._stopped = True
+
+    @property
+    def is_stopped(self) -> bool:
+        with self._lock:
+            return self._stopped
+
+    def teach(self, on: bool) -> None:
+        if on:
+            raise ArmError("hand guiding (teach mode) needs the real arm; in simulation drive the arm with "
+                           "--driver waypoints or a policy")
+
+    def close(self) -> None:
+        if self.env is not None:
+            env, self.env = self.env, None
+            self._on_sim(env.close)
+        self._pool.shutdown(wait=True)
+
+    # -- cameras -----------------------------------------------------------------------------
+    def cameras(self) -> dict[str, "SimCamera"]:
+        return {role: SimCamera(self, role) for role in CAMERAS}
+
+    def _frame(self, role: str) -> tuple[np.ndarray, int, tuple | None]:
+        with self._lock:
+            if self._obs is None:
+                raise ArmError("connect() first")
+            return self._obs[f"{role}_image"], self._frame_id, self._geometry.get(role)
+
+
+class SimCamera:
+    """One of the simulator's two camera roles, rendered after every step."""
+
+    def __init__(self, backend: SimXArmBackend, role: str):
+        self.backend, self.role = backend, role
+
+    def read(self) -> CameraFrame:
+        image, frame_id, _ = self.backend._frame(self.role)
+        return CameraFrame(image=image, timestamp=time.time(), frame_id=frame_id)
+
+    def intrinsics(self) -> np.ndarray | None:
+        geometry = self.backend._frame(self.role)[2]
+        return None if geometry is None else geometry[0]
+
+    def extrinsics(self, state: ArmState) -> np.ndarray | None:
+        geometry = self.backend._frame(self.role)[2]
+        return None if geometry is None else geometry[1]
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,187 @@
+"""The servo streamer: one thread that turns 10 Hz targets into servo-rate commands.
+
+The control loop calls :meth:`ServoStreamer.set_target` once per control tick with
+a target the safety layer has already bounded. The streamer thread, at the
+backend's servo rate:
+
+1. interpolates from the previous target to the newest one over one control
+   period (linear in position, along the shortest arc in rotation), so the arm
+   gets a dense, smooth path instead of one jump per tick (in servo mode only the
+   latest command counts and the controller goes there as fast as it can);
+2. runs the rate limiter (speed, acceleration, angular speed);
+3. sends the command, or in a dry run records and prints it instead;
+4. enforces two deadlines, armed by the first target: no target from the control
+   loop for ``target_deadline_s`` (the loop hung or died) and no fresh chunk for
+   ``chunk_deadline_s`` (the policy server is gone or stalled). Either stops the
+   arm (:meth:`ArmBackend.stop`) and ends the thread; ``stopped`` says why.
+
+Gripper commands go out on change only (at most once per control tick): the
+arm's gripper takes position commands over the same link, and a command per servo
+tick would crowd it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .. import rotation
+from .backend import ArmBackend
+from .safety import RateLimiter, SafetyLimits, Target
+
+#: a gripper command that moved less than this (of the -1..1 range) is not sent again
+GRIPPER_DEADBAND = 0.02
+
+
+@dataclass
+class StreamerStats:
+    servo_ticks: int = 0
+    #: servo ticks whose time had passed before the thread got to them
+    late_ticks: int = 0
+    gripper_commands: int = 0
+    limited: Counter = field(default_factory=Counter)
+    commands: list = field(default_factory=list)  # dry run: every command it would send
+
+    def summary(self) -> dict:
+        return {"servo_ticks": self.servo_ticks, "late_ticks": self.late_ticks,
+                "gripper_commands": self.gripper_commands, "rate_limited": dict(self.limited)}
+
+
+class ServoStreamer:
+    def __init__(self, backend: ArmBackend, limits: SafetyLimits, control_rate_hz: float, *,
+                 dry_run: bool = False, log: Callable[[str], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.backend = backend
+        self.limits = limits
+        self.control_dt = 1.0 / float(control_rate_hz)
+        self.servo_dt = 1.0 / float(backend.servo_rate_hz)
+        self.dry_run = dry_run
+        self.log = log or (lambda msg: None)
+        self.clock = clock
+        self.stats = StreamerStats()
+        self.limiter = RateLimiter(limits, self.servo_dt)
+        self._lock = threading.Lock()
+        self._prev: Target | None = None
+        self._new: Target | None = None
+        self._new_t = 0.0
+        self._last_target_t: float | None = None
+        self._last_chunk_t: float | None = None
+        self._gripper_sent: float | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        #: why the streamer stopped the arm (None while it runs)
+        self.stopped: str | None = None
+        self.stopped_at: float | None = None
+
+    # -- the control loop's side -----------------------------------------------------------
+    def start(self, pose: Target) -> None:
+        """Begin at the arm's measured ``pose``; nothing is sent until the first target."""
+        self.limiter.reset(pose.pos, pose.rot)
+        self._gripper_sent = None
+        self._thread = threading.Thread(target=self._run, name="xarm-servo", daemon=True)
+        self._thread.start()
+
+    def set_target(self, target: Target) -> None:
+        now = self.clock()
+        with self._lock:
+            if self._new is None:
+                self._prev = Target(self.limiter.pos.copy(), self.limiter.rot.copy(), target.gripper)
+            else:
+                self._prev = self._current_desired(now)
+            self._new, self._new_t = target.copy(), now
+            self._last_target_t = now
+            if self._last_chunk_t is None:
+                self._last_chunk_t = now
+
+    def chunk_arrived(self) -> None:
+        """A fresh chunk came from the policy: re-arm the chunk deadline."""
+        with self._lock:
+            self._last_chunk_t = self.clock()
+
+    def stop(self, reason: str) -> None:
+        """Stop the arm (once) and end the thread; the first reason is kept."""
+        with self._lock:
+            first = self.stopped is None
+            if first:
+                self.stopped, self.stopped_at = reason, self.clock()
+        if first:
+            self.log(f"stopping the arm: {reason}")
+            if not self.dry_run:
+                self.backend.stop()
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=2.0)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- the servo thread ------------------------------------------------------------------
+    def _current_desired(self, now: float) -> Target:
+        f = min(1.0, max(0.0, (now - self._new_t) / self.control_dt))
+        pos = self._prev.pos + f * (self._new.pos - self._prev.pos)
+        rot = rotation.interpolate_rotation(self._prev.rot, self._new.rot, f)
+        return Target(pos, rot, self._new.gripper)
+
+    def _deadline_passed(self, now: float) -> str | None:
+        lim = self.limits
+        if self._last_target_t is not None and now - self._last_target_t > lim.target_deadline_s:
+            return (f"watchdog: no target from the control loop for {now - self._last_target_t:.2f} s "
+                    f"(target_deadline_s {lim.target_deadline_s})")
+        if self._last_chunk_t is not None and now - self._last_chunk_t > lim.chunk_deadline_s:
+            return (f"watchdog: no fresh chunk from the policy for {now - self._last_chunk_t:.2f} s "
+                    f"(chunk_deadline_s {lim.chunk_deadline_s})")
+        return None
+
+    def _run(self) -> None:
+        next_t = self.clock()
+        try:
+            while not self._stop.is_set():
+                now = self.clock()
+                with self._lock:
+                    late = self._deadline_passed(now)
+                    desired = None if self._new is None else self._current_desired(now)
+                if late:
+                    self.stop(late)
+                    return
+                if desired is not None:
+                    self._send(desired)
+                next_t += self.servo_dt
+                wait = next_t - self.clock()
+                if wait > 0:
+                    self._stop.wait(wait)
+                else:  # behind: skip the ticks whose time has passed rather than bunch them up
+                    missed = int(-wait // self.servo_dt)
+                    self.stats.late_ticks += missed
+                    next_t += missed * self.servo_dt
+        except Exception as exc:  # a failed command must stop the arm, not just end the thread
+            self.stop(f"servo command failed: {type(exc).__name__}: {exc}")
+
+    def _send(self, desired: Target) -> None:
+        pos, rot = self.limiter.step(desired.pos, desired.rot)
+        self.stats.limited = self.limiter.limited
+        self.stats.servo_ticks += 1
+        grip = desired.gripper
+        send_grip = self._gripper_sent is None or abs(grip - self._gripper_sent) > GRIPPER_DEADBAND
+        if self.dry_run:
+            rpy = rotation.matrix_to_rpy(rot)
+            self.stats.commands.append(("servo", pos.copy(), rot.copy()))
+            if self.stats.servo_ticks % max(1, round(self.control_dt / self.servo_dt)) == 1:
+                self.log(f"dry run: servo #{self.stats.servo_ticks} pos {np.round(pos, 4).tolist()} m "
+                         f"rpy {np.round(rpy, 3).tolist()} rad")
+        else:
+            self.backend.servo(pos, rot)
+        if send_grip:
+            self._gripper_sent = grip
+            self.stats.gripper_commands += 1
+            if self.dry_run:
+                self.stats.commands.append(("gripper", grip))
+                self.log(f"dry run: gripper {grip:+.3f}")
+            else:
+                self.backend.gripper(grip)

@@ -1,0 +1,266 @@
+"""focuspool-xarm with the simulated twin (robosuite's XArm7, real MuJoCo) against a
+real policy server (uvicorn + a Zenoh peer on loopback): the closed loop, the
+safety layer through the whole loop, the watchdog when the server is killed, a
+clean stop on Ctrl-C, the dry run, recording, and the cameras' crop geometry."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients import rotation
+from clients.executor import ExecutorConfig
+from clients.remote import ZenohQueryPolicy
+from clients.xarm import cli
+from clients.xarm.cameras import OpenCVCamera, crop_box, fit_frame, fit_intrinsics
+from clients.xarm.robot import XArmRobot
+from clients.xarm.run import run_policy
+from clients.xarm.safety import SafetyLayer, SafetyLimits
+from clients.xarm.sim import SimXArmBackend
+from clients.xarm.streamer import ServoStreamer
+from test_service_support import RunningServer, free_port, serve_subprocess, served_ok, write_test_bundle
+
+TOKEN = "xarm-token"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    # an untrained test bundle: its actions are arbitrary, far from the arm, so every
+    # tick exercises the safety layer
+    return write_test_bundle(tmp_path_factory.mktemp("xarm") / "bundle").path
+
+
+@pytest.fixture(scope="module")
+def server(bundle):
+    with RunningServer(bundle, token=TOKEN) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def backend():
+    b = SimXArmBackend(image_size=84, seed=3)
+    b.connect()
+    yield b
+    b.close()
+
+
+class ServoLog:
+    """Wraps the sim backend's servo() to keep every commanded pose with its time."""
+
+    def __init__(self, backend):
+        self.backend, self.poses, self.times = backend, [], []
+        self._orig = backend.servo
+
+    def __enter__(self):
+        def servo(pos, rot):
+            self.poses.append(np.array(pos))
+            self.times.append(time.monotonic())
+            self._orig(pos, rot)
+
+        self.backend.servo = servo
+        return self
+
+    def __exit__(self, *exc):
+        self.backend.servo = self._orig
+
+
+def _policy(endpoint, timeout=2.0):
+    return ZenohQueryPolicy([endpoint], session_id=f"xarm-{os.getpid()}", namespace="test", token=TOKEN,
+                            timeout=timeout, attention=False)
+
+
+def test_closed_loop_against_a_real_server_keeps_every_command_inside_the_limits(server, backend):
+    limits = SafetyLimits(max_step_m=0.02, max_speed=0.15, max_accel=1.0)
+    backend.reset(3)
+    backend.enable()
+    start = backend.state().pos
+    policy = _policy(server.zenoh_endpoint)
+    streamer = ServoStreamer(backend, limits, 10.0)
+    robot = XArmRobot(backend, backend.cameras(), SafetyLayer(limits), streamer)
+    try:
+        with ServoLog(backend) as log:
+            result = run_policy(policy, robot, ExecutorConfig(rate_hz=10, low_water=3, clock="wall"), duration_s=4.0)
+    finally:
+        policy.close()
+    assert result.completed and result.reason == "ran for 4 s"
+    ex = result.executor
+    assert result.ticks >= 30 and ex.chunks >= 6 and ex.failures == 0
+    # the arbitrary actions were bounded on their way: clipped, never passed through
+    assert sum(result.safety["clipped"].values()) >= result.ticks // 2
+    poses = np.array(log.poses)
+    assert len(poses) >= 40  # the servo thread stepped the simulation at its 20 Hz
+    lo, hi = np.array(limits.workspace_min), np.array(limits.workspace_max)
+    assert np.all(poses >= lo - 1e-9) and np.all(poses <= hi + 1e-9)
+    dt = 1.0 / backend.servo_rate_hz
+    assert np.linalg.norm(np.diff(poses, axis=0), axis=1).max() <= limits.max_speed * dt + 1e-9
+    # and the simulated arm moved the way it was told (toward the last command, by centimetres)
+    moved, asked = backend.state().pos - start, poses[-1] - start
+    assert np.linalg.norm(moved) > 0.02 and np.dot(moved, asked) > 0.5 * np.linalg.norm(moved) * np.linalg.norm(asked)
+    assert backend.is_stopped  # the end of the run stops the arm too
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("how", ["killed", "stalled"])
+def test_server_killed_or_stalled_mid_run_the_arm_stops_within_the_deadline(bundle, backend, how):
+    """kill -9: the requests fail at once and the executor gives up (the server is
+    gone); SIGSTOP: they hang (3 s timeout) and the chunk watchdog stops the arm.
+    Either way the arm stops within chunk_deadline_s of the last fresh chunk."""
+    http_port, zenoh_port = free_port(), free_port()
+    proc = serve_subprocess(http_port, zenoh_port, bundle, TOKEN)
+    limits = SafetyLimits(chunk_deadline_s=0.8)
+    backend.reset(4)
+    backend.enable()
+    policy = _policy(f"tcp/127.0.0.1:{zenoh_port}", timeout=3.0)
+
+    def hit_after_chunks():
+        while served_ok(http_port) < 4:
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGKILL if how == "killed" else signal.SIGSTOP)
+
+    hitter = threading.Thread(target=hit_after_chunks, daemon=True)
+    robot = XArmRobot(backend, backend.cameras(), SafetyLayer(limits), ServoStreamer(backend, limits, 10.0))
+    try:
+        hitter.start()
+        with ServoLog(backend) as log:
+            result = run_policy(policy, robot, ExecutorConfig(rate_hz=10, low_water=3, clock="wall"),
+                                duration_s=60.0)
+            steps_at_stop = backend.steps
+            time.sleep(0.3)
+    finally:
+        policy.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not result.completed and result.executor.chunks >= 4
+    if how == "stalled":
+        assert result.reason.startswith("watchdog: no fresh chunk from the policy")
+        assert 0.8 <= result.stop_after_last_chunk_s <= 0.8 + 0.1  # the deadline plus one servo tick
+    else:
+        assert result.reason.startswith(("watchdog: no fresh chunk", "policy unavailable"))
+        assert result.stop_after_last_chunk_s <= 0.8 + 0.1
+    assert backend.is_stopped and backend.steps == steps_at_stop
+    assert log.times[-1] <= robot.streamer.stopped_at + 1e-3  # no command after the stop
+
+
+def _cli_run(server, *extra, timeout=120):
+    cmd = [sys.executable, "-m", "clients.xarm.cli", "run", "--backend", "sim", "--server", server.zenoh_endpoint,
+           "--namespace", "test", "--token", TOKEN, *extra]
+    env = {**os.environ, "PYTHONPATH": str(REPO / "tests") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_ctrl_c_stops_the_arm_cleanly(server, tmp_path):
+    before = served_ok(server.http_port)
+    proc = _cli_run(server, "--duration", "60", "--out", str(tmp_path / "run.json"))
+    try:
+        deadline = time.time() + 90
+        while served_ok(server.http_port) < before + 3:
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            assert time.time() < deadline
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 4, err[-2000:]
+    assert "stopping the arm: interrupted (SIGINT)" in err
+    s = json.loads((tmp_path / "run.json").read_text())["episodes"][0]
+    assert s["reason"] == "interrupted (SIGINT)" and s["executor"]["chunks"] >= 2  # the 3rd may be on its way
+
+
+def test_dry_run_prints_the_commands_and_never_moves_the_arm(server):
+    proc = _cli_run(server, "--duration", "2", "--dry-run")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-2000:]
+    assert "dry run: servo #1 pos" in err and "episode 0: ran for 2 s" in out
+
+
+def test_bad_configuration_fails_at_start_naming_the_field(capsys):
+    assert cli.main(["run", "--set", "max_speed=-1"]) == 2
+    assert "max_speed must be a positive number" in capsys.readouterr().err
+    assert cli.main(["record", "--driver", "teach", "--out", "x.hdf5"]) == 2
+    assert "--driver teach needs the real arm" in capsys.readouterr().err
+    assert cli.main(["run", "--backend", "real", "--server", "tcp/127.0.0.1:1", "--timeout", "0.5"]) == 3
+    assert "cannot reach a policy server" in capsys.readouterr().err
+
+
+def test_a_recorded_demonstration_loads_in_the_reader_and_trains(tmp_path):
+    from training.data.reader import read_episodes
+    from training.data.dataset import DemoDataset  # noqa: F401  (the trainer's dataset reads this file)
+    from test_training import smoke_cfg
+    from training.train import Trainer
+
+    wp = tmp_path / "wp.json"
+    wp.write_text(json.dumps({"speed": 0.1, "waypoints": [
+        {"offset": [0.04, 0.0, -0.06], "gripper": -1, "hold_s": 0.2},
+        {"offset": [0.04, 0.03, -0.06], "gripper": 1, "hold_s": 0.2},
+        {"offset": [0.0, 0.0, 0.0], "gripper": 1}]}))
+    out = tmp_path / "demos.hdf5"
+    rc = cli.main(["record", "--backend", "sim", "--waypoints", str(wp), "--episodes", "3", "--seed", "11",
+                   "--out", str(out), "--quiet"])
+    assert rc == 0 and out.exists() and not Path(str(out) + ".partial").exists()
+    eps = read_episodes(str(out), split=None)
+    assert len(eps) == 3 and all(len(e.action) >= 20 for e in eps)
+    e = eps[0]
+    # absolute targets: the first waypoint is 4 cm in x and 6 cm down from the start pose
+    np.testing.assert_allclose(e.action[-1, :3], e.eef_pos[0], atol=1e-3)
+    assert np.linalg.norm(e.action[:, :3] - e.eef_pos[0], axis=1).max() == pytest.approx(np.hypot(np.hypot(0.04, 0.03), 0.06),
+                                                                           abs=2e-3)
+    assert set(np.unique(e.gripper_cmd)) == {-1.0, 1.0}
+    assert e.extrinsics["robot0_eye_in_hand"].shape == (len(e.action), 4, 4)
+    trainer = Trainer(smoke_cfg(out, tmp_path / "run"))
+    assert trainer.dataset.has_attention_targets  # the sim twin's camera geometry turns the prior on
+    trainer.fit()
+    losses = [json.loads(x)["loss"] for x in (tmp_path / "run/metrics.jsonl").read_text().splitlines()
+              if '"loss"' in x]
+    assert trainer.step >= 3 and len(losses) == trainer.step and np.all(np.isfinite(losses))
+
+
+# ---------------------------------------------------------------------------- cameras
+def test_crop_and_resize_keep_a_projected_point_on_its_pixel():
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    src = np.zeros((480, 640, 3), np.uint8)
+    point = np.array([0.05, -0.03, 0.6])
+    u, v = (K @ point)[:2] / point[2]
+    src[int(round(v)) - 2:int(round(v)) + 3, int(round(u)) - 2:int(round(u)) + 3] = 255
+    assert crop_box((480, 640), (84, 84)) == (0, 80, 480, 480)
+    out = fit_frame(src, (84, 84))
+    K2 = fit_intrinsics(K, (480, 640), (84, 84))
+    u2, v2 = (K2 @ point)[:2] / point[2]
+    rows, cols = np.nonzero(out[..., 0])
+    w = out[rows, cols, 0].astype(float)
+    assert np.average(cols, weights=w) == pytest.approx(u2, abs=0.3)
+    assert np.average(rows, weights=w) == pytest.approx(v2, abs=0.3)
+
+
+def test_opencv_camera_reads_a_video_source_at_the_model_size(tmp_path):
+    import imageio.v2 as imageio
+
+    path = tmp_path / "cam.mp4"
+    frames = [np.full((120, 160, 3), (40 * i, 255 - 40 * i, 128), np.uint8) for i in range(5)]
+    imageio.mimwrite(path, frames, fps=10, macro_block_size=1)
+    cam = OpenCVCamera(str(path), (84, 84), intrinsics=[[100, 0, 79.5], [0, 100, 59.5], [0, 0, 1]],
+                       tool_to_camera=np.eye(4))
+    try:
+        f0, f1 = cam.read(), cam.read()
+        assert f0.image.shape == (84, 84, 3) and f0.image.dtype == np.uint8 and f1.frame_id == 2
+        assert abs(int(f1.image[..., 0].mean()) - 40) < 12  # the second frame's colour, RGB order
+        K = cam.intrinsics()
+        assert K[0, 0] == pytest.approx(100 * 84 / 120) and K[0, 2] == pytest.approx((59.5 + 0.5) * 0.7 - 0.5)
+        from clients.xarm.backend import ArmState
+
+        state = ArmState(np.array([0.1, 0, 0.2]), rotation.rpy_to_matrix([np.pi, 0, 0]), 0.0, np.zeros(7),
+                         np.zeros(7))
+        E = cam.extrinsics(state)
+        np.testing.assert_allclose(E @ np.r_[0.1, 0, 0.2, 1.0], [0, 0, 0, 1], atol=1e-12)  # the camera at the tool
+    finally:
+        cam.close()
