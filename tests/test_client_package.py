@@ -43,9 +43,12 @@ def test_client_side_imports_none_of_the_server_or_training_stack():
     assert out.returncode == 0 and out.stdout.strip() == "clean", out.stderr[-3000:]
 
 
-def test_simulator_client_imports_no_torch_and_no_server():
+def test_simulator_and_xarm_clients_import_no_torch_and_no_server():
     extra = ("from clients.sim import env, tasks, episodes, video, cli\n"
-             "e = env.make_env('lift', 'Panda', render=False); e.reset(0); e.close()")
+             "e = env.make_env('lift', 'Panda', render=False); e.reset(0); e.close()\n"
+             "from clients import demo_file\n"
+             "from clients.xarm import backend, cameras, cli, record, robot, run, safety, sdk, sim, streamer\n"
+             "b = sim.SimXArmBackend(); b.connect(); b.close()")
     out = _run(IMPORTS.format(block=HEAVY, extra=extra))
     assert out.returncode == 0 and out.stdout.strip().endswith("clean"), out.stderr[-3000:]
 
@@ -68,11 +71,13 @@ def test_client_distribution_declares_only_the_light_dependencies(tmp_path):
         entry = z.read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     packages = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert packages == {"clients"}
-    assert "clients/executor.py" in names and "clients/sim/env.py" in names
+    assert "clients/executor.py" in names and "clients/sim/env.py" in names and "clients/xarm/sdk.py" in names
     requires = [line.split(":", 1)[1].strip() for line in meta.splitlines() if line.startswith("Requires-Dist:")]
     base = sorted(r.split(";")[0].split(">")[0].split("=")[0].split("<")[0].strip()
                   for r in requires if "extra ==" not in r)
     assert base == ["eclipse-zenoh", "msgpack", "numpy"], requires
     for heavy in ("torch", "onnxruntime", "fastapi", "uvicorn"):
         assert not [r for r in requires if r.lower().startswith(heavy)], requires
-    assert "focuspool-sim = clients.sim.cli:main" in entry
+    assert "focuspool-sim = clients.sim.cli:main" in entry and "focuspool-xarm = clients.xarm.cli:main" in entry
+    xarm = [r for r in requires if 'extra == "xarm"' in r]
+    assert any(r.startswith("xarm-python-sdk") for r in xarm) and any(r.startswith("h5py") for r in xarm)

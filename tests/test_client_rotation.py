@@ -80,3 +80,36 @@ def test_action10_to_sim7():
     np.testing.assert_allclose(sim[0], [0.1, -0.2, 0.3, 0, 0, np.pi / 2, 1.0], atol=1e-6)
     with pytest.raises(ValueError):
         action10_to_sim7(np.zeros((3, 9)))
+
+
+def test_roll_pitch_yaw_is_the_xarm_fixed_axis_convention_and_round_trips():
+    from clients import rotation as r
+
+    def rx(a):
+        return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+    def ry(a):
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    def rz(a):
+        return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+    rng = np.random.default_rng(5)
+    rpy = np.c_[rng.uniform(-np.pi, np.pi, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(-np.pi, np.pi, 50)]
+    R = r.rpy_to_matrix(rpy)
+    for k in range(5):
+        np.testing.assert_allclose(R[k], rz(rpy[k, 2]) @ ry(rpy[k, 1]) @ rx(rpy[k, 0]), atol=1e-12)
+    np.testing.assert_allclose(r.matrix_to_rpy(R), rpy, atol=1e-9)
+    # gimbal lock: the rotation survives even though the angles are not unique
+    locked = r.rpy_to_matrix([0.3, np.pi / 2, 0.2])
+    np.testing.assert_allclose(r.rpy_to_matrix(r.matrix_to_rpy(locked)), locked, atol=1e-9)
+
+
+def test_geodesic_interpolation_and_angle():
+    from clients import rotation as r
+
+    a, b = r.rpy_to_matrix([np.pi, 0, 0]), r.rpy_to_matrix([np.pi, 0.4, 0.9])
+    total = r.rotation_angle(a, b)
+    mid = r.interpolate_rotation(a, b, 0.25)
+    assert r.rotation_angle(a, mid) == pytest.approx(0.25 * total) and r.rotation_angle(mid, b) == pytest.approx(0.75 * total)
+    np.testing.assert_allclose(r.interpolate_rotation(a, b, 1.0), b, atol=1e-12)
