@@ -3,6 +3,9 @@
 #   FOCUSPOOL_BUNDLE_DIR bundle directory on the host (default ../bundles/default)
 # Hot reload after replacing the bundle on the host:
 #   docker compose -f docker/compose.yaml kill -s SIGHUP policy-server
+# HTTP robots on other machines go through the proxy (port 8080; docker/nginx.conf:
+# slow-client timeouts, a bound on connections); the server's own HTTP port is
+# published on the host's loopback only. Zenoh robots connect to port 7447.
 name: focuspool
 
 services:
@@ -26,7 +29,7 @@ services:
       FOCUSPOOL_MAX_BATCH: "8"
       FOCUSPOOL_INTRA_OP_THREADS: ${FOCUSPOOL_INTRA_OP_THREADS:-2}
     ports:
-      - "8000:8000/tcp"   # HTTP
+      - "127.0.0.1:8000:8000/tcp"   # HTTP, this host only (others: the proxy)
       - "7447:7447/tcp"   # Zenoh (robots connect to tcp/<host>:7447)
     volumes:
       - type: bind
@@ -41,3 +44,26 @@ services:
     cap_drop:
       - ALL
     stop_grace_period: 10s
+
+  proxy:
+    image: nginx:1.27-alpine
+    restart: unless-stopped
+    depends_on:
+      - policy-server
+    ports:
+      - "8080:8080/tcp"   # HTTP for robots on the network
+    volumes:
+      - type: bind
+        source: ./nginx.conf
+        target: /etc/nginx/nginx.conf
+        read_only: true
+    read_only: true
+    tmpfs:
+      - /tmp
+    security_opt:
+      - no-new-privileges:true
+    cap_drop:
+      - ALL
+    cap_add:
+      - SETUID   # nginx's master drops its workers to an unprivileged user
+      - SETGID

@@ -12,4 +12,14 @@ fi
 .venv/bin/python -m pip install --quiet torch==2.13.0
 EXTRAS=${FOCUSPOOL_EXTRAS:-train,dev}
 .venv/bin/python -m pip install --quiet -e ".[${EXTRAS}]"
+# nginx, the proxy of docker/nginx.conf, which tests/test_service_proxy.py runs for real
+if ! command -v nginx >/dev/null 2>&1 && [ -x /usr/sbin/nginx ]; then
+  :
+elif ! command -v nginx >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get install -y -qq nginx-light >/dev/null 2>&1 || { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq nginx-light >/dev/null; }
+  else
+    echo "note: nginx is not installed (apt-get install nginx-light); tests/test_service_proxy.py needs it" >&2
+  fi
+fi
 echo "focuspool installed in .venv (extras: ${EXTRAS})"

@@ -177,7 +177,7 @@ def test_compose_file():
     assert int(env["FOCUSPOOL_MAX_PAYLOAD_BYTES"]) > 0
     assert env["FOCUSPOOL_ZENOH_LISTEN"].startswith("tcp/0.0.0.0:")
     ports = {p.split("/")[0] for p in svc["ports"]}
-    assert {"8000:8000", "7447:7447"} <= ports
+    assert {"127.0.0.1:8000:8000", "7447:7447"} <= ports  # HTTP from the network goes through the proxy
     assert env["FOCUSPOOL_HTTP_PORT"] == "8000" and env["FOCUSPOOL_ZENOH_LISTEN"].endswith(":7447")
     vol = svc["volumes"][0]
     assert vol["target"] == env["FOCUSPOOL_BUNDLE"] == "/bundle" and vol["read_only"] is True
@@ -190,6 +190,19 @@ def test_compose_file():
     eff = json.loads(out.stdout)
     assert eff["token"] == "***" and eff["http_host"] == "0.0.0.0" and eff["max_payload_bytes"] == 1048576
     assert eff["zenoh_listen"] == ["tcp/0.0.0.0:7447"] and eff["bundle"] == "/bundle"
+
+
+def test_compose_proxy_fronts_the_server_with_the_tested_nginx_conf():
+    doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    proxy, server = doc["services"]["proxy"], doc["services"]["policy-server"]
+    vol = proxy["volumes"][0]
+    assert (DOCKER / vol["source"]).resolve() == (DOCKER / "nginx.conf").resolve() and vol["read_only"] is True
+    assert vol["target"] == "/etc/nginx/nginx.conf" and "8080:8080/tcp" in proxy["ports"]
+    conf = (DOCKER / "nginx.conf").read_text()
+    assert f"server policy-server:{server['environment']['FOCUSPOOL_HTTP_PORT']};" in conf
+    assert "listen 8080;" in conf
+    size = re.search(r"client_max_body_size (\d+)m;", conf).group(1)
+    assert int(size) * 1024 * 1024 == int(server["environment"]["FOCUSPOOL_MAX_PAYLOAD_BYTES"])
 
 
 def test_dockerfile():

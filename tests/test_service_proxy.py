@@ -1,0 +1,194 @@
+"""docker/nginx.conf with a real nginx in front of a real server: slow clients
+(half a request line, headers without their body, a silent connection) are closed
+within the proxy's timeouts, the number of connections is bounded, the proxy's own
+refusals are the JSON error object, and a well-behaved client keeps being served
+throughout. The file is used as shipped, except the lines marked ``# test:``."""
+
+import re
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from clients import protocol as P
+from test_service_support import RunningServer, free_port, random_images, random_state, write_test_bundle
+
+CONF = Path(__file__).resolve().parents[1] / "docker" / "nginx.conf"
+TOKEN = "proxy-token"
+MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}
+NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+
+
+def conf_seconds(name: str) -> float:
+    return float(re.search(rf"^\s*{name} (\d+)s;", CONF.read_text(), re.M).group(1))
+
+
+class Proxy:
+    def __init__(self, tmp: Path, upstream_port: int, worker_connections: int | None = None):
+        assert NGINX, "nginx is not installed: apt-get install nginx-light (scripts/setup.sh does it as root)"
+        self.port = free_port()
+        text = CONF.read_text()
+        swaps = {
+            r"server policy-server:8000;": f"server 127.0.0.1:{upstream_port};",
+            r"listen 8080;": f"listen 127.0.0.1:{self.port};",
+            r"pid /tmp/nginx.pid;": f"pid {tmp}/nginx.pid;",
+        }
+        for old, new in swaps.items():
+            assert text.count(old) == 1, old
+            text = text.replace(old, new)
+        text = re.sub(r"/tmp/nginx-(\w+);", lambda m: f"{tmp}/nginx-{m.group(1)};", text)
+        if worker_connections is not None:
+            text = text.replace("worker_connections 512;", f"worker_connections {worker_connections};")
+        (tmp / "nginx.conf").write_text(text)
+        self.proc = subprocess.Popen([NGINX, "-p", str(tmp), "-c", str(tmp / "nginx.conf"), "-g", "daemon off;"],
+                                     stderr=subprocess.PIPE)
+        self.url = f"http://127.0.0.1:{self.port}"
+        deadline = time.time() + 20
+        while True:
+            assert self.proc.poll() is None, self.proc.stderr.read().decode()[-2000:]
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.5).close()
+                break
+            except OSError:
+                assert time.time() < deadline
+                time.sleep(0.05)
+
+    def close(self):
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def tb(tmp_path_factory):
+    return write_test_bundle(tmp_path_factory.mktemp("proxy") / "bundle")
+
+
+@pytest.fixture(scope="module")
+def srv(tb):
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False) as s:
+        yield s
+
+
+@pytest.fixture()
+def proxy(srv, tmp_path):
+    p = Proxy(tmp_path, srv.http_port)
+    yield p
+    p.close()
+
+
+def good_body(tb):
+    """A fresh request (its timestamp is now: the server refuses stale ones)."""
+    rng = np.random.default_rng(2)
+    return P.encode_request(P.ActRequest(session_id="behaved", images=random_images(tb, rng),
+                                         state=random_state(tb, rng)), "msgpack")
+
+
+def _closed_after(sock: socket.socket, limit: float) -> float | None:
+    """Seconds until the peer closes (recv returns b'' or the connection resets)."""
+    t0 = time.monotonic()
+    sock.settimeout(limit)
+    try:
+        while sock.recv(4096):
+            pass
+    except (ConnectionResetError, BrokenPipeError):
+        pass
+    except socket.timeout:
+        return None
+    return time.monotonic() - t0
+
+
+def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(proxy, tb):
+    header_s, body_s = conf_seconds("client_header_timeout"), conf_seconds("client_body_timeout")
+    with httpx.Client(base_url=proxy.url, timeout=10) as c:
+        baseline = []
+        for _ in range(10):
+            t = time.perf_counter()
+            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+            baseline.append(time.perf_counter() - t)
+        openings = {
+            "half request line": b"POST /v1/act HT",
+            "headers, no body": (f"POST /v1/act HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                                 "Content-Type: application/msgpack\r\nContent-Length: 5000\r\n\r\n").encode(),
+            "silent": b"",
+        }
+        results: dict[str, float | None] = {}
+
+        def slow(name, data):
+            s = socket.create_connection(("127.0.0.1", proxy.port))
+            if data:
+                s.sendall(data)
+            results[name] = _closed_after(s, max(header_s, body_s) + 5)
+            s.close()
+
+        threads = [threading.Thread(target=slow, args=kv) for kv in openings.items() for _ in range(5)]
+        for t in threads:
+            t.start()
+        during, t_end = [], time.monotonic() + max(header_s, body_s)
+        while time.monotonic() < t_end:
+            t = time.perf_counter()
+            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+            during.append(time.perf_counter() - t)
+        for t in threads:
+            t.join()
+    for name, took in results.items():
+        limit = body_s if name == "headers, no body" else header_s
+        assert took is not None and limit - 0.5 <= took <= limit + 1.5, (name, took)
+    # the well-behaved client was served all along, at its usual speed
+    assert len(during) >= 10
+    assert np.median(during) <= 3 * np.median(baseline) + 0.02, (np.median(during), np.median(baseline))
+
+
+def test_connections_beyond_the_bound_are_refused_and_service_resumes(srv, tb, tmp_path):
+    proxy = Proxy(tmp_path, srv.http_port, worker_connections=12)
+    held = []
+    try:
+        for _ in range(30):  # far more than the proxy will hold
+            s = socket.create_connection(("127.0.0.1", proxy.port), timeout=2)
+            held.append(s)
+        time.sleep(0.5)
+        alive = 0
+        for s in held:
+            s.setblocking(False)
+            try:
+                alive += s.recv(1) != b""
+            except BlockingIOError:
+                alive += 1  # still open, nothing to read
+            except OSError:
+                pass
+        assert 4 <= alive <= 12, alive  # it holds connections, but no more than its bound
+    finally:
+        for s in held:
+            s.close()
+    time.sleep(0.5)
+    try:
+        with httpx.Client(base_url=proxy.url, timeout=10) as c:
+            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+    finally:
+        proxy.close()
+
+
+def test_the_proxys_own_refusals_are_the_json_error_object(proxy, tmp_path):
+    with httpx.Client(base_url=proxy.url, timeout=10) as c:
+        r = c.post("/v1/act", content=b"\0" * (3 * 1024 * 1024), headers=MSG)
+        assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
+        r = c.get("/v1/model", headers={"Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 200 and r.json()["model"]  # the server's own answers pass through
+        r = c.post("/v1/act", content=b"{", headers={**MSG, "Content-Type": "application/json"})
+        assert r.status_code == 400 and r.json()["error"]["code"] == "bad_request"
+    (tmp_path / "dead").mkdir()
+    dead = Proxy(tmp_path / "dead", free_port())  # nothing listens behind it
+    try:
+        r = httpx.get(dead.url + "/readyz", timeout=10)
+        assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready" and r.headers["retry-after"] == "1"
+    finally:
+        dead.close()
