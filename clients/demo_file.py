@@ -112,6 +112,8 @@ class DemoWriter:
         g.create_dataset("states", data=ep["states"].astype(np.float64))
         g.create_dataset("rewards", data=ep["rewards"].astype(np.float64))
         g.create_dataset("dones", data=ep["dones"].astype(np.int64))
+        if "timestamps" in ep:  # recordings from an arm: when each tick was observed (Unix s)
+            g.create_dataset("timestamps", data=np.asarray(ep["timestamps"], dtype=np.float64))
         # No camera geometry (a real camera without calibration): no camera/ group,
         # which the reader takes as "no attention targets" rather than an error.
         cams = g.create_group("camera") if ep["extrinsics"] else None

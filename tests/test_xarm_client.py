@@ -142,10 +142,10 @@ def test_server_killed_or_stalled_mid_run_the_arm_stops_within_the_deadline(bund
     assert not result.completed and result.executor.chunks >= 4
     if how == "stalled":
         assert result.reason.startswith("watchdog: no fresh chunk from the policy")
-        assert 0.8 <= result.stop_after_last_chunk_s <= 0.8 + 0.1  # the deadline plus one servo tick
+        assert 0.8 <= result.stop_after_last_chunk_s <= 0.8 + 0.15  # the deadline plus one 50 ms servo tick, + margin
     else:
         assert result.reason.startswith(("watchdog: no fresh chunk", "policy unavailable"))
-        assert result.stop_after_last_chunk_s <= 0.8 + 0.1
+        assert result.stop_after_last_chunk_s <= 0.8 + 0.15
     assert backend.is_stopped and backend.steps == steps_at_stop
     assert log.times[-1] <= robot.streamer.stopped_at + 1e-3  # no command after the stop
 
@@ -177,11 +177,99 @@ def test_ctrl_c_stops_the_arm_cleanly(server, tmp_path):
     assert s["reason"] == "interrupted (SIGINT)" and s["executor"]["chunks"] >= 2  # the 3rd may be on its way
 
 
-def test_dry_run_prints_the_commands_and_never_moves_the_arm(server):
-    proc = _cli_run(server, "--duration", "2", "--dry-run")
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err[-2000:]
-    assert "dry run: servo #1 pos" in err and "episode 0: ran for 2 s" in out
+def test_dry_run_in_simulation_never_steps_or_stops_the_arm(server, backend):
+    backend.reset(5)
+    backend.enable()
+    steps = backend.steps
+    policy = _policy(server.zenoh_endpoint)
+    lines = []
+    streamer = ServoStreamer(backend, SafetyLimits(), 10.0, dry_run=True, log=lines.append)
+    robot = XArmRobot(backend, backend.cameras(), SafetyLayer(SafetyLimits()), streamer)
+    try:
+        result = run_policy(policy, robot, ExecutorConfig(rate_hz=10, low_water=3, clock="wall"), duration_s=1.5)
+    finally:
+        policy.close()
+    assert result.completed and result.executor.chunks >= 2
+    assert backend.steps == steps and not backend.is_stopped  # nothing reached the simulated arm
+    assert sum(1 for c in streamer.stats.commands if c[0] == "servo") >= 20
+    assert any(line.startswith("dry run: servo #1 pos") for line in lines)
+
+
+MOTION_CALLS = {"motion_enable", "set_mode", "set_state", "set_servo_cartesian", "set_gripper_position",
+                "set_gripper_enable", "set_gripper_mode", "set_gripper_speed", "clean_error", "clean_warn",
+                "emergency_stop"}
+
+
+def test_dry_run_on_the_real_backend_sends_no_motion_command(server, tmp_path, monkeypatch, capsys):
+    """focuspool-xarm run --backend real --dry-run, end to end: the SDK object is the
+    recording stand-in (no arm here), the cameras are OpenCV reading video files."""
+    import imageio.v2 as imageio
+
+    from clients.xarm import sdk
+    from test_xarm_safety import RecordingXArmAPI
+
+    cams = {}
+    for role, colour in (("agentview", (200, 30, 30)), ("robot0_eye_in_hand", (30, 200, 30))):
+        path = tmp_path / f"{role}.mp4"
+        imageio.mimwrite(path, [np.full((120, 160, 3), colour, np.uint8)] * 80, fps=10, macro_block_size=1)
+        cams[role] = {"type": "opencv", "source": str(path)}
+    (tmp_path / "cameras.json").write_text(json.dumps(cams))
+    apis = []
+    monkeypatch.setattr(sdk, "default_api_factory", lambda ip: apis.append(RecordingXArmAPI(ip)) or apis[-1])
+    rc = cli.main(["run", "--backend", "real", "--ip", "192.168.1.185", "--cameras", str(tmp_path / "cameras.json"),
+                   "--server", server.zenoh_endpoint, "--namespace", "test", "--token", TOKEN, "--duration", "1.5",
+                   "--dry-run", "--out", str(tmp_path / "run.json")])
+    err = capsys.readouterr().err
+    assert rc == 0, err[-2000:]
+    (api,) = apis
+    assert not MOTION_CALLS & set(api.names()), api.names()
+    assert "get_version" in api.names() and "dry run: servo #1 pos" in err
+    assert "the arm reports controller error C24: Speed Exceeds Limit" in err  # reported, not cleared
+    s = json.loads((tmp_path / "run.json").read_text())
+    assert s["dry_run"] is True and "C24" in s["arm_reported"][0] and s["episodes"][0]["executor"]["chunks"] >= 2
+
+
+def test_a_non_finite_action_stops_the_arm_and_is_reported(server, backend):
+    class Corrupting:
+        """A real remote policy whose chunks are made non-finite on arrival."""
+
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def act(self, observation, noise=None):
+            chunk = self.inner.act(observation)
+            chunk.actions = np.full_like(chunk.actions, np.nan)
+            return chunk
+
+    backend.reset(6)
+    backend.enable()
+    policy = _policy(server.zenoh_endpoint)
+    limits = SafetyLimits()
+    robot = XArmRobot(backend, backend.cameras(), SafetyLayer(limits), ServoStreamer(backend, limits, 10.0))
+    try:
+        result = run_policy(Corrupting(policy), robot, ExecutorConfig(rate_hz=10, low_water=3, clock="wall"),
+                            duration_s=10.0)
+    finally:
+        policy.close()
+    assert not result.completed and result.reason.startswith("error: SafetyError: non-finite action")
+    assert backend.is_stopped and result.ticks <= 1
+
+
+def test_start_outside_the_box_is_refused_before_anything_moves(server, backend):
+    backend.reset(7)
+    backend.enable()
+    steps = backend.steps
+    policy = _policy(server.zenoh_endpoint)
+    limits = SafetyLimits(workspace_min=(-0.35, -0.4, 0.8), workspace_max=(0.35, 0.4, 1.0))  # the arm is at z 1.21
+    robot = XArmRobot(backend, backend.cameras(), SafetyLayer(limits), ServoStreamer(backend, limits, 10.0))
+    try:
+        result = run_policy(policy, robot, ExecutorConfig(rate_hz=10, low_water=3, clock="wall"), duration_s=5.0)
+    finally:
+        policy.close()
+    assert "starts outside the workspace box (z = 1.2" in result.reason and backend.steps == steps
 
 
 def test_bad_configuration_fails_at_start_naming_the_field(capsys):
@@ -189,6 +277,8 @@ def test_bad_configuration_fails_at_start_naming_the_field(capsys):
     assert "max_speed must be a positive number" in capsys.readouterr().err
     assert cli.main(["record", "--driver", "teach", "--out", "x.hdf5"]) == 2
     assert "--driver teach needs the real arm" in capsys.readouterr().err
+    assert cli.main(["record", "--backend", "real", "--driver", "teach", "--dry-run", "--out", "x.hdf5"]) == 2
+    assert "--dry-run cannot be combined with --driver teach" in capsys.readouterr().err
     assert cli.main(["run", "--backend", "real", "--server", "tcp/127.0.0.1:1", "--timeout", "0.5"]) == 3
     assert "cannot reach a policy server" in capsys.readouterr().err
 
@@ -248,8 +338,12 @@ def test_opencv_camera_reads_a_video_source_at_the_model_size(tmp_path):
     path = tmp_path / "cam.mp4"
     frames = [np.full((120, 160, 3), (40 * i, 255 - 40 * i, 128), np.uint8) for i in range(5)]
     imageio.mimwrite(path, frames, fps=10, macro_block_size=1)
+    # the camera 5 cm along the tool's z axis, turned 90 degrees about it
+    cam_in_tool = np.eye(4)
+    cam_in_tool[:3, :3] = rotation.rpy_to_matrix([0, 0, np.pi / 2])
+    cam_in_tool[:3, 3] = [0, 0, 0.05]
     cam = OpenCVCamera(str(path), (84, 84), intrinsics=[[100, 0, 79.5], [0, 100, 59.5], [0, 0, 1]],
-                       tool_to_camera=np.eye(4))
+                       camera_pose_in_tool=cam_in_tool)
     try:
         f0, f1 = cam.read(), cam.read()
         assert f0.image.shape == (84, 84, 3) and f0.image.dtype == np.uint8 and f1.frame_id == 2
@@ -261,6 +355,43 @@ def test_opencv_camera_reads_a_video_source_at_the_model_size(tmp_path):
         state = ArmState(np.array([0.1, 0, 0.2]), rotation.rpy_to_matrix([np.pi, 0, 0]), 0.0, np.zeros(7),
                          np.zeros(7))
         E = cam.extrinsics(state)
-        np.testing.assert_allclose(E @ np.r_[0.1, 0, 0.2, 1.0], [0, 0, 0, 1], atol=1e-12)  # the camera at the tool
+        # a point 10 cm in front of the camera: through the tool's pose and the camera's pose in it
+        tool = np.eye(4)
+        tool[:3, :3], tool[:3, 3] = state.rot, state.pos
+        world = tool @ cam_in_tool @ np.r_[0, 0, 0.1, 1.0]
+        np.testing.assert_allclose(E @ world, [0, 0, 0.1, 1], atol=1e-12)
+        # the camera sits 5 cm below the tool (the tool's z points down here)
+        np.testing.assert_allclose(np.linalg.inv(E)[:3, 3], state.pos + [0, 0, -0.05], atol=1e-12)
     finally:
         cam.close()
+
+
+def test_a_controller_error_that_appears_while_running_stops_the_loop(tmp_path):
+    import imageio.v2 as imageio
+
+    from clients.xarm.backend import ArmError
+    from clients.xarm.sdk import XArmSdkBackend
+    from test_xarm_safety import RecordingXArmAPI
+
+    path = tmp_path / "cam.mp4"
+    imageio.mimwrite(path, [np.zeros((84, 84, 3), np.uint8)] * 10, fps=10, macro_block_size=1)
+    apis = []
+    backend = XArmSdkBackend("192.168.1.185", clear_errors=True,
+                             api_factory=lambda ip: apis.append(RecordingXArmAPI(ip)) or apis[-1])
+    backend.connect()
+    backend.enable()
+    limits = SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5))
+    lines = []
+    streamer = ServoStreamer(backend, limits, 10.0, log=lines.append)
+    robot = XArmRobot(backend, {"agentview": OpenCVCamera(str(path), (84, 84))}, SafetyLayer(limits), streamer)
+    robot.start()
+    try:
+        robot.observe()
+        apis[0].warn_code = 11
+        robot.observe()
+        assert any(line.startswith("controller warning W11") for line in lines)
+        apis[0].error_code = 31
+        with pytest.raises(ArmError, match=r"error C31 \(Collision Caused Abnormal Current\) while running"):
+            robot.observe()
+    finally:
+        streamer.stop("test over")

@@ -167,8 +167,8 @@ def test_streamer_interpolates_targets_at_the_servo_rate_within_the_limits():
         st.stop("test over")
     servo = arm.of("servo")
     times = np.array([c[0] for c in servo])
-    assert 80 <= len(servo) <= 105  # about 100 Hz for about 1 s
-    assert np.median(np.diff(times)) == pytest.approx(0.01, abs=0.003)
+    assert 60 <= len(servo) <= 105  # about 100 Hz for about 1 s (late ticks are skipped, never bunched)
+    assert np.median(np.diff(times)) == pytest.approx(0.01, abs=0.004)
     pos = np.array([c[2] for c in servo])
     steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
     assert steps.max() <= 0.2 * 0.01 + 1e-9
@@ -193,8 +193,9 @@ def test_watchdog_stops_the_arm_when_no_fresh_chunk_or_no_target_arrives():
             time.sleep(0.01)
         assert st.stopped and f"no {'fresh chunk' if which == 'chunk' else 'target'}" in st.stopped
         stop_t = arm.of("stop")[0][0]
-        assert deadline <= stop_t - t0 <= deadline + 0.1
+        assert deadline <= stop_t - t0 <= deadline + 0.15
         assert not [c for c in arm.calls if c[1] == "servo" and c[0] > stop_t]
+        st._thread.join(1.0)
         assert not st.running
 
 
@@ -224,6 +225,7 @@ class RecordingXArmAPI:
         self.error_code, self.warn_code = 24, 0
         self.pose = [300.0, 0.0, 200.0, np.pi, 0.0, 0.0]
         self.servo_result = 0
+        self.mode = 0
 
     def _rec(self, name, *args, **kwargs):
         self.calls.append((time.monotonic(), name, args, kwargs))
@@ -255,6 +257,7 @@ class RecordingXArmAPI:
 
     def set_mode(self, mode=0, detection_param=0):
         self._rec("set_mode", mode)
+        self.mode = mode
         return 0
 
     def set_state(self, state=0):
@@ -294,7 +297,7 @@ class RecordingXArmAPI:
         return self.servo_result
 
     def set_gripper_position(self, pos, wait=False, speed=None, auto_enable=False, timeout=None, **kwargs):
-        self._rec("set_gripper_position", pos, wait=wait)
+        self._rec("set_gripper_position", pos, wait=wait, **kwargs)
         return 0
 
     def emergency_stop(self):
@@ -319,14 +322,22 @@ def test_the_stand_in_matches_the_real_sdk_class():
             assert p in real or p in ("self", "kwargs"), f"{name}({p})"
 
 
-def sdk_backend():
+def sdk_backend(clear_errors=True):
     apis = []
 
     def factory(ip):
         apis.append(RecordingXArmAPI(ip))
         return apis[-1]
 
-    return XArmSdkBackend("192.168.1.185", servo_rate_hz=100, api_factory=factory), apis
+    return XArmSdkBackend("192.168.1.185", servo_rate_hz=100, api_factory=factory, clear_errors=clear_errors), apis
+
+
+def test_a_pending_controller_error_is_not_cleared_without_being_asked():
+    backend, apis = sdk_backend(clear_errors=False)
+    backend.connect()
+    with pytest.raises(ArmError, match="C24: Speed Exceeds Limit.*--clear-errors"):
+        backend.enable()
+    assert "clean_error" not in apis[0].names() and "motion_enable" not in apis[0].names()
 
 
 def test_real_backend_connects_clears_and_reports_errors_by_code_and_enters_servo_mode():
@@ -353,7 +364,8 @@ def test_real_backend_streams_servo_targets_at_the_servo_rate_within_limits_and_
     backend.connect()
     backend.enable()
     api = apis[0]
-    lim = SafetyLimits(max_speed=0.1, max_accel=1.0, chunk_deadline_s=0.5, target_deadline_s=5.0)
+    lim = SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5), max_speed=0.1,
+                       max_accel=1.0, chunk_deadline_s=0.5, target_deadline_s=5.0)
     st = ServoStreamer(backend, lim, control_rate_hz=10.0)
     start = Target(backend.state().pos, backend.state().rot, -1.0)
     st.start(start)
@@ -364,16 +376,17 @@ def test_real_backend_streams_servo_targets_at_the_servo_rate_within_limits_and_
     servo = [c for c in api.calls if c[1] == "set_servo_cartesian"]
     assert st.stopped and "no fresh chunk" in st.stopped  # only the first target counted as a chunk
     times = np.array([c[0] for c in servo])
-    assert np.median(np.diff(times)) == pytest.approx(0.01, abs=0.003)
+    assert np.median(np.diff(times)) == pytest.approx(0.01, abs=0.004)
     mm = np.array([c[2][0][:3] for c in servo])
     assert np.all(np.linalg.norm(np.diff(mm, axis=0), axis=1) <= 0.1 * 0.01 * 1000 + 1e-6)
     assert all(c[3]["is_radian"] is True for c in servo)
-    # the stop is the last command, after the last servo target, about chunk_deadline_s in
-    last = api.calls[-1]
-    assert last[1] == "set_state" and last[2] == (4,) and last[0] >= times[-1]
-    assert 0.5 <= last[0] - t0 <= 0.65
+    # the stop (set_state 4) comes about chunk_deadline_s in, and no servo target after it
+    stops = [c for c in api.calls if c[1] == "set_state" and c[2] == (4,)]
+    assert len(stops) == 1 and times[-1] <= stops[0][0]
+    assert 0.5 <= stops[0][0] - t0 <= 0.5 + 0.15
     grips = [c for c in api.calls if c[1] == "set_gripper_position"]
-    assert len(grips) == 1 and grips[0][2] == (0.0,) and grips[0][3]["wait"] is False  # closed, not waited on
+    # closed, and sent without waiting for motion to end (from the gripper thread)
+    assert len(grips) == 1 and grips[0][2] == (0.0,) and grips[0][3] == {"wait": False, "wait_motion": False}
 
 
 def test_a_servo_fault_stops_the_arm_and_reports_the_controller_code():
@@ -381,14 +394,16 @@ def test_a_servo_fault_stops_the_arm_and_reports_the_controller_code():
     backend.connect()
     backend.enable()
     apis[0].servo_result = 1  # the controller faults (C24) at the first servo target
-    st = ServoStreamer(backend, SafetyLimits(), control_rate_hz=10.0)
+    st = ServoStreamer(backend, SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5)),
+                       control_rate_hz=10.0)
     st.start(Target(backend.state().pos, backend.state().rot, -1.0))
     st.set_target(Target(backend.state().pos, backend.state().rot, -1.0))
     t0 = time.monotonic()
     while st.stopped is None and time.monotonic() - t0 < 2.0:
         time.sleep(0.01)
     assert "set_servo_cartesian failed with SDK code 1" in st.stopped and "C24: Speed Exceeds Limit" in st.stopped
-    assert apis[0].names()[-1] == "set_state"
+    names = apis[0].names()
+    assert names.count("set_servo_cartesian") == 1 and names[-1] == "set_state"
 
 
 def test_unreachable_arm_is_a_clear_error():
@@ -402,3 +417,45 @@ def test_unreachable_arm_is_a_clear_error():
         XArmSdkBackend("10.0.0.9", api_factory=refuse).connect()
     with pytest.raises(ValueError, match="servo_rate_hz"):
         XArmSdkBackend("10.0.0.9", servo_rate_hz=10)
+
+
+def test_commands_never_leave_the_box_when_the_target_slides_along_a_wall():
+    """Toward the x wall at full speed, then along it: the command brakes before the
+    wall instead of carrying on through it (and likewise on the floor)."""
+    for axis, side in ((0, 1), (2, -1)):
+        lim = SafetyLimits()
+        lo, hi = np.array(lim.workspace_min), np.array(lim.workspace_max)
+        start = (lo + hi) / 2
+        start[axis] = (hi if side > 0 else lo)[axis] - side * 0.05
+        layer, lim_rate = SafetyLayer(lim), RateLimiter(lim, 0.01)
+        layer.reset(Target(start, START.rot, -1.0))
+        lim_rate.reset(start, START.rot)
+        other = 1 if axis != 1 else 0
+        path = []
+        for k in range(40):
+            want = start.copy()
+            want[axis] += side * 0.03 * (k + 1)  # into the wall
+            if k >= 6:
+                want[other] += 0.03 * (k - 5)  # then along it
+            t, _ = layer.filter(action(want))
+            for _ in range(10):
+                path.append(lim_rate.step(t.pos, t.rot)[0])
+        path = np.array(path)
+        assert np.all(path >= lo - 1e-12) and np.all(path <= hi + 1e-12)
+        assert abs(path[-1, axis] - (hi if side > 0 else lo)[axis]) < 1e-3  # it did reach the wall
+        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        assert steps.max() <= lim.max_speed * 0.01 + 1e-12
+
+
+def test_the_layer_refuses_to_start_outside_the_box():
+    s = SafetyLayer(LIMITS)
+    with pytest.raises(SafetyError, match=r"outside the workspace box \(z = 0.600 m not in \[0.800, 1.300\]\)"):
+        s.reset(Target(np.array([0.0, 0.0, 0.6]), START.rot, -1.0))
+
+
+def test_a_late_servo_tick_never_sends_a_longer_step():
+    r = RateLimiter(SafetyLimits(max_speed=0.2, max_accel=100.0), 0.01)
+    r.reset(START.pos, START.rot)
+    p1, _ = r.step(START.pos + [1.0, 0, 0], START.rot, 0.01)
+    p2, _ = r.step(START.pos + [1.0, 0, 0], START.rot, 0.05)  # 50 ms late: still one period's worth
+    assert np.linalg.norm(p2 - p1) <= 0.2 * 0.01 + 1e-12

@@ -72,6 +72,10 @@ class CameraFrame:
     image: np.ndarray  # uint8 (H, W, 3) RGB, upright, already at the model's size
     timestamp: float  # Unix seconds at capture
     frame_id: int
+    #: the camera geometry of this very frame, where the camera knows it at capture
+    #: (the simulator); otherwise ``Camera.intrinsics()`` / ``extrinsics(state)``
+    intrinsics: np.ndarray | None = None
+    extrinsics: np.ndarray | None = None
 
 
 class Camera(Protocol):

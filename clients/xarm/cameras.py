@@ -7,7 +7,9 @@ to it (``fit_frame``), so the server sees exactly what it was trained on; the
 intrinsics are carried through the same crop and resize. Extrinsics come from
 calibration the user supplies: a fixed world-to-camera matrix for a third-person
 camera, or the camera's pose in the tool frame (hand-eye calibration) for the
-eye-in-hand camera, combined with the arm's pose at each frame.
+eye-in-hand camera (``camera_pose_in_tool``: the camera's pose in the TCP frame,
+i.e. the transform taking camera coordinates to tool coordinates, as hand-eye
+calibration tools report it), combined with the arm's pose at each frame.
 """
 
 from __future__ import annotations
@@ -71,12 +73,12 @@ def _pose_matrix(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
 class _Calibrated:
     """Extrinsics from a fixed world-to-camera matrix or a hand-eye calibration."""
 
-    def __init__(self, world_to_camera: Any = None, tool_to_camera: Any = None):
-        if world_to_camera is not None and tool_to_camera is not None:
-            raise ValueError("give a fixed camera's world_to_camera or an eye-in-hand camera's tool_to_camera, "
+    def __init__(self, world_to_camera: Any = None, camera_pose_in_tool: Any = None):
+        if world_to_camera is not None and camera_pose_in_tool is not None:
+            raise ValueError("give a fixed camera's world_to_camera or an eye-in-hand camera's camera_pose_in_tool, "
                              "not both")
         self._fixed = None if world_to_camera is None else self._matrix(world_to_camera, "world_to_camera")
-        self._hand = None if tool_to_camera is None else self._matrix(tool_to_camera, "tool_to_camera")
+        self._hand = None if camera_pose_in_tool is None else self._matrix(camera_pose_in_tool, "camera_pose_in_tool")
 
     @staticmethod
     def _matrix(m: Any, name: str) -> np.ndarray:
@@ -97,8 +99,8 @@ class OpenCVCamera(_Calibrated):
     """Any source ``cv2.VideoCapture`` opens: a device number, a pipeline or a file."""
 
     def __init__(self, source: int | str, image_hw: tuple[int, int], *, intrinsics: Any = None,
-                 world_to_camera: Any = None, tool_to_camera: Any = None, read_timeout_s: float = 1.0):
-        super().__init__(world_to_camera, tool_to_camera)
+                 world_to_camera: Any = None, camera_pose_in_tool: Any = None, read_timeout_s: float = 1.0):
+        super().__init__(world_to_camera, camera_pose_in_tool)
         try:
             import cv2
         except ImportError as exc:
@@ -106,6 +108,8 @@ class OpenCVCamera(_Calibrated):
         self._cv2 = cv2
         self.source, self.image_hw = source, tuple(int(x) for x in image_hw)
         self.cap = cv2.VideoCapture(source)
+        # a live device queues frames; keep one, so that a read is the newest frame
+        self.cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
         if not self.cap.isOpened():
             raise ArmError(f"cannot open the OpenCV camera {source!r} (is it connected, and not in use by another "
                            "program?)")
@@ -144,12 +148,13 @@ class RealSenseCamera(_Calibrated):
 
     def __init__(self, serial: str, image_hw: tuple[int, int], *, width: int = 640, height: int = 480,
                  fps: int = 30, exposure: float | None = 150.0, world_to_camera: Any = None,
-                 tool_to_camera: Any = None, timeout_ms: int = 1000):
-        super().__init__(world_to_camera, tool_to_camera)
+                 camera_pose_in_tool: Any = None, timeout_ms: int = 1000):
+        super().__init__(world_to_camera, camera_pose_in_tool)
         try:
             import pyrealsense2 as rs
         except ImportError as exc:
             raise ArmError("RealSense cameras need pyrealsense2: pip install 'focuspool-client[xarm]'") from exc
+        self._rs = rs
         self.serial, self.image_hw, self.timeout_ms = str(serial), tuple(int(x) for x in image_hw), timeout_ms
         self.pipeline = rs.pipeline()
         config = rs.config()
@@ -174,8 +179,15 @@ class RealSenseCamera(_Calibrated):
         except RuntimeError as exc:
             raise ArmError(f"the RealSense camera {self.serial} delivered no frame within {self.timeout_ms} ms") from exc
         color = frames.get_color_frame()
+        if not color:
+            raise ArmError(f"the RealSense camera {self.serial} delivered a frame set without a colour frame")
         image = np.asanyarray(color.get_data())
-        return CameraFrame(image=fit_frame(image, self.image_hw), timestamp=color.get_timestamp() / 1000.0,
+        # the frame's own timestamp only where it is on the system clock (in the
+        # hardware clock domain it is not Unix time, and the server would find it stale)
+        domain = color.get_frame_timestamp_domain()
+        on_system_clock = domain in (self._rs.timestamp_domain.global_time, self._rs.timestamp_domain.system_time)
+        stamp = color.get_timestamp() / 1000.0 if on_system_clock else time.time()
+        return CameraFrame(image=fit_frame(image, self.image_hw), timestamp=stamp,
                            frame_id=int(color.get_frame_number()))
 
     def intrinsics(self) -> np.ndarray | None:
@@ -189,8 +201,8 @@ def camera_from_config(role: str, cfg: dict, image_hw: tuple[int, int]):
     """A camera from one entry of the cameras file (docs/xarm.md)."""
     cfg = dict(cfg)
     kind = cfg.pop("type", None)
-    known = {"realsense": {"serial", "width", "height", "fps", "exposure", "world_to_camera", "tool_to_camera"},
-             "opencv": {"source", "intrinsics", "world_to_camera", "tool_to_camera"}}
+    known = {"realsense": {"serial", "width", "height", "fps", "exposure", "world_to_camera", "camera_pose_in_tool"},
+             "opencv": {"source", "intrinsics", "world_to_camera", "camera_pose_in_tool"}}
     if kind not in known:
         raise ValueError(f"cameras.{role}.type must be 'realsense' or 'opencv', got {kind!r}")
     unknown = sorted(set(cfg) - known[kind])

@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--servo-rate", type=float, default=100.0,
                        help="servo targets per second on the real arm (default 100; the sim steps at 20)")
         q.add_argument("--no-gripper", action="store_true", help="real arm without the xArm Gripper")
+        q.add_argument("--clear-errors", action="store_true",
+                       help="real arm: clear a controller error at start (after you have found its cause); "
+                       "without it a pending error stops the program, naming the code")
         q.add_argument("--cameras", help="JSON file: one entry per camera role (real backend; docs/xarm.md)")
         q.add_argument("--limits", help="JSON file of safety limits (docs/xarm.md)")
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -127,8 +130,11 @@ def build_backend(args, image_hw: tuple[int, int]):
         spec = json.loads(Path(args.cameras).read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"--cameras {args.cameras}: {exc}") from None
-    backend = XArmSdkBackend(args.ip, servo_rate_hz=args.servo_rate, use_gripper=not args.no_gripper)
+    backend = XArmSdkBackend(args.ip, servo_rate_hz=args.servo_rate, use_gripper=not args.no_gripper,
+                             clear_errors=args.clear_errors)
     backend.connect()
+    for line in backend.reported:
+        print(f"focuspool-xarm: the arm reports {line}", file=sys.stderr)
     cameras = {role: camera_from_config(role, cfg, image_hw) for role, cfg in spec.items()}
     return backend, cameras
 
@@ -147,12 +153,19 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--driver waypoints needs --waypoints FILE")
         if args.command == "record" and args.driver == "teach" and args.backend != "real":
             raise ValueError("--driver teach needs the real arm (--backend real)")
+        if args.command == "record" and args.driver == "teach" and args.dry_run:
+            raise ValueError("--dry-run cannot be combined with --driver teach (hand guiding releases the arm)")
     except ValueError as exc:
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 2
-    if args.command == "run":
-        return _run(args, limits)
-    return _record(args, limits)
+    from .run import Interrupted, stop_on_signals
+
+    with stop_on_signals():  # Ctrl-C / SIGTERM anywhere (connecting, enabling, between episodes) stops cleanly
+        try:
+            return _run(args, limits) if args.command == "run" else _record(args, limits)
+        except Interrupted as exc:
+            print(f"focuspool-xarm: interrupted ({exc})", file=sys.stderr)
+            return 4
 
 
 def _run(args, limits: SafetyLimits) -> int:
@@ -218,7 +231,8 @@ def _run(args, limits: SafetyLimits) -> int:
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         code = 4
     finally:
-        backend.stop()
+        if not args.dry_run:  # a dry run sends nothing at all, not even a stop
+            backend.stop()
         policy.close()
         for cam in cameras.values():
             cam.close()
@@ -226,7 +240,8 @@ def _run(args, limits: SafetyLimits) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(args.out + ".partial")
-        tmp.write_text(json.dumps({"server": args.server, "backend": args.backend, "limits": limits.as_dict(),
+        tmp.write_text(json.dumps({"server": args.server, "backend": args.backend, "dry_run": args.dry_run,
+                                   "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
                                    "episodes": summaries}, indent=2, default=str))
         tmp.replace(args.out)
     return code
@@ -237,6 +252,7 @@ def _record(args, limits: SafetyLimits) -> int:
     from .record import (KeyboardGripper, WaypointDriver, load_waypoints, record_driven, record_guided,
                          recording_env_args)
     from .robot import XArmRobot
+    from .run import Interrupted
 
     log = _log(args)
     try:
@@ -253,9 +269,11 @@ def _record(args, limits: SafetyLimits) -> int:
                                                                              "rate_hz", "cameras"))
     code = 0
     try:
+        keys = None
         if args.driver == "teach":
             print("teach mode: guide the arm by hand; type c + Enter to close the gripper, o + Enter to open it, "
                   "and a bare Enter to end the episode", file=sys.stderr)
+            keys = KeyboardGripper()
         elif not args.dry_run:
             backend.enable()
         start_count = writer.count
@@ -264,7 +282,7 @@ def _record(args, limits: SafetyLimits) -> int:
             if args.backend == "sim":
                 backend.reset(seed)
             if args.driver == "teach":
-                buf = record_guided(backend, cameras, KeyboardGripper(), args.rate, max_s=args.max_seconds)
+                buf = record_guided(backend, cameras, keys, args.rate, max_s=args.max_seconds)
             else:
                 streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log)
                 robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
@@ -286,15 +304,16 @@ def _record(args, limits: SafetyLimits) -> int:
             print(f"episode {episode}: {len(buf)} ticks written as {name}", file=sys.stderr)
         writer.finish(split_seed=0)
         print(f"wrote {args.out}")
-    except KeyboardInterrupt:
-        print(f"focuspool-xarm: interrupted; finished episodes are kept in {writer.partial} (--resume goes on)",
-              file=sys.stderr)
+    except (KeyboardInterrupt, Interrupted) as exc:
+        print(f"focuspool-xarm: interrupted ({exc}); finished episodes are kept in {writer.partial} "
+              "(--resume goes on)", file=sys.stderr)
         code = 4
     except (ArmError, RuntimeError, ValueError) as exc:
         print(f"focuspool-xarm: error: {exc}; finished episodes are kept in {writer.partial}", file=sys.stderr)
         code = 4
     finally:
-        backend.stop()
+        if not args.dry_run:
+            backend.stop()
         writer.close()
         for cam in cameras.values():
             cam.close()

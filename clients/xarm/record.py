@@ -30,8 +30,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from .. import rotation
-from ..policy import Observation
-from .backend import ArmBackend, ArmState, Camera
+from .backend import ArmBackend, ArmState, Camera, CameraFrame
 from .robot import XArmRobot
 from .safety import Target
 
@@ -46,6 +45,7 @@ class EpisodeBuffer:
     joint_pos: list = field(default_factory=list)
     joint_vel: list = field(default_factory=list)
     actions: list = field(default_factory=list)
+    timestamps: list = field(default_factory=list)
     intrinsics: dict[str, np.ndarray] = field(default_factory=dict)
     extrinsics: dict[str, list] = field(default_factory=dict)
     geometry_complete: bool = True
@@ -53,11 +53,16 @@ class EpisodeBuffer:
     def __len__(self) -> int:
         return len(self.actions)
 
-    def add(self, frames: dict[str, np.ndarray], state: ArmState, action: np.ndarray,
+    def add(self, frames: dict[str, CameraFrame], state: ArmState, action: np.ndarray,
             cameras: dict[str, Camera]) -> None:
+        """One tick: the frames and the state it observed, and its action. The camera
+        geometry is the frame's own where the camera gives it (the simulator), else
+        the camera's intrinsics and its extrinsics for this state."""
         for role in self.cameras:
-            self.images.setdefault(role, []).append(np.asarray(frames[role], dtype=np.uint8))
-            K, E = cameras[role].intrinsics(), cameras[role].extrinsics(state)
+            f = frames[role]
+            self.images.setdefault(role, []).append(np.asarray(f.image, dtype=np.uint8))
+            K = f.intrinsics if f.intrinsics is not None else cameras[role].intrinsics()
+            E = f.extrinsics if f.extrinsics is not None else cameras[role].extrinsics(state)
             if K is not None:
                 self.intrinsics[role] = np.asarray(K, dtype=np.float64)
             if E is None:
@@ -70,6 +75,7 @@ class EpisodeBuffer:
         self.joint_pos.append(np.asarray(state.joint_pos, dtype=np.float64))
         self.joint_vel.append(np.asarray(state.joint_vel, dtype=np.float64))
         self.actions.append(np.asarray(action, dtype=np.float64))
+        self.timestamps.append(min([f.timestamp for f in frames.values()] + [state.timestamp]))
 
     def demo(self, seed: int) -> dict:
         """The episode in :meth:`clients.demo_file.DemoWriter.append`'s form."""
@@ -89,6 +95,7 @@ class EpisodeBuffer:
             "seed": int(seed), "obs": obs, "actions": np.stack(self.actions),
             # no simulator state to restore from a real arm; kept for the layout's shape
             "states": np.zeros((T, 0)), "rewards": np.zeros(T), "dones": dones,
+            "timestamps": np.asarray(self.timestamps, dtype=np.float64),
             "intrinsics": dict(self.intrinsics),
             "extrinsics": {r: np.stack(self.extrinsics[r]) for r in self.cameras} if geometry else {},
         }
@@ -169,13 +176,19 @@ class WaypointDriver:
 
 class KeyboardGripper:
     """Gripper and episode control from the terminal while a person guides the arm:
-    ``c`` + Enter closes, ``o`` + Enter opens, a bare Enter ends the episode."""
+    ``c`` + Enter closes, ``o`` + Enter opens, a bare Enter ends the episode. One
+    reader for the whole recording (``new_episode`` re-arms it), so no keystroke goes
+    to an episode that has already ended."""
 
     def __init__(self, stream=None):
         self.command = -1.0
         self.end = threading.Event()
         self._stream = stream or sys.stdin
         threading.Thread(target=self._read, name="xarm-keys", daemon=True).start()
+
+    def new_episode(self) -> None:
+        self.command = -1.0
+        self.end.clear()
 
     def _read(self) -> None:
         for line in self._stream:
@@ -186,7 +199,6 @@ class KeyboardGripper:
                 self.command = -1.0
             elif key == "":
                 self.end.set()
-                return
 
 
 # -------------------------------------------------------------------------- episodes
@@ -201,10 +213,11 @@ def record_driven(robot: XArmRobot, driver: WaypointDriver, rate_hz: float, *, m
     while not driver.done and time.monotonic() - t0 < max_s and not (stop and stop()):
         if robot.streamer.stopped:
             raise RuntimeError(f"the arm was stopped while recording: {robot.streamer.stopped}")
-        obs: Observation = robot.observe()
+        robot.observe()
+        frames, state = robot.last_frames, robot.last_state
         robot.apply(driver.action())
         robot.streamer.chunk_arrived()  # the driver is the source of fresh targets here
-        buf.add(obs.images, robot.last_state, robot.last_target.action10(), robot.cameras)
+        buf.add(frames, state, robot.last_target.action10(), robot.cameras)
         k += 1
         time.sleep(max(0.0, t0 + k * dt - time.monotonic()))
     return buf
@@ -217,18 +230,22 @@ def record_guided(backend: ArmBackend, cameras: dict[str, Camera], keys: Keyboar
     buf = EpisodeBuffer(tuple(cameras))
     dt, t0 = 1.0 / rate_hz, time.monotonic()
     prev: tuple | None = None
+    sent: float | None = None
     k = 0
+    keys.new_episode()
     backend.teach(True)
     try:
         while not keys.end.is_set() and time.monotonic() - t0 < max_s:
-            frames = {role: cam.read().image for role, cam in cameras.items()}
+            frames = {role: cam.read() for role, cam in cameras.items()}
             state = backend.state()
             pose = np.concatenate([state.pos, rotation.matrix_to_rot6d(state.rot)])
             if prev is not None:
                 p_frames, p_state, p_grip = prev
                 buf.add(p_frames, p_state, np.concatenate([pose, [p_grip]]), cameras)
             grip = keys.command
-            backend.gripper(grip)
+            if grip != sent:  # on change only: a gripper command is a slow round trip
+                backend.gripper(grip)
+                sent = grip
             prev = (frames, state, grip)
             k += 1
             time.sleep(max(0.0, t0 + k * dt - time.monotonic()))

@@ -12,8 +12,9 @@ import numpy as np
 
 from .. import rotation
 from ..policy import Observation
-from .backend import ArmBackend, ArmState, Camera
+from .backend import ArmBackend, ArmError, ArmState, Camera
 from .safety import SafetyLayer, Target
+from .sdk import controller_text
 from .streamer import ServoStreamer
 
 
@@ -38,25 +39,44 @@ class XArmRobot:
         self.last_target: Target | None = None
         self.last_reasons: list[str] = []
         self._frame_id = 0
+        self._start_error = 0
 
     def start(self) -> Target:
         """Take the measured pose as the starting point of the safety layer and the
-        streamer (the first step is bounded from where the arm really is)."""
+        streamer (the first step is bounded from where the arm really is). Refuses
+        (``SafetyError``) when the arm is outside the workspace box."""
         state = self.backend.state()
         pose = Target(np.asarray(state.pos, dtype=np.float64), np.asarray(state.rot, dtype=np.float64), -1.0)
         self.safety.reset(pose)
         self.streamer.start(pose)
         self.last_state = state
+        # an error pending at start was reported then (and a real run refuses to enable
+        # with one); what stops the loop is an error that appears while it runs
+        self._start_error = state.error_code
         return pose
 
     def observe(self) -> Observation:
-        frames = {role: cam.read() for role, cam in self.cameras.items()}
-        state = self.backend.state()
+        snapshot = getattr(self.backend, "snapshot", None)
+        if snapshot is not None:  # the simulator: frames and state of one step
+            frames, state = snapshot(tuple(self.cameras))
+        else:
+            frames = {role: cam.read() for role, cam in self.cameras.items()}
+            state = self.backend.state()
+        self._check_codes(state)
         self.last_state, self.last_frames = state, frames
         self._frame_id += 1
         stamp = min([f.timestamp for f in frames.values()] + [state.timestamp])
         return Observation(images={role: f.image for role, f in frames.items()}, state=state_dict(state),
                            timestamp=stamp, frame_id=self._frame_id)
+
+    def _check_codes(self, state: ArmState) -> None:
+        """A controller error that appears while running stops the loop; a new warning is logged."""
+        if state.error_code and state.error_code != self._start_error:
+            raise ArmError(f"the controller reports error C{state.error_code} "
+                           f"({controller_text('error', state.error_code)}) while running")
+        prev = 0 if self.last_state is None else self.last_state.warn_code
+        if state.warn_code and state.warn_code != prev:
+            self.streamer.log(f"controller warning W{state.warn_code}: {controller_text('warn', state.warn_code)}")
 
     def apply(self, action: np.ndarray) -> None:
         target, reasons = self.safety.filter(action)

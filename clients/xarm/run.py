@@ -45,22 +45,31 @@ class Interrupted(Exception):
     pass
 
 
+_GUARD = {"active": False, "fired": False}
+
+
 @contextmanager
 def stop_on_signals() -> Iterator[None]:
-    """Ctrl-C and SIGTERM raise :class:`Interrupted` in the control loop (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
+    """While active (main thread only), the first Ctrl-C or SIGTERM raises
+    :class:`Interrupted`; later ones are ignored, so a second Ctrl-C cannot cut
+    short the stop the first one started. Nested uses share the outermost."""
+    if threading.current_thread() is not threading.main_thread() or _GUARD["active"]:
         yield
         return
 
     def handler(signum, frame):
-        raise Interrupted(signal.Signals(signum).name)
+        if not _GUARD["fired"]:
+            _GUARD["fired"] = True
+            raise Interrupted(signal.Signals(signum).name)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    _GUARD.update(active=True, fired=False)
     try:
         yield
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        _GUARD.update(active=False, fired=False)
 
 
 def run_policy(policy: Policy, robot: XArmRobot, config: ExecutorConfig, *, duration_s: float | None = None,
@@ -71,8 +80,8 @@ def run_policy(policy: Policy, robot: XArmRobot, config: ExecutorConfig, *, dura
     reason, completed = "", False
     last_chunk_t: float | None = None
     ex = ChunkExecutor(policy, config)
-    try:
-        with stop_on_signals():
+    with stop_on_signals():  # also over the stop in `finally`
+        try:
             ex.reset()
             robot.start()
             seen = 0
@@ -93,19 +102,22 @@ def run_policy(policy: Policy, robot: XArmRobot, config: ExecutorConfig, *, dura
                     streamer.chunk_arrived()
                 if on_tick is not None:
                     on_tick(ex)
-    except Interrupted as exc:
-        reason = f"interrupted ({exc})"
-    except PolicyUnavailable as exc:
-        reason = f"policy unavailable: {exc}"
-    except ExecutorStopped as exc:
-        reason = f"executor stopped: {exc}"
-    finally:
-        # Whatever ended the loop (an exception too), the arm stops before anything else.
-        streamer.stop(reason or "the control loop ended with an error")
-        ex.close()
+        except Interrupted as exc:
+            reason = f"interrupted ({exc})"
+        except PolicyUnavailable as exc:
+            reason = f"policy unavailable: {exc}"
+        except ExecutorStopped as exc:
+            reason = f"executor stopped: {exc}"
+        except Exception as exc:  # a refused action, an arm or camera error: reported, not a traceback
+            reason = f"error: {type(exc).__name__}: {exc}"
+        finally:
+            # Whatever ended the loop, the arm stops before anything else.
+            streamer.stop(reason or "the control loop ended")
+            ex.close()
     after = None
     if streamer.stopped_at is not None and last_chunk_t is not None and not completed:
         after = streamer.stopped_at - last_chunk_t
-    return RunResult(reason=reason, completed=completed, ticks=ex.stats.ticks, seconds=time.monotonic() - t0,
-                     executor=ex.stats, safety=robot.safety.stats.summary(), streamer=streamer.stats.summary(),
+    return RunResult(reason=streamer.stopped if streamer.stopped and not reason else reason, completed=completed,
+                     ticks=ex.stats.ticks, seconds=time.monotonic() - t0, executor=ex.stats,
+                     safety=robot.safety.stats.summary(), streamer=streamer.stats.summary(),
                      stop_after_last_chunk_s=after)

@@ -136,6 +136,14 @@ class SafetyLayer:
         self._hi = np.array(self.limits.workspace_max)
 
     def reset(self, pose: Target) -> None:
+        """Start from the arm's measured pose, which must be inside the workspace box:
+        a target clipped into the box from outside would jump to its face."""
+        outside = (pose.pos < self._lo) | (pose.pos > self._hi)
+        if np.any(outside):
+            axes = ", ".join(f"{'xyz'[i]} = {pose.pos[i]:.3f} m not in [{self._lo[i]:.3f}, {self._hi[i]:.3f}]"
+                             for i in np.flatnonzero(outside))
+            raise SafetyError(f"the arm starts outside the workspace box ({axes}); move it inside (by hand or "
+                              "with the controller's own tools) or set workspace_min/workspace_max for this cell")
         self.last = pose.copy()
 
     def filter(self, action) -> tuple[Target, list[str]]:
@@ -170,7 +178,11 @@ class SafetyLayer:
 
 class RateLimiter:
     """Per servo tick: moves the commanded pose toward the desired one within the
-    speed, acceleration and angular-speed limits (see the module docstring)."""
+    speed, acceleration and angular-speed limits (see the module docstring), and
+    never outside the workspace box: the velocity toward each face of the box is
+    capped so the arm can still brake before it (a target that slides along a wall
+    cannot carry the command through it), and the command itself is clipped into
+    the box as a last line."""
 
     def __init__(self, limits: SafetyLimits, dt: float):
         self.limits = limits
@@ -179,24 +191,35 @@ class RateLimiter:
         self.rot: np.ndarray | None = None
         self.vel = np.zeros(3)
         self.limited = Counter()
+        self._lo = np.array(limits.workspace_min)
+        self._hi = np.array(limits.workspace_max)
 
     def reset(self, pos: np.ndarray, rot: np.ndarray) -> None:
-        self.pos, self.rot = np.asarray(pos, dtype=np.float64).copy(), np.asarray(rot, dtype=np.float64).copy()
+        pos = np.asarray(pos, dtype=np.float64)
+        if np.any(pos < self._lo) or np.any(pos > self._hi):  # clipping would make the first command jump
+            raise SafetyError(f"the servo stream would start outside the workspace box, at {pos.round(4).tolist()}")
+        self.pos, self.rot = pos.copy(), np.asarray(rot, dtype=np.float64).copy()
         self.vel = np.zeros(3)
 
-    def step(self, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _stopping_speed(self, dist):
+        """The largest speed from which the acceleration limit still stops within
+        ``dist`` (one tick at that speed, then braking: v dt + v^2 / 2a <= dist)."""
+        a, dt = self.limits.max_accel, self.dt
+        return a * (np.sqrt(dt * dt + 2.0 * np.maximum(dist, 0.0) / a) - dt)
+
+    def step(self, pos: np.ndarray, rot: np.ndarray, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The next command toward (pos, rot). ``dt``: the time since the previous
+        command, at most the servo period (a late tick must not move further)."""
         if self.pos is None:
             self.reset(pos, rot)
             return self.pos.copy(), self.rot.copy()
-        lim, dt = self.limits, self.dt
+        lim = self.limits
+        dt = self.dt if dt is None else min(self.dt, max(1e-6, float(dt)))
         gap = np.asarray(pos, dtype=np.float64) - self.pos
         dist = float(np.linalg.norm(gap))
         want_vel = gap / dt
-        # No faster than the speed from which the acceleration limit can still stop
-        # at the target (one tick at v, then braking: v dt + v^2 / 2a <= dist), so
-        # approaching it the arm slows down instead of overshooting.
-        a = lim.max_accel
-        cap = min(lim.max_speed, a * (math.sqrt(dt * dt + 2.0 * dist / a) - dt))
+        # approaching the target, slow down so that braking stops on it, not past it
+        cap = min(lim.max_speed, float(self._stopping_speed(dist)))
         if dist / dt > cap:
             want_vel = gap * (cap / dist)
             if cap == lim.max_speed:
@@ -206,8 +229,16 @@ class RateLimiter:
         if dv_n > lim.max_accel * dt:
             dv *= lim.max_accel * dt / dv_n
             self.limited["accel"] += 1
-        self.vel = self.vel + dv
-        self.pos = self.pos + self.vel * dt
+        vel = self.vel + dv
+        # toward each face of the box, no faster than what can still stop before it
+        up = self._stopping_speed(self._hi - self.pos)
+        down = self._stopping_speed(self.pos - self._lo)
+        bounded = np.clip(vel, -down, up)
+        if not np.array_equal(bounded, vel):
+            self.limited["workspace_brake"] += 1
+        new = np.clip(self.pos + bounded * dt, self._lo, self._hi)
+        self.vel = (new - self.pos) / dt
+        self.pos = new
         angle = float(rotation.rotation_angle(self.rot, rot))
         max_angle = lim.max_ang_speed * dt
         if angle > max_angle:

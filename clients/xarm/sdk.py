@@ -42,14 +42,16 @@ API_CODES: dict[int, str] = {
     -9: "emergency stop", 1: "the controller has an uncleared error", 2: "the controller has an uncleared warning",
     3: "reply timed out", 4: "bad reply length", 5: "bad reply sequence number", 6: "bad protocol flag",
     7: "reply does not match the command", 8: "send failed", 9: "not ready to move", 10: "invalid result",
-    11: "other error", 12: "parameter error", 51: "wrong mode",
+    11: "other error", 12: "parameter error", 21: "modbus baud rate not supported",
+    22: "end-effector modbus baud rate not correct", 23: "modbus reply length error", 51: "wrong mode",
+    102: "the gripper (end effector) has a fault", 103: "the gripper (end effector) is not enabled",
 }
 #: the arm's states (get_state)
 STATES = {1: "moving", 2: "sleeping (ready)", 3: "paused", 4: "stopped", 5: "changing mode"}
 SERVO_MODE, TEACH_MODE = 1, 2
 
 
-def _controller_text(kind: str, code: int) -> str:
+def controller_text(kind: str, code: int) -> str:
     """The SDK's own English title for a controller error or warning code."""
     try:
         from xarm.core.config import x_code
@@ -73,9 +75,13 @@ class XArmSdkBackend(ArmBackend):
     frame = "base"
     gripper_state = "opening fraction of the xArm Gripper, 0 closed .. 1 open"
 
+    #: the gripper's position is read over the tool's serial bus: at most this often
+    GRIPPER_READ_S = 0.2
+
     def __init__(self, ip: str, *, servo_rate_hz: float = 100.0, gripper_open: float = 850.0,
                  gripper_closed: float = 0.0, gripper_speed: float = 3000.0, use_gripper: bool = True,
-                 api_factory: Callable[[str], Any] = default_api_factory, ready_timeout_s: float = 3.0):
+                 clear_errors: bool = False, api_factory: Callable[[str], Any] | None = None,
+                 ready_timeout_s: float = 3.0):
         if not 50.0 <= servo_rate_hz <= 250.0:
             raise ValueError(f"servo_rate_hz must be within 50..250 Hz (the SDK expects about 100 Hz or more), "
                              f"got {servo_rate_hz}")
@@ -84,12 +90,14 @@ class XArmSdkBackend(ArmBackend):
         self.gripper_open, self.gripper_closed = float(gripper_open), float(gripper_closed)
         self.gripper_speed = float(gripper_speed)
         self.use_gripper = use_gripper
+        self.clear_errors = clear_errors
         self.api_factory = api_factory
         self.ready_timeout_s = ready_timeout_s
         self.api: Any = None
         self.version: str | None = None
         self._stop_lock = threading.Lock()
         self._gripper_pos = gripper_open
+        self._gripper_read_at = -1e9
         self.reported: list[str] = []  # every controller error/warning seen, as text
 
     # -- helpers -----------------------------------------------------------------------------
@@ -97,7 +105,7 @@ class XArmSdkBackend(ArmBackend):
         if code == 0:
             return
         msg = f"{what} failed with SDK code {code} ({API_CODES.get(code, 'unknown code')})"
-        if code in (1, 2):
+        if code in (1, 2, 9):
             msg += "; " + self._err_warn_text()
         raise ArmError(msg)
 
@@ -110,15 +118,15 @@ class XArmSdkBackend(ArmBackend):
             return f"reading the error/warning codes failed (SDK code {code})"
         parts = []
         if err:
-            parts.append(f"controller error C{err}: {_controller_text('error', err)}")
+            parts.append(f"controller error C{err}: {controller_text('error', err)}")
         if warn:
-            parts.append(f"controller warning W{warn}: {_controller_text('warn', warn)}")
+            parts.append(f"controller warning W{warn}: {controller_text('warn', warn)}")
         return "; ".join(parts) or "no controller error or warning is set"
 
     # -- ArmBackend --------------------------------------------------------------------------
     def connect(self) -> None:
         try:
-            self.api = self.api_factory(self.ip)
+            self.api = (self.api_factory or default_api_factory)(self.ip)
             self.api.connect()
         except ArmError:
             raise
@@ -139,9 +147,15 @@ class XArmSdkBackend(ArmBackend):
         self.state()  # fails here, not at the first servo tick, if the arm cannot be read
 
     def enable(self) -> None:
-        """Clear what can be cleared (reporting it first), enable motion and enter servo mode."""
+        """Enable motion and enter servo mode. A controller warning is reported and
+        cleared; a controller error (a collision, a joint limit, an emergency stop) is
+        cleared only with ``clear_errors`` (``--clear-errors``), after a person has
+        seen it: otherwise this refuses, naming the code."""
         code, (err, warn) = self.api.get_err_warn_code()
         self._check("get_err_warn_code", code)
+        if err and not self.clear_errors:
+            raise ArmError(f"the controller reports {self._err_warn_text()}. Find and remove the cause, then run "
+                           "again with --clear-errors to clear it.")
         if err or warn:
             self.reported.append("cleared at enable: " + self._err_warn_text())
             if err:
@@ -161,10 +175,21 @@ class XArmSdkBackend(ArmBackend):
                 raise ArmError(f"the arm did not become ready within {self.ready_timeout_s} s (state {state}: "
                                f"{STATES.get(state, '?')}); {self._err_warn_text()}")
             time.sleep(0.05)
+        self._wait_mode(SERVO_MODE)
         if self.use_gripper:
             self._check("set_gripper_mode(0)", self.api.set_gripper_mode(0))
             self._check("set_gripper_enable", self.api.set_gripper_enable(True))
             self._check("set_gripper_speed", self.api.set_gripper_speed(self.gripper_speed))
+
+    def _wait_mode(self, mode: int) -> None:
+        """set_mode can be refused silently (the SDK still answers 0 to servo commands
+        in the wrong mode): wait until the controller reports the mode asked for."""
+        deadline = time.monotonic() + self.ready_timeout_s
+        while getattr(self.api, "mode", mode) != mode:
+            if time.monotonic() > deadline:
+                raise ArmError(f"the arm did not enter mode {mode} within {self.ready_timeout_s} s (it reports "
+                               f"mode {getattr(self.api, 'mode', '?')}); {self._err_warn_text()}")
+            time.sleep(0.05)
 
     def state(self) -> ArmState:
         code, pose = self.api.get_position(is_radian=True)
@@ -174,10 +199,18 @@ class XArmSdkBackend(ArmBackend):
         pos = np.asarray(pose[:3], dtype=np.float64) / 1000.0
         rot = rotation.rpy_to_matrix(np.asarray(pose[3:6], dtype=np.float64))
         grip = self._gripper_pos
-        if self.use_gripper:
-            code, g = self.api.get_gripper_position()
+        now = time.monotonic()
+        if self.use_gripper and now - self._gripper_read_at >= self.GRIPPER_READ_S:
+            ret = self.api.get_gripper_position()
+            if not isinstance(ret, tuple):  # the SDK answers a bare code when the gripper has a fault
+                self._check("get_gripper_position", int(ret) or 11)
+            code, g = ret
             self._check("get_gripper_position", code)
-            grip = float(g)
+            if g is None:
+                raise ArmError("get_gripper_position returned no position (the gripper's error code could not "
+                               "be read); check the gripper's cable and its baud rate")
+            grip = self._gripper_pos = float(g)
+            self._gripper_read_at = now
         span = self.gripper_open - self.gripper_closed
         opening = float(np.clip((grip - self.gripper_closed) / span, 0.0, 1.0))
         return ArmState(pos=pos, rot=rot, gripper=opening, joint_pos=np.asarray(joints[0], dtype=np.float64),
@@ -195,12 +228,13 @@ class XArmSdkBackend(ArmBackend):
             return
         closed = (float(np.clip(command, -1.0, 1.0)) + 1.0) / 2.0  # 0 open .. 1 closed
         target = self.gripper_open + closed * (self.gripper_closed - self.gripper_open)
-        self._check("set_gripper_position", self.api.set_gripper_position(target, wait=False))
-        self._gripper_pos = target
+        # wait_motion=False: the SDK would otherwise first wait for the arm to stand still
+        self._check("set_gripper_position", self.api.set_gripper_position(target, wait=False, wait_motion=False))
 
     def stop(self) -> None:
-        # Never raises: it runs on the way out of every failure. If the controlled
-        # stop cannot be sent, fall back to the SDK's emergency stop.
+        # Never raises: it runs on the way out of every failure. If the stop state
+        # cannot be set, the SDK's emergency_stop retries it (for up to 3 s); neither
+        # replaces the control box's emergency stop button.
         with self._stop_lock:
             if self.api is None:
                 return
@@ -217,8 +251,10 @@ class XArmSdkBackend(ArmBackend):
     def teach(self, on: bool) -> None:
         """Manual (hand-guiding) mode 2 on, or back to servo mode 1."""
         self._check("motion_enable", self.api.motion_enable(enable=True))
-        self._check(f"set_mode({TEACH_MODE if on else SERVO_MODE})", self.api.set_mode(TEACH_MODE if on else SERVO_MODE))
+        mode = TEACH_MODE if on else SERVO_MODE
+        self._check(f"set_mode({mode})", self.api.set_mode(mode))
         self._check("set_state(0)", self.api.set_state(0))
+        self._wait_mode(mode)
 
     def close(self) -> None:
         if self.api is not None:

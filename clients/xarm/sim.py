@@ -92,13 +92,17 @@ class SimXArmBackend(ArmBackend):
             obs = self._obs
         if obs is None:
             raise ArmError("connect() first")
+        return self._state_of(obs, time.time())
+
+    @staticmethod
+    def _state_of(obs: dict, stamp: float) -> ArmState:
         parts = policy_state_dict(obs)
         return ArmState(pos=np.asarray(obs["robot0_eef_pos"], dtype=np.float64).copy(),
                         rot=rotation.quat_to_matrix(obs["robot0_eef_quat"]),
                         gripper=float(parts["gripper"][0]),
                         joint_pos=np.asarray(obs["robot0_joint_pos"]).copy(),
                         joint_vel=np.asarray(obs["robot0_joint_vel"]).copy(),
-                        timestamp=time.time())
+                        timestamp=stamp)
 
     def servo(self, pos: np.ndarray, rot: np.ndarray) -> None:
         with self._lock:
@@ -146,11 +150,18 @@ class SimXArmBackend(ArmBackend):
     def cameras(self) -> dict[str, "SimCamera"]:
         return {role: SimCamera(self, role) for role in CAMERAS}
 
-    def _frame(self, role: str) -> tuple[np.ndarray, int, tuple | None]:
+    def snapshot(self, roles) -> tuple[dict[str, CameraFrame], ArmState]:
+        """Every camera's frame and the arm state of one and the same simulation step."""
         with self._lock:
-            if self._obs is None:
-                raise ArmError("connect() first")
-            return self._obs[f"{role}_image"], self._frame_id, self._geometry.get(role)
+            obs, geometry, frame_id = self._obs, self._geometry, self._frame_id
+        # Stamped when read: between steps the simulated world does not move, so what
+        # is read is the world as it is now (also in a dry run, where nothing steps).
+        stamp = time.time()
+        if obs is None:
+            raise ArmError("connect() first")
+        frames = {r: CameraFrame(image=obs[f"{r}_image"], timestamp=stamp, frame_id=frame_id,
+                                 intrinsics=geometry[r][0], extrinsics=geometry[r][1]) for r in roles}
+        return frames, self._state_of(obs, stamp)
 
 
 class SimCamera:
@@ -160,16 +171,14 @@ class SimCamera:
         self.backend, self.role = backend, role
 
     def read(self) -> CameraFrame:
-        image, frame_id, _ = self.backend._frame(self.role)
-        return CameraFrame(image=image, timestamp=time.time(), frame_id=frame_id)
+        frames, _ = self.backend.snapshot((self.role,))
+        return frames[self.role]
 
     def intrinsics(self) -> np.ndarray | None:
-        geometry = self.backend._frame(self.role)[2]
-        return None if geometry is None else geometry[0]
+        return self.read().intrinsics
 
     def extrinsics(self, state: ArmState) -> np.ndarray | None:
-        geometry = self.backend._frame(self.role)[2]
-        return None if geometry is None else geometry[1]
+        return self.read().extrinsics
 
     def close(self) -> None:
         pass

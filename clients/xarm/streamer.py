@@ -15,9 +15,14 @@ backend's servo rate:
    ``chunk_deadline_s`` (the policy server is gone or stalled). Either stops the
    arm (:meth:`ArmBackend.stop`) and ends the thread; ``stopped`` says why.
 
-Gripper commands go out on change only (at most once per control tick): the
-arm's gripper takes position commands over the same link, and a command per servo
-tick would crowd it.
+Gripper commands go out on change only (at most once per control tick), from a
+thread of their own that always sends the latest command: on the arm a gripper
+command is a slow round trip over the tool's serial bus, and the servo stream must
+not wait for it.
+
+Stopping: :meth:`ServoStreamer.stop` first tells the servo and gripper threads to
+send nothing more (each checks right before every command), then stops the arm,
+then logs; a command already under way when ``stop`` is called is the last one.
 """
 
 from __future__ import annotations
@@ -72,8 +77,11 @@ class ServoStreamer:
         self._last_target_t: float | None = None
         self._last_chunk_t: float | None = None
         self._gripper_sent: float | None = None
+        self._gripper_want: float | None = None
+        self._gripper_event = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._gripper_thread: threading.Thread | None = None
         #: why the streamer stopped the arm (None while it runs)
         self.stopped: str | None = None
         self.stopped_at: float | None = None
@@ -84,7 +92,9 @@ class ServoStreamer:
         self.limiter.reset(pose.pos, pose.rot)
         self._gripper_sent = None
         self._thread = threading.Thread(target=self._run, name="xarm-servo", daemon=True)
+        self._gripper_thread = threading.Thread(target=self._run_gripper, name="xarm-gripper", daemon=True)
         self._thread.start()
+        self._gripper_thread.start()
 
     def set_target(self, target: Target) -> None:
         now = self.clock()
@@ -104,19 +114,23 @@ class ServoStreamer:
             self._last_chunk_t = self.clock()
 
     def stop(self, reason: str) -> None:
-        """Stop the arm (once) and end the thread; the first reason is kept."""
+        """Stop the arm (once) and end the threads; the first reason is kept."""
+        self._stop.set()  # first: no further command leaves the servo or gripper thread
+        self._gripper_event.set()
         with self._lock:
             first = self.stopped is None
             if first:
                 self.stopped, self.stopped_at = reason, self.clock()
         if first:
-            self.log(f"stopping the arm: {reason}")
             if not self.dry_run:
                 self.backend.stop()
-        self._stop.set()
-        t = self._thread
-        if t is not None and t is not threading.current_thread():
-            t.join(timeout=2.0)
+            try:
+                self.log(f"stopping the arm: {reason}")
+            except Exception:
+                pass
+        for t in (self._thread, self._gripper_thread):
+            if t is not None and t is not threading.current_thread():
+                t.join(timeout=2.0)
 
     @property
     def running(self) -> bool:
@@ -141,6 +155,7 @@ class ServoStreamer:
 
     def _run(self) -> None:
         next_t = self.clock()
+        last_sent: float | None = None
         try:
             while not self._stop.is_set():
                 now = self.clock()
@@ -151,37 +166,58 @@ class ServoStreamer:
                     self.stop(late)
                     return
                 if desired is not None:
-                    self._send(desired)
+                    # the limiter moves by the time since the last command, at most one
+                    # servo period: a late tick never sends a longer step
+                    self._send(desired, None if last_sent is None else now - last_sent)
+                    last_sent = now
                 next_t += self.servo_dt
                 wait = next_t - self.clock()
                 if wait > 0:
                     self._stop.wait(wait)
-                else:  # behind: skip the ticks whose time has passed rather than bunch them up
-                    missed = int(-wait // self.servo_dt)
-                    self.stats.late_ticks += missed
-                    next_t += missed * self.servo_dt
+                else:  # behind: start the schedule afresh rather than send commands back to back
+                    self.stats.late_ticks += 1 + int(-wait // self.servo_dt)
+                    next_t = self.clock()
         except Exception as exc:  # a failed command must stop the arm, not just end the thread
             self.stop(f"servo command failed: {type(exc).__name__}: {exc}")
 
-    def _send(self, desired: Target) -> None:
-        pos, rot = self.limiter.step(desired.pos, desired.rot)
+    def _send(self, desired: Target, elapsed: float | None) -> None:
+        pos, rot = self.limiter.step(desired.pos, desired.rot, elapsed)
         self.stats.limited = self.limiter.limited
-        self.stats.servo_ticks += 1
         grip = desired.gripper
-        send_grip = self._gripper_sent is None or abs(grip - self._gripper_sent) > GRIPPER_DEADBAND
+        if self._stop.is_set():
+            return
+        self.stats.servo_ticks += 1
         if self.dry_run:
-            rpy = rotation.matrix_to_rpy(rot)
             self.stats.commands.append(("servo", pos.copy(), rot.copy()))
-            if self.stats.servo_ticks % max(1, round(self.control_dt / self.servo_dt)) == 1:
+            per_tick = max(1, round(self.control_dt / self.servo_dt))
+            if (self.stats.servo_ticks - 1) % per_tick == 0:
+                rpy = rotation.matrix_to_rpy(rot)
                 self.log(f"dry run: servo #{self.stats.servo_ticks} pos {np.round(pos, 4).tolist()} m "
                          f"rpy {np.round(rpy, 3).tolist()} rad")
         else:
             self.backend.servo(pos, rot)
-        if send_grip:
+        if self._gripper_sent is None or abs(grip - self._gripper_sent) > GRIPPER_DEADBAND:
             self._gripper_sent = grip
-            self.stats.gripper_commands += 1
-            if self.dry_run:
-                self.stats.commands.append(("gripper", grip))
-                self.log(f"dry run: gripper {grip:+.3f}")
-            else:
-                self.backend.gripper(grip)
+            with self._lock:
+                self._gripper_want = grip
+            self._gripper_event.set()
+
+    def _run_gripper(self) -> None:
+        try:
+            while True:
+                self._gripper_event.wait()
+                if self._stop.is_set():
+                    return
+                with self._lock:
+                    grip, self._gripper_want = self._gripper_want, None
+                    self._gripper_event.clear()
+                if grip is None:
+                    continue
+                self.stats.gripper_commands += 1
+                if self.dry_run:
+                    self.stats.commands.append(("gripper", grip))
+                    self.log(f"dry run: gripper {grip:+.3f}")
+                else:
+                    self.backend.gripper(grip)
+        except Exception as exc:
+            self.stop(f"gripper command failed: {type(exc).__name__}: {exc}")
