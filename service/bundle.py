@@ -367,11 +367,6 @@ class Bundle:
     manifest_sha256: str
     encoder: Any  # onnxruntime.InferenceSession
     sampler: Any
-    #: the same graphs with the batch dimension fixed to 1 (``load_bundle(batch1=True)``):
-    #: onnxruntime then folds the shape arithmetic away, which a lone robot's call
-    #: (batch 1, the common case) does not have to pay for; None when not opened
-    encoder_b1: Any = None
-    sampler_b1: Any = None
 
     @property
     def version(self) -> str:
@@ -379,22 +374,14 @@ class Bundle:
         return self.manifest_sha256[:16]
 
 
-#: the symbolic batch dimension of every exported graph input (training/export.py)
-BATCH_DIM = "batch"
-
-
-def load_bundle(bundle_dir: str | os.PathLike, session_options=None, providers=None, batch1: bool = False) -> Bundle:
+def load_bundle(bundle_dir: str | os.PathLike, session_options=None, providers=None) -> Bundle:
     """Verify a bundle completely and open its graphs with onnxruntime.
 
     ``session_options`` is an ``onnxruntime.SessionOptions`` (or a callable returning
-    one, called once per session); ``providers`` defaults to the CPU provider. With
-    ``batch1``, each graph is also opened with its batch dimension fixed to 1
-    (``Bundle.encoder_b1`` / ``sampler_b1``): same weights, same results, fewer nodes.
+    one, called once per graph); ``providers`` defaults to the CPU provider.
     """
     import onnxruntime as ort
 
-    if batch1 and session_options is not None and not callable(session_options):
-        raise ValueError("batch1 needs session_options as a callable (one fresh SessionOptions per session)")
     bundle_dir = Path(bundle_dir).resolve()
     manifest, raw = read_manifest(bundle_dir)
     verify_files(bundle_dir, manifest)
@@ -410,14 +397,4 @@ def load_bundle(bundle_dir: str | os.PathLike, session_options=None, providers=N
             raise BundleError(f"{graph.file}: onnxruntime cannot load the graph: {exc}") from None
         verify_session_io(manifest, role, sess)
         sessions[role] = sess
-        batched = all(i.shape and i.shape[0] == BATCH_DIM for i in sess.get_inputs())
-        if batch1 and batched:
-            opts = session_options() if callable(session_options) else ort.SessionOptions()
-            opts.add_free_dimension_override_by_name(BATCH_DIM, 1)
-            try:
-                sessions[role + "_b1"] = ort.InferenceSession(str(bundle_dir / graph.file), sess_options=opts,
-                                                              providers=providers)
-            except Exception as exc:
-                raise BundleError(f"{graph.file}: onnxruntime cannot load the graph with batch 1: {exc}") from None
-    return Bundle(bundle_dir, manifest, hashlib.sha256(raw).hexdigest(), sessions["encoder"], sessions["sampler"],
-                  sessions.get("encoder_b1"), sessions.get("sampler_b1"))
+    return Bundle(bundle_dir, manifest, hashlib.sha256(raw).hexdigest(), sessions["encoder"], sessions["sampler"])

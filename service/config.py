@@ -92,9 +92,6 @@ class ServeSettings(BaseSettings):
                                                     "with the transports)")
     thread_pool: Literal["per-session", "global"] = Field("per-session", description="onnxruntime thread "
                                                           "pools: one per graph session, or one global pool")
-    batch1_sessions: bool = Field(True, description="Also open each graph with its batch fixed to 1 for lone "
-                                                    "requests (same results, less overhead, twice the weights' "
-                                                    "memory)")
     warmup_runs: int = Field(3, ge=0, le=1000, description="Warm-up runs per batch size before ready")
     seed: int | None = Field(None, description="Seed of the server's noise generator")
 

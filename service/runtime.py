@@ -181,7 +181,6 @@ class PolicyRuntime:
         seed: int | None = None,
         warmup_runs: int = 0,
         run_lock: Any = PROCESS_RUN_LOCK,
-        batch1_sessions: bool = True,
     ):
         self.thread_config = {"intra_op_threads": int(intra_op_threads), "inter_op_threads": int(inter_op_threads),
                               "allow_spinning": bool(allow_spinning), "thread_pool": thread_pool}
@@ -191,7 +190,6 @@ class PolicyRuntime:
             session_options=lambda: make_session_options(intra_op_threads, inter_op_threads, allow_spinning,
                                                          thread_pool),
             providers=list(providers) if providers else None,
-            batch1=batch1_sessions,
         )
         self.load_s = time.perf_counter() - t0
         m = self.bundle.manifest
@@ -270,7 +268,6 @@ class PolicyRuntime:
             "attention": bool(self._attention_outputs),
             "sim7": self._sim7,
             "threads": dict(self.thread_config),
-            "batch1_sessions": self.bundle.encoder_b1 is not None,
             "sessions": len(self._histories),
         }
 
@@ -417,10 +414,9 @@ class PolicyRuntime:
         if to_encode:
             feed = {f"image_{c}": np.stack([obs[k].images[c] for k in to_encode]) for c in self.cameras}
             feed["state"] = np.stack([obs[k].state for k in to_encode])
-            enc = self.bundle.encoder_b1 if len(to_encode) == 1 and self.bundle.encoder_b1 else self.bundle.encoder
             t0 = time.perf_counter()
             with self._run_lock:
-                outs = enc.run(self._enc_outputs, feed)
+                outs = self.bundle.encoder.run(self._enc_outputs, feed)
             enc_ms = (time.perf_counter() - t0) * 1e3
             feats, atts = outs[0], outs[1:]
             self.stats.encoder_calls += 1
@@ -452,10 +448,9 @@ class PolicyRuntime:
             else self._rng.standard_normal((self.horizon, self.action_dim), dtype=np.float32)
             for o in obs
         ])
-        smp = self.bundle.sampler_b1 if len(obs) == 1 and self.bundle.sampler_b1 else self.bundle.sampler
         t0 = time.perf_counter()
         with self._run_lock:
-            (actions,) = smp.run(["action"], {"features": features, "noise": noise})
+            (actions,) = self.bundle.sampler.run(["action"], {"features": features, "noise": noise})
         smp_ms = (time.perf_counter() - t0) * 1e3
         self.stats.sampler_calls += 1
         self.stats.sampler_items += len(obs)
@@ -519,13 +514,10 @@ class PolicyRuntime:
             feed["state"] = np.zeros((b, self.state_dim), np.float32)
             sfeed = {"features": np.zeros((b, self.n_obs_steps, f), np.float32),
                      "noise": rng.standard_normal((b, self.horizon, self.action_dim), dtype=np.float32)}
-            enc, smp = self.bundle.encoder, self.bundle.sampler
-            if b == 1 and self.bundle.encoder_b1 is not None:
-                enc, smp = self.bundle.encoder_b1, self.bundle.sampler_b1 or smp
             for _ in range(max(1, runs)):
                 with self._run_lock:
-                    enc.run(self._enc_outputs, feed)
-                    smp.run(["action"], sfeed)
+                    self.bundle.encoder.run(self._enc_outputs, feed)
+                    self.bundle.sampler.run(["action"], sfeed)
         self.warmed = True
         return time.perf_counter() - t0
 
@@ -533,5 +525,5 @@ class PolicyRuntime:
         with self._lock:
             self._closed = True
             self._histories.clear()
-            self.bundle.encoder = self.bundle.encoder_b1 = None
-            self.bundle.sampler = self.bundle.sampler_b1 = None
+            self.bundle.encoder = None
+            self.bundle.sampler = None

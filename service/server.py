@@ -166,7 +166,6 @@ class PolicyServer:
             path, intra_op_threads=s.intra_op_threads, inter_op_threads=s.inter_op_threads,
             allow_spinning=s.allow_spinning, thread_pool=s.thread_pool, max_sessions=s.max_sessions,
             session_ttl_s=s.session_ttl_s or None, max_batch=s.max_batch, seed=s.seed,
-            batch1_sessions=s.batch1_sessions,
         )
         if s.warmup_runs:
             rt.warmup(s.warmup_runs)
