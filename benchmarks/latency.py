@@ -9,10 +9,18 @@ two observation steps, DDIM with --steps steps:
   * for the record, the alternatives the bundle design was chosen over: encoding both
     frames every call, and a one-step denoiser graph driven by a numpy loop.
 Also the multiply-accumulates per chunk (torch's FLOP counter / 2) and the GFLOP/s
-achieved, to show the distance to the machine's limit.
+achieved, beside a single-core peak measured in the same run (a 1024^3 float32
+MatMul, and an int8 MatMulInteger, in onnxruntime with one thread), to show the
+distance to the machine's limit. ``--bundles`` adds rows for exported bundles (for
+example a DDIM-5 or int8-encoder variant, benchmarks/bundle_variants.py), timed the
+same way, each against the same torch baseline.
 
     .venv/bin/python benchmarks/latency.py                  # cpu preset, 300 calls
     .venv/bin/python benchmarks/latency.py --presets cpu paper --paper-calls 30
+    .venv/bin/python benchmarks/latency.py --bundles service/default_bundle runs/variants/int8_ddim5
+
+Targets (issue 14): cpu preset chunk p50 <= 12 ms at the server's default settings
+(moonshot 8 ms) and at least 3x torch eager at its best thread count.
 """
 
 from __future__ import annotations
@@ -77,6 +85,56 @@ def macs_per_chunk(policy: FocusPoolPolicy) -> tuple[float, float]:
     with torch.no_grad(), FlopCounterMode(display=False) as smp_counter:
         policy.sample_normalized(cond, torch.zeros(1, policy.cfg.horizon, policy.cfg.action_dim))
     return enc_counter.get_total_flops() / 2, smp_counter.get_total_flops() / 2
+
+
+def single_core_peak(seconds: float = 1.5) -> dict[str, float]:
+    """GFLOP/s (float32) and GOP/s (int8) of one onnxruntime thread on a large MatMul."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    n = 1024
+    out = {}
+    for kind in ("float32", "int8"):
+        if kind == "float32":
+            node = helper.make_node("MatMul", ["a", "b"], ["c"])
+            ins = [helper.make_tensor_value_info(x, TensorProto.FLOAT, [n, n]) for x in ("a", "b")]
+            outv = helper.make_tensor_value_info("c", TensorProto.FLOAT, [n, n])
+            feed = {"a": np.random.rand(n, n).astype(np.float32), "b": np.random.rand(n, n).astype(np.float32)}
+        else:
+            node = helper.make_node("MatMulInteger", ["a", "b"], ["c"])
+            ins = [helper.make_tensor_value_info("a", TensorProto.UINT8, [n, n]),
+                   helper.make_tensor_value_info("b", TensorProto.INT8, [n, n])]
+            outv = helper.make_tensor_value_info("c", TensorProto.INT32, [n, n])
+            feed = {"a": np.random.randint(0, 255, (n, n), dtype=np.uint8),
+                    "b": np.random.randint(-127, 127, (n, n), dtype=np.int8)}
+        model = helper.make_model(helper.make_graph([node], "peak", ins, [outv]),
+                                  opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 8
+        sess = ort.InferenceSession(model.SerializeToString(), make_session_options(1),
+                                    providers=["CPUExecutionProvider"])
+        for _ in range(3):
+            sess.run(None, feed)
+        runs, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            sess.run(None, feed)
+            runs += 1
+        out[kind] = 2 * n ** 3 * runs / (time.perf_counter() - t0) / 1e9
+    return out
+
+
+def bundle_macs(bundle: Path) -> tuple[float, str]:
+    """MACs per chunk of a bundle's architecture (one new frame + its sampling loop),
+    counted on an untrained torch twin built from its manifest's policy_config."""
+    import json
+
+    m = json.loads((bundle / "manifest.json").read_text())
+    cfg = PolicyConfig.model_validate(m["model"]["policy_config"])
+    head = cfg.head.model_copy(update={"sampler": m["sampler"]["kind"], "inference_steps": m["sampler"]["steps"]})
+    cfg = PolicyConfig.model_validate({**cfg.model_dump(), "head": head.model_dump()})
+    enc, smp = macs_per_chunk(FocusPoolPolicy(cfg).eval())
+    precision = (m.get("precision") or {}).get("encoder", "float32")
+    return enc + smp, f"{m['name']} ({m['sampler']['kind']}-{m['sampler']['steps']}, encoder {precision})"
 
 
 def bench_torch(policy: FocusPoolPolicy, calls: int, warmup: int) -> list[float]:
@@ -159,8 +217,15 @@ def main() -> int:
     ap.add_argument("--torch-threads", type=int, nargs="+", default=[1, 2],
                     help="torch thread counts to time; the fastest is the baseline for the speed-up")
     ap.add_argument("--no-alternatives", action="store_true", help="skip the design-alternative rows")
+    ap.add_argument("--bundles", type=Path, nargs="*", default=[],
+                    help="exported bundles to time as well, each against the cpu preset's torch baseline")
     args = ap.parse_args()
+    import os
+
+    load0 = os.getloadavg()
+    peak = single_core_peak()
     rows = []
+    bundle_rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for preset in args.presets:
             calls = args.paper_calls if preset == "paper" else args.calls
@@ -186,7 +251,20 @@ def main() -> int:
                 result["step_loop"] = percentiles(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
             runtime.close()
             rows.append(result)
+            if preset == "cpu":
+                for b in args.bundles:
+                    rt = PolicyRuntime(b, intra_op_threads=args.threads, allow_spinning=False)
+                    rt.warmup(3)
+                    bparts: dict[str, list[float]] = {}
+                    t_b = bench_runtime(rt, calls, args.warmup, parts=bparts)
+                    rt.close()
+                    macs, label = bundle_macs(b)
+                    bundle_rows.append({"label": label, "ort": percentiles(t_b), "macs": macs,
+                                        "torch": result["torch"], "parts": {k: percentiles(v) for k, v in bparts.items()}})
 
+    load1 = os.getloadavg()
+    print(f"\nsingle-core peak (onnxruntime, 1 thread, 1024^3 MatMul): float32 {peak['float32']:.1f} GFLOP/s, "
+          f"int8 {peak['int8']:.1f} GOP/s; load average {load0[0]:.2f} before, {load1[0]:.2f} after")
     print(f"\nbatch 1, 2 views x 2 observation steps, DDIM {args.steps} steps, onnxruntime {args.threads} thread(s); "
           f"torch row = its fastest of {args.torch_threads} threads")
     print(f"{'preset':<7} {'calls':>5} {'torch p50':>10} {'torch p99':>10} {'ort p50':>9} {'ort p99':>9} "
@@ -196,7 +274,8 @@ def main() -> int:
         op50, op99 = r["ort"]
         gflops = 2 * r["macs"] / (op50 / 1e3) / 1e9
         print(f"{r['preset']:<7} {r['calls']:>5} {tp50:>8.1f}ms {tp99:>8.1f}ms {op50:>7.1f}ms {op99:>7.1f}ms "
-              f"{tp50 / op50:>7.2f}x {r['macs'] / 1e9:>10.3f} {gflops:>11.1f}")
+              f"{tp50 / op50:>7.2f}x {r['macs'] / 1e9:>10.3f} {gflops:>11.1f}  "
+              f"({100 * gflops / peak['float32']:.0f}% of the float32 peak)")
         print(f"        onnxruntime parts: encode one frame p50 {r['parts']['encode_ms'][0]:.1f} ms, "
               f"sampling loop p50 {r['parts']['sample_ms'][0]:.1f} ms")
         print("        torch by threads: " + ", ".join(f"{n}: p50 {a:.1f} / p99 {b:.1f} ms" for n, (a, b) in r["torch_all"].items()))
@@ -208,12 +287,20 @@ def main() -> int:
         print(f"  {r['preset']}: sampling only: unrolled graph {r['parts']['sample_ms'][0]:.1f} / "
               f"{r['parts']['sample_ms'][1]:.1f} ms; numpy loop over a 1-step graph "
               f"{r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
-    for r in rows:
-        if r["preset"] == "cpu":
+    if bundle_rows:
+        print("\nexported bundles, timed the same way (runtime defaults), against the cpu preset's torch row:")
+        for r in bundle_rows:
+            op50, op99 = r["ort"]
+            gflops = 2 * r["macs"] / (op50 / 1e3) / 1e9
+            print(f"  {r['label']}: p50 {op50:.1f} ms, p99 {op99:.1f} ms (encode {r['parts']['encode_ms'][0]:.1f}, "
+                  f"sample {r['parts']['sample_ms'][0]:.1f}), {r['torch'][0] / op50:.2f}x torch, "
+                  f"{r['macs'] / 1e9:.3f} GMAC, {gflops:.1f} GFLOP/s")
+    for r in rows + [dict(b, preset=b["label"]) for b in bundle_rows]:
+        if r["preset"] == "cpu" or r in bundle_rows or "label" in r:
             p50 = r["ort"][0]
-            ok = p50 <= 25 and r["torch"][0] / p50 >= 2
-            print(f"\ncpu preset target (ort p50 <= 25 ms and >= 2x torch): {'MET' if ok else 'NOT MET'} "
-                  f"({p50:.1f} ms, {r['torch'][0] / p50:.2f}x)")
+            ok = p50 <= 12 and r["torch"][0] / p50 >= 3
+            print(f"target (chunk p50 <= 12 ms and >= 3x torch eager) for {r['preset']}: {'MET' if ok else 'NOT MET'} "
+                  f"({p50:.1f} ms, {r['torch'][0] / p50:.2f}x); moonshot 8 ms: {'MET' if p50 <= 8 else 'NOT MET'}")
     return 0
 
 

@@ -73,15 +73,21 @@ def robot_process(i: int, address: str, mode: str, rate: float, low_water: int, 
     robot = SyntheticRobot(i)
     try:
         if mode == "per_tick":  # the baseline: a chunk every tick, waited for
-            rtt, ticks, late = [], 0, 0
+            rtt, ticks, late, failed = [], 0, 0, 0
             dt = 1.0 / rate
             while time.time() < start_at:
-                policy.act(robot.observe())
+                try:
+                    policy.act(robot.observe())
+                except Exception:
+                    time.sleep(dt)
             t_next, end = time.monotonic(), time.monotonic() + duration
             while time.monotonic() < end:
                 t0 = time.perf_counter()
-                policy.act(robot.observe())
-                rtt.append((time.perf_counter() - t0) * 1e3)
+                try:
+                    policy.act(robot.observe())
+                    rtt.append((time.perf_counter() - t0) * 1e3)
+                except Exception:  # a timeout or an overloaded server
+                    failed += 1
                 ticks += 1
                 t_next += dt
                 wait = t_next - time.monotonic()
@@ -89,21 +95,34 @@ def robot_process(i: int, address: str, mode: str, rate: float, low_water: int, 
                     time.sleep(wait)
                 else:
                     late += 1
-            out.put({"i": i, "rtt": rtt, "ticks": ticks, "underruns": late, "seconds": duration, "failures": 0})
+            out.put({"i": i, "rtt": rtt, "ticks": ticks, "underruns": late, "seconds": duration, "failures": failed,
+                     "stops": 0})
             return
+        from clients.executor import ExecutorStats, ExecutorStopped
+        from clients.policy import PolicyUnavailable
+
         ex = ChunkExecutor(policy, ExecutorConfig(rate_hz=rate, low_water=low_water, clock="wall"))
         ex.reset()
         while time.time() < start_at:  # warm up; the measured window starts for everyone at once
-            ex.step(robot)
-        base = ex.stats.summary()
-        n_rtt = len(ex.stats.round_trip_ms)
+            try:
+                ex.step(robot)
+            except (ExecutorStopped, PolicyUnavailable):  # robots still starting up crowd the CPU
+                ex.reset()
+        ex.reset()  # the measured window: fresh stats, first chunk waited for as on a real start
+        total, stops, rtt = ExecutorStats(), 0, []
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration:
-            ex.step(robot)
-        s = ex.stats
-        out.put({"i": i, "rtt": s.round_trip_ms[n_rtt:], "ticks": s.ticks - base["ticks"],
-                 "underruns": s.underruns - base["underruns"], "seconds": time.monotonic() - t0,
-                 "failures": s.failures - base["failures"], "overruns": s.overrun_ticks - base["overrun_ticks"]})
+            try:
+                ex.step(robot)
+            except (ExecutorStopped, PolicyUnavailable):  # a real robot would have stopped here
+                stops += 1
+                rtt += ex.stats.round_trip_ms[1:]
+                total.merge(ex.stats)
+                ex.reset()
+        rtt += ex.stats.round_trip_ms[1:]  # the first chunk of a start is waited for: not a running round trip
+        total.merge(ex.stats)
+        out.put({"i": i, "rtt": rtt, "ticks": total.ticks, "underruns": total.underruns, "stops": stops,
+                 "seconds": time.monotonic() - t0, "failures": total.failures, "overruns": total.overrun_ticks})
         ex.close()
     finally:
         policy.close()
@@ -124,9 +143,10 @@ def run_count(address: str, n: int, mode: str, args) -> dict:
     ticks = sum(r["ticks"] for r in rows)
     seconds = float(np.mean([r["seconds"] for r in rows]))
     res = {"robots": n, "mode": mode, "underruns": sum(r["underruns"] for r in rows),
+           "stops": sum(r.get("stops", 0) for r in rows),
            "failures": sum(r["failures"] for r in rows), "chunks": len(rtt), "rtt_ms": percentiles(rtt),
            "tick_hz_per_robot": ticks / n / seconds}
-    res["holds"] = res["underruns"] == 0 and res["failures"] == 0 and bool(rtt) and \
+    res["holds"] = res["underruns"] == 0 and res["stops"] == 0 and res["failures"] == 0 and bool(rtt) and \
         res["rtt_ms"]["p99"] <= P99_LIMIT_MS
     return res
 
@@ -142,6 +162,7 @@ def main() -> int:
     ap.add_argument("--transport", choices=["zenoh", "http"], default="zenoh")
     ap.add_argument("--baseline-count", type=int, default=8, help="robots in the per-tick baseline row (0: skip)")
     ap.add_argument("--server-arg", action="append", default=[], help="extra focuspool-serve argument (repeatable)")
+    ap.add_argument("--json", type=Path, help="write the rows here")
     args = ap.parse_args()
     load0 = os.getloadavg()
     server = ServerProcess(args.bundle, token=TOKEN, extra=args.server_arg)
@@ -168,6 +189,10 @@ def main() -> int:
     if base:
         print("  * baseline: the same robots requesting a chunk every tick and waiting for it "
               "(underruns = ticks missed)")
+    if args.json:
+        import json
+
+        args.json.write_text(json.dumps({"load_average": [load0, load1], "rows": rows, "baseline": base}, indent=2))
     held = [r["robots"] for r in rows if r["holds"]]
     best = max(held) if held else 0
     eight = next((r for r in rows if r["robots"] == 8), None)

@@ -10,7 +10,7 @@ a GIL). Per request:
     wire     = round trip - timing.server_ms      (what is outside the server's clock:
                                                    client encode/decode, transport, body read)
 
-Targets (issue 6): p50 overhead <= 1 ms over Zenoh (query/reply), <= 3 ms over HTTP.
+Targets (issue 14): p50 overhead <= 1 ms over Zenoh (query/reply), <= 2 ms over HTTP.
 Exit status 0 when both are met.
 """
 
@@ -32,7 +32,7 @@ from clients import protocol as P  # noqa: E402
 from clients.http_client import HttpPolicyClient  # noqa: E402
 from clients.zenoh_client import ZenohPolicyClient  # noqa: E402
 
-TARGETS_MS = {"zenoh": 1.0, "http": 3.0}
+TARGETS_MS = {"zenoh": 1.0, "http": 2.0}  # issue 14 (issue 6 had 3 ms over HTTP)
 
 
 def measure(client, n: int, warmup: int, rng) -> dict:

@@ -151,3 +151,33 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     with h5py.File(other, "w") as f:
         f.create_group("data/demo_0")
     assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 1  # wrong data
+
+
+def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path):
+    from training.data.synthetic import write_synthetic_file
+    from training.quantize import calibration_feeds
+
+    data = tmp_path / "syn.hdf5"
+    write_synthetic_file(str(data), n_demos=4, length=30)
+    policy = make_policy("focuspool", "l2", "diffusion")
+    feeds = calibration_feeds(data, policy.cfg.encoder.cameras, tuple(policy.cfg.encoder.image_hw), frames=24)
+    assert len(feeds) == 24 and feeds[0]["image_agentview"].shape == (1, 3, 76, 76)
+    fp32 = export_bundle(policy, tmp_path / "fp32", name="fp32", trained=False)
+    q8 = export_bundle(policy, tmp_path / "q8", name="q8", trained=False, int8_calibration=feeds)
+    m = json.loads((q8 / "manifest.json").read_text())
+    assert m["precision"]["encoder"] == "int8" and m["precision"]["sampler"] == "float32"
+    assert "encoder.onnx.data" not in m["files"]  # one file: the int8 weights inside
+    import onnx
+
+    ops = {n.op_type for n in onnx.load(str(q8 / "encoder.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert m["precision"]["features_vs_float32"]["max_rel_max"] < 0.05
+    assert json.loads((fp32 / "manifest.json").read_text())["precision"] == {"encoder": "float32", "sampler": "float32"}
+    # both serve; the int8 bundle's chunk stays near the float32 one's for the same frames and noise
+    a, b = PolicyRuntime(fp32), PolicyRuntime(q8)
+    noise = np.random.default_rng(3).standard_normal((16, 10)).astype(np.float32)
+    for i, (imgs, state) in enumerate(frames(3)):
+        ra = a.act("s", imgs, state, noise=noise, frame_id=i)
+        rb = b.act("s", imgs, state, noise=noise, frame_id=i)
+    assert not np.array_equal(ra.action, rb.action)
+    assert np.abs(ra.action - rb.action).max() < 0.1

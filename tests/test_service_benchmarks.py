@@ -45,3 +45,16 @@ def test_sim_client_benchmark_runs(tmp_path):
         ex = s["executor"]
         assert s["failed_episodes"] == 0 and ex["chunks"] >= 2 and ex["round_trip_ms"]["p50"] > 0, name
     assert "underruns/min" in proc.stdout
+
+
+def test_robots_benchmark_runs(tmp_path):
+    out = tmp_path / "robots.json"
+    proc = subprocess.run([sys.executable, "benchmarks/robots.py", "--counts", "1", "2", "--duration", "3",
+                           "--warmup", "3", "--baseline-count", "1", "--json", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode in (0, 1), proc.stderr[-2000:]  # 1: no 8-robot row here, so never
+    res = json.loads(out.read_text())
+    assert [r["robots"] for r in res["rows"]] == [1, 2] and res["baseline"]["mode"] == "per_tick"
+    for r in res["rows"]:
+        assert r["chunks"] >= 2 * r["robots"] and r["rtt_ms"]["p50"] > 0 and r["tick_hz_per_robot"] > 5
+    assert "largest robot count that holds" in proc.stdout

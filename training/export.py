@@ -95,9 +95,13 @@ def export_bundle(
     image_hw: tuple[int, int] = (84, 84),
     provenance: dict[str, Any] | None = None,
     normalizer_stats: dict[str, Any] | None = None,
+    int8_calibration: list[dict[str, np.ndarray]] | None = None,
 ) -> Path:
     """Writes the bundle under a temporary name, checks onnxruntime against torch on a
-    random frame, then renames it into place."""
+    random frame, then renames it into place. With ``int8_calibration`` (encoder
+    inputs, ``training.quantize.calibration_feeds``) the encoder is then quantized to
+    int8 (``training.quantize``), and its difference from torch on the calibration
+    frames is recorded in the manifest instead of being held to float tolerance."""
     if policy.cfg.head.sampler == "ddpm":
         # The unrolled sampler graph takes all its noise up front; DDPM draws fresh noise
         # at every step. The same weights serve with DDIM.
@@ -126,6 +130,15 @@ def export_bundle(
     _export(sampler, (feats, noise), tmp / "sampler.onnx", ["features", "noise"], ["action"])
 
     parity = _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise)
+    precision: dict[str, Any] = {"encoder": "float32", "sampler": "float32"}
+    if int8_calibration:
+        from .quantize import quantize_encoder
+
+        precision = quantize_encoder(tmp / "encoder.onnx", tmp / "encoder.int8.onnx", int8_calibration)
+        (tmp / "encoder.onnx.data").unlink()
+        (tmp / "encoder.int8.onnx").replace(tmp / "encoder.onnx")
+        precision["features_vs_float32"] = _int8_difference(tmp / "encoder.onnx", encoder, enc_inputs,
+                                                            int8_calibration[:32])
     files = sorted(p.name for p in tmp.iterdir())
     graphs = {}
     for key in ("encoder", "sampler"):
@@ -145,6 +158,7 @@ def export_bundle(
         "n_action_steps": cfg.n_action_steps,
         "action": {"dim": cfg.action_dim, "layout": ACTION_LAYOUT, "frame": "world", "gripper": "-1 open, +1 closed"},
         "sampler": {"kind": cfg.head.sampler, "steps": cfg.head.inference_steps},
+        "precision": precision,
         "model": {
             "pooling": cfg.encoder.pooling.method,
             "stage": cfg.encoder.stage,
@@ -193,6 +207,22 @@ def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, 
     if worst > 1e-3:
         raise RuntimeError(f"exported graphs disagree with torch by {worst:.2e}; refusing to write the bundle")
     return worst
+
+
+def _int8_difference(path: Path, encoder: nn.Module, inputs: list[str], feeds: list[dict]) -> dict[str, float]:
+    """How far the int8 encoder's features are from torch's float32 ones."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    rel = []
+    for feed in feeds:
+        got = sess.run(["features"], feed)[0]
+        with torch.no_grad():
+            want = encoder(*[torch.from_numpy(feed[n]) for n in inputs])[0].numpy()
+        rel.append(float(np.abs(got - want).max() / max(float(np.abs(want).max()), 1e-12)))
+    return {"frames": len(feeds), "max_rel_p50": float(np.median(rel)), "max_rel_max": float(max(rel))}
 
 
 def annotate_bundle(bundle: str | Path, closed_loop: dict[str, Any]) -> Path:
@@ -266,6 +296,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--evaluation", help="closed-loop results to record in the manifest: a focuspool-sim or "
                         "focuspool-eval summary.json, or the parity.json of python -m training.parity")
     parser.add_argument("--training-commit", help="the source commit the checkpoint was trained with")
+    parser.add_argument("--int8-encoder", action="store_true",
+                        help="quantize the encoder to int8 (static, QDQ), calibrated on frames of --data; check the "
+                        "result closed-loop before serving it (benchmarks/bundle_variants.py)")
+    parser.add_argument("--calibration-frames", type=int, default=200, help="frames for --int8-encoder (200)")
     args = parser.parse_args(argv)
     if args.annotate:
         try:
@@ -288,6 +322,14 @@ def main(argv: list[str] | None = None) -> int:
         else:
             policy, meta = load_policy(args.ckpt)
         policy.use_sampler(args.sampler, args.steps)
+        calibration = None
+        if args.int8_encoder:
+            if not args.data:
+                raise ValueError("--int8-encoder needs --data, the demonstrations to calibrate on")
+            from .quantize import calibration_feeds
+
+            calibration = calibration_feeds(args.data, policy.cfg.encoder.cameras, tuple(policy.cfg.encoder.image_hw),
+                                            frames=args.calibration_frames)
         out = export_bundle(
             policy,
             args.out,
@@ -305,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                 "closed_loop": _evaluation_record(args.evaluation) if args.evaluation else None,
             },
             normalizer_stats=meta.get("normalizer_stats"),
+            int8_calibration=calibration,
         )
     except Exception as exc:  # the CLI reports one clear line instead of a traceback
         print(f"focuspool-export: error: {exc}", file=sys.stderr)
