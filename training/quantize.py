@@ -55,7 +55,8 @@ def calibration_feeds(data: str | Path, cameras: Sequence[str], crop_hw: tuple[i
     return feeds
 
 
-def quantize_encoder(src: Path, dst: Path, feeds: Iterable[dict[str, np.ndarray]]) -> dict:
+def quantize_encoder(src: Path, dst: Path, feeds: Iterable[dict[str, np.ndarray]],
+                     ops: Sequence[str] = QUANTIZED_OPS) -> dict:
     """Write the int8 (QDQ) form of the encoder graph ``src`` to ``dst`` (one file,
     no external data). Returns what was done, for the manifest."""
     import onnx
@@ -79,6 +80,6 @@ def quantize_encoder(src: Path, dst: Path, feeds: Iterable[dict[str, np.ndarray]
         quant_pre_process(str(whole), str(pre), skip_symbolic_shape=True)
         quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=list(QUANTIZED_OPS), calibrate_method=CalibrationMethod.MinMax)
-    return {"encoder": "int8", "format": "QDQ", "ops": list(QUANTIZED_OPS), "weights": "int8 per channel",
+                        op_types_to_quantize=list(ops), calibrate_method=CalibrationMethod.MinMax)
+    return {"encoder": "int8", "format": "QDQ", "ops": list(ops), "weights": "int8 per channel",
             "activations": "uint8 per tensor, MinMax", "calibration_frames": len(feeds), "sampler": "float32"}
