@@ -23,6 +23,9 @@ CONF = Path(__file__).resolve().parents[1] / "docker" / "nginx.conf"
 TOKEN = "proxy-token"
 MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+# scripts/setup.sh installs nginx-light where it runs as root with apt; elsewhere these
+# tests cannot run and say so
+pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (apt-get install nginx-light)")
 
 
 def conf_seconds(name: str) -> float:
@@ -31,7 +34,6 @@ def conf_seconds(name: str) -> float:
 
 class Proxy:
     def __init__(self, tmp: Path, upstream_port: int, worker_connections: int | None = None):
-        assert NGINX, "nginx is not installed: apt-get install nginx-light (scripts/setup.sh does it as root)"
         self.port = free_port()
         text = CONF.read_text()
         swaps = {
