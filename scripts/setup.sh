@@ -18,8 +18,8 @@ if ! command -v nginx >/dev/null 2>&1 && [ -x /usr/sbin/nginx ]; then
 elif ! command -v nginx >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     # never fatal: without nginx only tests/test_service_proxy.py is skipped
-    apt-get install -y -qq nginx-light >/dev/null 2>&1 \
-      || { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq nginx-light >/dev/null 2>&1; } \
+    timeout 300 apt-get install -y -qq nginx-light >/dev/null 2>&1 \
+      || { timeout 300 apt-get update -qq >/dev/null 2>&1 && timeout 300 apt-get install -y -qq nginx-light >/dev/null 2>&1; } \
       || echo "note: could not install nginx-light; tests/test_service_proxy.py will be skipped" >&2
   else
     echo "note: nginx is not installed (apt-get install nginx-light); tests/test_service_proxy.py needs it" >&2
