@@ -181,3 +181,11 @@ def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path):
         rb = b.act("s", imgs, state, noise=noise, frame_id=i)
     assert not np.array_equal(ra.action, rb.action)
     assert np.abs(ra.action - rb.action).max() < 0.1
+
+
+def test_parity_samples_the_torch_policy_with_the_bundles_steps(tmp_path):
+    from training.parity import _bundle_steps
+
+    for sampler, want in (({"kind": "ddim", "steps": 5}, 5), ({"kind": "flow", "steps": 8}, None), ({}, None)):
+        (tmp_path / "manifest.json").write_text(json.dumps({"sampler": sampler}))
+        assert _bundle_steps(tmp_path) == want

@@ -80,7 +80,7 @@ class _Server:
                 self.proc.wait()
 
 
-def _torch_factory(ckpt: str, tag: str):
+def _torch_factory(ckpt: str, steps: int | None, tag: str):
     from .checkpoint import load_policy
     from .torch_policy import TorchPolicy
 
@@ -88,8 +88,14 @@ def _torch_factory(ckpt: str, tag: str):
 
     torch.set_num_threads(1)
     policy, _ = load_policy(ckpt)
-    policy.use_sampler("ddim", None)
+    policy.use_sampler("ddim", steps)  # the bundle's steps: like for like
     return TorchPolicy(policy)
+
+
+def _bundle_steps(bundle: Path) -> int | None:
+    """The DDIM steps unrolled in a bundle's sampler (the torch side samples with the same)."""
+    sampler = json.loads((bundle / "manifest.json").read_text()).get("sampler") or {}
+    return int(sampler["steps"]) if sampler.get("kind") == "ddim" and sampler.get("steps") else None
 
 
 def _bundle_factory(bundle: str, tag: str):
@@ -126,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     server = _Server(Path(a.bundle))
     ways = {
-        "torch": partial(_torch_factory, a.ckpt),
+        "torch": partial(_torch_factory, a.ckpt, _bundle_steps(Path(a.bundle))),
         "bundle": partial(_bundle_factory, a.bundle),
         "served": partial(_served_factory, server.endpoint),
     }
