@@ -120,11 +120,18 @@ def test_cli_reports_a_taken_port(tmp_path):
 
 
 def test_cli_without_bundle_explains_the_default(tmp_path):
-    if DEFAULT_BUNDLE_DIR.exists():
-        pytest.skip("a default bundle is shipped")
-    out = subprocess.run([*cli_command(), "--check"], capture_output=True, text=True, timeout=60, env=clean_env())
-    assert out.returncode == 1
-    assert "default_bundle" in out.stderr and "--bundle" in out.stderr
+    """An installation whose default bundle is missing (a slim build, a deleted
+    directory): the real CLI, with the default location pointed at a directory that
+    does not exist, says so and how to give one."""
+    missing = tmp_path / "default_bundle"
+    code = ("import sys, pathlib, service.config as c; c.DEFAULT_BUNDLE_DIR = pathlib.Path(sys.argv[1]); "
+            "import service.server as s; s.DEFAULT_BUNDLE_DIR = c.DEFAULT_BUNDLE_DIR; "
+            "from service.cli import main; sys.exit(main(['--check']))")
+    out = subprocess.run([sys.executable, "-c", code, str(missing)], capture_output=True, text=True, timeout=60,
+                         env=clean_env(), cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 1, out.stderr
+    assert "no --bundle given and the default bundle is absent" in out.stderr and str(missing) in out.stderr
+    assert "--bundle" in out.stderr
 
 
 def test_default_bundle_loads_when_shipped():
