@@ -295,12 +295,12 @@ def main() -> int:
             print(f"  {r['label']}: p50 {op50:.1f} ms, p99 {op99:.1f} ms (encode {r['parts']['encode_ms'][0]:.1f}, "
                   f"sample {r['parts']['sample_ms'][0]:.1f}), {r['torch'][0] / op50:.2f}x torch, "
                   f"{r['macs'] / 1e9:.3f} GMAC, {gflops:.1f} GFLOP/s")
-    for r in rows + [dict(b, preset=b["label"]) for b in bundle_rows]:
-        if r["preset"] == "cpu" or r in bundle_rows or "label" in r:
-            p50 = r["ort"][0]
-            ok = p50 <= 12 and r["torch"][0] / p50 >= 3
-            print(f"target (chunk p50 <= 12 ms and >= 3x torch eager) for {r['preset']}: {'MET' if ok else 'NOT MET'} "
-                  f"({p50:.1f} ms, {r['torch'][0] / p50:.2f}x); moonshot 8 ms: {'MET' if p50 <= 8 else 'NOT MET'}")
+    checked = [(r["preset"], r) for r in rows if r["preset"] == "cpu"] + [(b["label"], b) for b in bundle_rows]
+    for label, r in checked:
+        p50 = r["ort"][0]
+        ok = p50 <= 12 and r["torch"][0] / p50 >= 3
+        print(f"target (chunk p50 <= 12 ms and >= 3x torch eager) for {label}: {'MET' if ok else 'NOT MET'} "
+              f"({p50:.1f} ms, {r['torch'][0] / p50:.2f}x); moonshot 8 ms: {'MET' if p50 <= 8 else 'NOT MET'}")
     return 0
 
 

@@ -101,6 +101,16 @@ def make_session_options(intra_op_threads: int = 1, inter_op_threads: int = 1, a
     return so
 
 
+def crop_chw(image: np.ndarray, crop_hw: tuple[int, int]) -> np.ndarray:
+    """Training's preprocessing of one uint8 (H, W, 3) frame: the centre crop
+    (``clients.protocol.crop_origin``), in [0, 1], float32 (3, h, w)."""
+    ch, cw = crop_hw
+    top, left = crop_origin(image.shape[:2], crop_hw)
+    out = np.empty((3, ch, cw), np.float32)
+    np.divide(image[top:top + ch, left:left + cw].transpose(2, 0, 1), np.float32(255.0), out=out, dtype=np.float32)
+    return out
+
+
 # ---------------------------------------------------------------------------------------
 # data passed in and out
 # ---------------------------------------------------------------------------------------
@@ -290,11 +300,7 @@ class PolicyRuntime:
         if image.shape[:2] != (ih, iw):
             raise InvalidField(
                 f"camera {camera!r}: image must be {ih}x{iw} (H x W), got {image.shape[0]}x{image.shape[1]}", fld)
-        top, left = crop_origin((ih, iw), (ch, cw))
-        crop = image[top:top + ch, left:left + cw]
-        out = np.empty((3, ch, cw), np.float32)
-        np.divide(crop.transpose(2, 0, 1), np.float32(255.0), out=out, dtype=np.float32)
-        return out
+        return crop_chw(image, (ch, cw))
 
     def state_vector(self, state: Any) -> np.ndarray:
         """A flat (state_dim,) array, or a mapping key -> values in the manifest's order."""

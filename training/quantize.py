@@ -21,7 +21,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from clients.protocol import crop_origin
+from service.runtime import crop_chw
 
 #: which ops are quantized (see the module docstring)
 QUANTIZED_OPS = ("Conv",)
@@ -45,10 +45,7 @@ def calibration_feeds(data: str | Path, cameras: Sequence[str], crop_hw: tuple[i
             t = int(rng.integers(0, obs[f"{cameras[0]}_image"].shape[0]))
             feed = {}
             for cam in cameras:
-                img = obs[f"{cam}_image"][t]
-                top, left = crop_origin(img.shape[:2], crop_hw)
-                crop = img[top:top + crop_hw[0], left:left + crop_hw[1]]
-                feed[f"image_{cam}"] = (crop.transpose(2, 0, 1).astype(np.float32) / 255.0)[None]
+                feed[f"image_{cam}"] = crop_chw(obs[f"{cam}_image"][t], crop_hw)[None]  # as the server does
             feed["state"] = policy_state(obs["robot0_eef_pos"][t:t + 1], obs["robot0_eef_quat"][t:t + 1],
                                          obs["robot0_gripper_qpos"][t:t + 1])
             feeds.append(feed)

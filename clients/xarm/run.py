@@ -117,7 +117,7 @@ def run_policy(policy: Policy, robot: XArmRobot, config: ExecutorConfig, *, dura
     after = None
     if streamer.stopped_at is not None and last_chunk_t is not None and not completed:
         after = streamer.stopped_at - last_chunk_t
-    return RunResult(reason=streamer.stopped if streamer.stopped and not reason else reason, completed=completed,
+    return RunResult(reason=reason, completed=completed,
                      ticks=ex.stats.ticks, seconds=time.monotonic() - t0, executor=ex.stats,
                      safety=robot.safety.stats.summary(), streamer=streamer.stats.summary(),
                      stop_after_last_chunk_s=after)
