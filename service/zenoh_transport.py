@@ -144,8 +144,7 @@ class ZenohTransport:
             try:
                 resp = self.core.response(job, result)
                 # express: sent at once, not held for batching (the robot is waiting on it)
-                query.reply(key, P.encode_response(resp, "msgpack"), encoding=P.MSGPACK,
-                            priority=self._z.Priority.REAL_TIME, express=True)
+                query.reply(key, P.encode_response(resp, "msgpack"), encoding=P.MSGPACK, express=True)
             except Exception:
                 log.exception("zenoh reply failed")
             finally:
