@@ -1,23 +1,34 @@
-# docker compose -f docker/compose.yaml up -d
-#   FOCUSPOOL_TOKEN      required: the token every client sends (HTTP bearer / Zenoh attachment)
-#   FOCUSPOOL_BUNDLE_DIR bundle directory on the host (default ../bundles/default)
+# From a fresh clone:
+#   cd docker && FOCUSPOOL_TOKEN=$(openssl rand -hex 16) docker compose up policy-server
+# serves the default bundle inside the image (docker-compose 1.29 reads this file too).
+#   FOCUSPOOL_TOKEN        required: the token every robot sends (HTTP bearer / Zenoh attachment)
+#   FOCUSPOOL_ADMIN_TOKEN  optional: turns on POST /v1/admin/reload (must differ from the robot token);
+#                          unset, the admin API is off and only SIGHUP reloads
+# Your own bundle instead of the default: add the override file, which mounts it read-only:
+#   FOCUSPOOL_BUNDLE_DIR=/abs/path/to/bundle docker compose -f compose.yaml -f compose.bundle.yaml up policy-server
 # Hot reload after replacing the bundle on the host:
-#   docker compose -f docker/compose.yaml kill -s SIGHUP policy-server
-# HTTP robots on other machines go through the proxy (port 8080; docker/nginx.conf:
-# slow-client timeouts, a bound on connections); the server's own HTTP port is
-# published on the host's loopback only. Zenoh robots connect to port 7447.
-name: focuspool
+#   docker compose kill -s SIGHUP policy-server
+# Building without a container registry or package index (this project's CI):
+#   bash ../scripts/container_prereqs.sh, then FOCUSPOOL_BASE_IMAGE=focuspool/base:bookworm
+# HTTP robots on other machines go through the proxy (port 8080; nginx.conf: slow-client
+# timeouts, a bound on connections); the server's own HTTP port is published on the host's
+# loopback only. Zenoh robots connect to port 7447.
+# The project name (focuspool) is set in .env beside this file: compose v2's top-level
+# `name:` key is refused by docker-compose 1.29.
 
 services:
   policy-server:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      args:
+        BASE_IMAGE: ${FOCUSPOOL_BASE_IMAGE:-python:3.11-slim}
+        WHEELHOUSE: ${FOCUSPOOL_WHEELHOUSE:-docker/wheelhouse}
     image: focuspool/policy-server:0.1.0
     restart: unless-stopped
     environment:
       FOCUSPOOL_TOKEN: ${FOCUSPOOL_TOKEN:?set FOCUSPOOL_TOKEN to the token clients must send}
-      FOCUSPOOL_BUNDLE: /bundle
+      FOCUSPOOL_ADMIN_TOKEN:   # passed through from the shell when set, absent otherwise
       FOCUSPOOL_HTTP_HOST: 0.0.0.0
       FOCUSPOOL_HTTP_PORT: "8000"
       FOCUSPOOL_ZENOH_MODE: peer
@@ -29,13 +40,8 @@ services:
       FOCUSPOOL_MAX_BATCH: "8"
       FOCUSPOOL_INTRA_OP_THREADS: ${FOCUSPOOL_INTRA_OP_THREADS:-2}
     ports:
-      - "127.0.0.1:8000:8000/tcp"   # HTTP, this host only (others: the proxy)
-      - "7447:7447/tcp"   # Zenoh (robots connect to tcp/<host>:7447)
-    volumes:
-      - type: bind
-        source: ${FOCUSPOOL_BUNDLE_DIR:-../bundles/default}
-        target: /bundle
-        read_only: true
+      - "127.0.0.1:${FOCUSPOOL_HTTP_HOST_PORT:-8000}:8000/tcp"   # HTTP, this host only (others: the proxy)
+      - "${FOCUSPOOL_ZENOH_HOST_PORT:-7447}:7447/tcp"            # Zenoh (robots connect to tcp/<host>:7447)
     read_only: true
     tmpfs:
       - /tmp

@@ -160,9 +160,15 @@ def test_cli_check_refuses_a_tampered_bundle(tmp_path):
 
 
 def compose_env(environment: dict, values: dict) -> dict:
-    """Resolve ${VAR:?msg} / ${VAR:-default} the way compose does."""
+    """Resolve ${VAR:?msg} / ${VAR:-default} the way compose does; a key without a value is
+    passed through from ``values`` (the shell) when set there, and left out otherwise."""
     out = {}
     for k, v in environment.items():
+        if v is None:
+            if values.get(k):
+                out[k] = values[k]
+            continue
+
         def sub(m):
             name, op, arg = m.group(1), m.group(2), m.group(3)
             if op == ":?":
@@ -176,6 +182,8 @@ def compose_env(environment: dict, values: dict) -> dict:
 
 def test_compose_file():
     doc = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    assert "name" not in doc  # docker-compose 1.29 refuses the top-level key; docker/.env names the project
+    assert "COMPOSE_PROJECT_NAME=focuspool" in (DOCKER / ".env").read_text().splitlines()
     svc = doc["services"]["policy-server"]
     env = svc["environment"]
     assert re.fullmatch(r"\$\{FOCUSPOOL_TOKEN:\?.+\}", env["FOCUSPOOL_TOKEN"])  # compose refuses to start without it
@@ -183,20 +191,35 @@ def test_compose_file():
         compose_env(env, {})
     assert int(env["FOCUSPOOL_MAX_PAYLOAD_BYTES"]) > 0
     assert env["FOCUSPOOL_ZENOH_LISTEN"].startswith("tcp/0.0.0.0:")
-    ports = {p.split("/")[0] for p in svc["ports"]}
-    assert {"127.0.0.1:8000:8000", "7447:7447"} <= ports  # HTTP from the network goes through the proxy
+    ports = {compose_env({"p": p}, {})["p"].split("/")[0] for p in svc["ports"]}
+    assert ports == {"127.0.0.1:8000:8000", "7447:7447"}  # HTTP from the network goes through the proxy
     assert env["FOCUSPOOL_HTTP_PORT"] == "8000" and env["FOCUSPOOL_ZENOH_LISTEN"].endswith(":7447")
-    vol = svc["volumes"][0]
-    assert vol["target"] == env["FOCUSPOOL_BUNDLE"] == "/bundle" and vol["read_only"] is True
+    # no bundle directory by default: the server serves the default bundle inside the image
+    assert "FOCUSPOOL_BUNDLE" not in env and not svc.get("volumes")
     assert svc["build"]["dockerfile"] == "docker/Dockerfile"
-    # the environment is acceptable to the server's settings
+    assert compose_env(svc["build"]["args"], {}) == {"BASE_IMAGE": "python:3.11-slim",
+                                                     "WHEELHOUSE": "docker/wheelhouse"}
+    # the environment is acceptable to the server's settings; the admin token passes through when set
     resolved = compose_env(env, {"FOCUSPOOL_TOKEN": "t0ken"})
+    assert "FOCUSPOOL_ADMIN_TOKEN" not in resolved
+    assert compose_env(env, {"FOCUSPOOL_TOKEN": "t0ken", "FOCUSPOOL_ADMIN_TOKEN": "adm1n"})[
+        "FOCUSPOOL_ADMIN_TOKEN"] == "adm1n"
     out = subprocess.run([*cli_command(), "--print-settings"], capture_output=True, text=True, timeout=60,
                          env=clean_env(**resolved))
     assert out.returncode == 0, out.stderr
     eff = json.loads(out.stdout)
     assert eff["token"] == "***" and eff["http_host"] == "0.0.0.0" and eff["max_payload_bytes"] == 1048576
-    assert eff["zenoh_listen"] == ["tcp/0.0.0.0:7447"] and eff["bundle"] == "/bundle"
+    assert eff["zenoh_listen"] == ["tcp/0.0.0.0:7447"] and eff["bundle"] is None
+
+
+def test_compose_bundle_override_mounts_a_host_bundle_read_only():
+    doc = yaml.safe_load((DOCKER / "compose.bundle.yaml").read_text())
+    svc = doc["services"]["policy-server"]
+    vol = svc["volumes"][0]
+    assert vol["type"] == "bind" and vol["read_only"] is True
+    assert vol["target"] == svc["environment"]["FOCUSPOOL_BUNDLE"] == "/bundle"
+    with pytest.raises(KeyError, match="FOCUSPOOL_BUNDLE_DIR"):
+        compose_env({"source": vol["source"]}, {})
 
 
 def test_compose_proxy_fronts_the_server_with_the_tested_nginx_conf():
@@ -215,7 +238,8 @@ def test_compose_proxy_fronts_the_server_with_the_tested_nginx_conf():
 def test_dockerfile():
     text = (DOCKER / "Dockerfile").read_text()
     lines = [l.strip() for l in text.splitlines() if l.strip() and not l.strip().startswith("#")]
-    assert lines[0] == "FROM python:3.11-slim"
+    assert lines[0] == "ARG BASE_IMAGE=python:3.11-slim"  # the default base for users
+    assert [l for l in lines if l.startswith("FROM")] == ["FROM ${BASE_IMAGE} AS build", "FROM ${BASE_IMAGE}"]
     installs = [l for l in lines if "pip install" in l]
     assert installs and all("[" not in l and "torch" not in l for l in installs)  # base package only
     users = [l for l in lines if l.startswith("USER ")]
@@ -223,8 +247,10 @@ def test_dockerfile():
     hc = [l for l in lines if l.startswith("HEALTHCHECK")]
     assert hc and "/healthz" in text
     assert lines[-1] == 'ENTRYPOINT ["focuspool-serve"]'
-    ignore = (DOCKER / "Dockerfile.dockerignore").read_text()
-    assert "!service/" in ignore and "!clients/" in ignore  # the server imports the wire codec from clients/
+    # at the context root: docker-compose 1.29 and the classic builder read only <context>/.dockerignore
+    ignore = (ROOT / ".dockerignore").read_text().splitlines()
+    assert ignore[ignore.index("*") + 1:].count("!service/") == 1  # everything else stays out of the context
+    assert "!clients/" in ignore and "!docker/wheelhouse/" in ignore  # the server imports the wire codec from clients/
 
 
 def test_entry_command_serves_reloads_and_stops(tmp_path):
