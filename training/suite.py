@@ -349,3 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("focuspool-suite: interrupted; run the same command again to continue", file=sys.stderr)
         return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
