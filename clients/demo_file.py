@@ -121,6 +121,14 @@ class DemoWriter:
             c = cams.create_group(cam)
             c.create_dataset("intrinsics", data=np.asarray(ep["intrinsics"][cam], dtype=np.float64))
             c.create_dataset("extrinsics", data=E.astype(np.float64))
+        if ep.get("model_file"):
+            # where robomimic keeps it; an attribute is limited to 64 KiB in the default
+            # HDF5 file format, so a larger scene goes into a dataset of the same name
+            xml = ep["model_file"]
+            if len(xml.encode()) < 60_000:
+                g.attrs["model_file"] = xml
+            else:
+                g.create_dataset("model_file", data=xml)
         g.attrs["num_samples"] = int(len(ep["actions"]))
         g.attrs["seed"] = int(ep["seed"])
         self.data.attrs["total"] = int(self.data.attrs["total"]) + int(len(ep["actions"]))

@@ -1,4 +1,5 @@
-"""Rotation conversions in numpy (the torch-free twin of ``model.rotation``).
+"""Rotation conversions in numpy: the one implementation, used by the server runtime, the
+clients, the simulator, the scripted experts and the demo reader (no torch anywhere).
 
 Conventions (docs/architecture.md): quaternions are (x, y, z, w); the 6D rotation
 is the first two ROWS of the rotation matrix, row-major, ``R[:2, :].reshape(6)``.

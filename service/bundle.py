@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from clients.hashing import sha256_file
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
 
 FORMAT = "focuspool-bundle"
@@ -178,14 +179,6 @@ class Manifest(_Model):
 # ---------------------------------------------------------------------------------------
 # verification
 # ---------------------------------------------------------------------------------------
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _format_validation_error(exc: ValidationError) -> str:

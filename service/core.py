@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from clients.errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
-from .metrics import ServiceMetrics
+from .metrics import ServiceMetrics, reload_error_kind
 from clients.protocol import ActRequest, ActResponse
 from .runtime import ActResult, Observation, PolicyRuntime
 
@@ -197,7 +197,7 @@ class InferenceCore:
 
     def count_error(self, transport: str, exc: ServiceError) -> None:
         """Transports count the errors they raise before ``submit`` (decode, auth, size)."""
-        self.metrics.requests.inc(transport, exc.code)
+        self.metrics.requests.labels(transport, exc.code).inc()
 
     # -- worker ---------------------------------------------------------------------------
     def _active_sessions(self, now: float) -> int:
@@ -279,13 +279,13 @@ class InferenceCore:
         m = self.metrics
         m.batch_size.observe(len(ready))
         r0 = results[0]
-        m.stage_latency.observe(r0.timing["encode_ms"] / 1e3, "encode")
-        m.stage_latency.observe(r0.timing["sample_ms"] / 1e3, "sample")
+        m.stage_latency.labels("encode").observe(r0.timing["encode_ms"] / 1e3)
+        m.stage_latency.labels("sample").observe(r0.timing["sample_ms"] / 1e3)
         m.sessions.set(len(rt.sessions()))
         m.encoder_frames.set(rt.stats.encoder_frames)
         for job, res in zip(ready, results):
-            m.stage_latency.observe(job.dequeued - job.enqueued, "queue")
-            m.stage_latency.observe(res.timing["preprocess_ms"] / 1e3, "preprocess")
+            m.stage_latency.labels("queue").observe(job.dequeued - job.enqueued)
+            m.stage_latency.labels("preprocess").observe(res.timing["preprocess_ms"] / 1e3)
             if not (np.isfinite(res.action).all() and (res.action_sim7 is None or np.isfinite(res.action_sim7).all())):
                 # never send a robot NaN or infinity; the request is answered `internal`
                 log.error("model %s produced non-finite actions for session %s", rt.version, job.session_id)
@@ -301,8 +301,8 @@ class InferenceCore:
         job.finished = True
         if job.cancelled:  # the transport gave up (HTTP 504) and counted it already
             return
-        self.metrics.requests.inc(job.transport, "ok" if error is None else error.code)
-        self.metrics.request_latency.observe(time.perf_counter() - job.received, job.transport)
+        self.metrics.requests.labels(job.transport, "ok" if error is None else error.code).inc()
+        self.metrics.request_latency.labels(job.transport).observe(time.perf_counter() - job.received)
         try:
             job.done(job, result, error)
         except Exception:
@@ -344,7 +344,7 @@ class InferenceCore:
     def _model_metrics(self, rt: PolicyRuntime) -> None:
         m = self.metrics
         m.model_info.clear()
-        m.model_info.set(1, rt.name, rt.version, str(rt.trained).lower())
+        m.model_info.labels(rt.name, rt.version, str(rt.trained).lower()).set(1)
         m.model_loaded_at.set(rt.loaded_at)
         m.ready.set(1 if rt.warmed else 0)
 
@@ -374,12 +374,12 @@ class InferenceCore:
                 msg = f"{type(exc).__name__}: {exc}" if not isinstance(exc, ValueError) else str(exc)
                 self.last_reload = {"ok": False, "at": time.time(), "path": str(path), "error": msg,
                                     "serving": None if cur is None else cur.version}
-                self.metrics.reloads.inc("failed")
+                self.metrics.reloads.labels("failed").inc()
                 self.metrics.last_reload_ok.set(0)
                 self.metrics.last_reload_error.clear()
                 # a fixed kind, never the message: /metrics may be public and the message
                 # can quote file contents
-                self.metrics.last_reload_error.set(1, type(exc).__name__)
+                self.metrics.last_reload_error.labels(reload_error_kind(exc)).set(1)
                 log.error("reload of %s failed, still serving %s: %s", path, None if cur is None else cur.version, msg)
                 raise ReloadError(msg) from None
             old = self.install(new)
@@ -388,7 +388,7 @@ class InferenceCore:
             self.last_reload = {"ok": True, "at": time.time(), "path": str(path), "error": None,
                                 "serving": new.version, "previous": None if old is None else old.version,
                                 "seconds": round(time.perf_counter() - t0, 3)}
-            self.metrics.reloads.inc("ok")
+            self.metrics.reloads.labels("ok").inc()
             self.metrics.last_reload_ok.set(1)
             self.metrics.last_reload_error.clear()
             log.info("reloaded %s: now serving %s %s", path, new.name, new.version)

@@ -36,6 +36,7 @@ from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
 from clients.errors import (BadRequest, Forbidden, InvalidField, MethodNotAllowed, NotFound, NotReady,
                             PayloadTooLarge, ServiceError, Timeout, Unauthorized, UnsupportedMediaType)
+from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime
 
@@ -564,7 +565,7 @@ def create_app(server: PolicyServer) -> FastAPI:
         if rt is not None:
             server.metrics.sessions.set(len(rt.sessions()))
             server.metrics.encoder_frames.set(rt.stats.encoder_frames)
-        return PlainTextResponse(server.metrics.registry.render(), media_type="text/plain; version=0.0.4")
+        return Response(server.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
     # -- OpenAPI: register the request schema used by /v1/act --------------------------------------
     def openapi():

@@ -90,7 +90,8 @@ def test_file_layout_is_exact(collected):
         total = 0
         for name in data:
             demo = data[name]
-            assert set(demo.attrs.keys()) == {"num_samples", "seed"}
+            assert set(demo.attrs.keys()) == {"num_samples", "seed", "model_file"}
+            assert demo.attrs["model_file"].lstrip().startswith("<mujoco")  # the scene, as robomimic keeps it
             T = int(demo.attrs["num_samples"])
             total += T
             assert set(demo.keys()) == {"obs", "actions", "states", "rewards", "dones", "camera"}

@@ -5,7 +5,7 @@ import h5py
 import numpy as np
 
 from training.data.cache import ImageCache
-from training.data.reader import file_sha256
+from clients.hashing import sha256_file
 from training.data.synthetic import write_synthetic_file
 
 CAMS = ("agentview", "robot0_eye_in_hand")
@@ -36,7 +36,7 @@ def test_memmap_cache_keyed_by_hash(tmp_path):
     write_synthetic_file(path, n_demos=2, length=20, n_valid=0)
     names = ["demo_0", "demo_1"]
     first = ImageCache(path, names, CAMS, cache_dir=cdir)
-    h = file_sha256(path)
+    h = sha256_file(path)
     assert sorted(os.listdir(cdir)) == sorted(os.path.basename(p) for p in first.cache_files.values())
     assert all(h[:32] in p for p in first.cache_files.values())
     assert not glob.glob(os.path.join(cdir, "*.tmp"))

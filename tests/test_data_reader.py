@@ -3,9 +3,8 @@ import json
 import h5py
 import numpy as np
 import pytest
-import torch
 
-from model.rotation import quat_to_matrix
+from clients.rotation import quat_to_matrix
 from training.data.reader import (
     DemoFileError,
     delta_to_absolute,
@@ -77,10 +76,10 @@ def test_split_masks_and_sorting(files, tmp_path):
 
 def test_delta_to_absolute_hand_case():
     R_now = _rx(np.pi / 2)
-    quat = torch.tensor([[np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]], dtype=torch.float64)
-    assert np.allclose(quat_to_matrix(quat).numpy()[0], R_now)
+    quat = np.array([[np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)]])
+    assert np.allclose(quat_to_matrix(quat)[0], R_now)
     delta = np.array([[1.0, -0.5, 2.0, 0.0, 0.0, 1.0, 0.7]])  # dz=2 is clipped to 1
-    out = delta_to_absolute(delta, np.array([[0.1, 0.2, 0.3]]), quat.numpy())
+    out = delta_to_absolute(delta, np.array([[0.1, 0.2, 0.3]]), quat)
     np.testing.assert_allclose(out[0, :3], [0.15, 0.175, 0.35])
     R_target = _rz(0.5) @ R_now  # world-frame (left) application of 0.5 rad about z
     np.testing.assert_allclose(out[0, 3:9], R_target[:2].reshape(6), atol=1e-12)

@@ -7,14 +7,6 @@ from pydantic import ValidationError
 from model.config import HeadConfig, PolicyConfig
 from model.normalizer import Normalizer
 from model.policy import FocusPoolPolicy
-from model.rotation import (
-    axis_angle_to_matrix,
-    matrix_to_axis_angle,
-    matrix_to_quat,
-    matrix_to_rot6d,
-    quat_to_matrix,
-    rot6d_to_matrix,
-)
 from model.samplers import DiffusionSampler, FlowMatchingSampler, squaredcos_cap_v2_betas
 from model.unet import ConditionalUnet1D
 
@@ -91,21 +83,6 @@ def test_normalizer_maps_range_and_round_trips():
     assert torch.allclose(norm.unnormalize(y), x)
     with pytest.raises(ValueError):
         norm.fit([0.0], [1.0])
-
-
-def test_rotation_conversions_agree():
-    torch.manual_seed(0)
-    q = torch.nn.functional.normalize(torch.randn(256, 4), dim=-1)
-    m = quat_to_matrix(q)
-    assert torch.allclose(m @ m.transpose(-1, -2), torch.eye(3).expand(256, 3, 3), atol=1e-5)
-    assert torch.allclose(rot6d_to_matrix(matrix_to_rot6d(m)), m, atol=1e-5)
-    assert torch.allclose(quat_to_matrix(matrix_to_quat(m)), m, atol=1e-5)
-    assert torch.allclose(axis_angle_to_matrix(matrix_to_axis_angle(m)), m, atol=1e-5)
-    # 90 degrees about z, by hand.
-    rz = axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.pi / 2]))
-    assert torch.allclose(rz, torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), atol=1e-6)
-    assert torch.allclose(matrix_to_rot6d(rz), torch.tensor([0.0, -1, 0, 1, 0, 0]), atol=1e-6)
-    assert torch.allclose(matrix_to_axis_angle(torch.eye(3)), torch.zeros(3))
 
 
 def _small_policy(kind="diffusion", sampler="ddim"):

@@ -68,7 +68,8 @@ def test_overload_supersede_and_batching(tb):
         assert all(err is None for name, (res, err) in got.done.items() if name != "robot-1")
         sizes = {name: res.batch_size for name, (res, err) in got.done.items() if res is not None}
         assert sizes["robot-2"] == sizes["a"] == sizes["b"] == 3 and sizes["a2"] == 1
-        assert core.metrics.requests.get("stream", "superseded") == 1
+        assert core.metrics.registry.get_sample_value(
+            "focuspool_requests_total", {"transport": "stream", "outcome": "superseded"}) == 1
     finally:
         core.stop()
 

@@ -19,7 +19,7 @@ import pytest
 from clients import protocol as P
 from clients.zenoh_client import ZenohPolicyClient
 from service.bundle import BundleError, load_bundle
-from test_service_support import RunningServer, random_images, random_state, read_manifest, write_manifest, \
+from test_service_support import metric_value, RunningServer, random_images, random_state, read_manifest, write_manifest, \
     write_test_bundle
 
 TOKEN = "hostile-token"
@@ -248,7 +248,7 @@ def test_a_foreign_manifest_is_not_quoted_in_errors_or_metrics(tb, tmp_path):
         assert r.status_code == 422 and "SECRET" not in r.text
         metrics = c.get("/metrics").text  # unauthenticated
         assert "SECRET" not in metrics and 'focuspool_last_reload_error_info{kind="ReloadError"}' not in metrics
-        assert "focuspool_last_reload_success 0" in metrics
+        assert metric_value(metrics, "focuspool_last_reload_success") == 0
 
 
 def test_admin_token_must_differ_from_the_robot_token():
@@ -290,7 +290,7 @@ def test_stream_observations_on_an_invalid_robot_id_are_counted(tb):
             deadline = time.time() + 10
             while time.time() < deadline:
                 text = c.get("/metrics").text
-                if 'focuspool_requests_total{transport="zenoh_stream",outcome="invalid_field"} 1' in text:
+                if metric_value(text, "focuspool_requests_total", transport="zenoh_stream", outcome="invalid_field") == 1:
                     break
                 time.sleep(0.1)
             else:
@@ -311,7 +311,7 @@ def test_a_timed_out_http_request_is_counted_once_and_does_not_advance_the_histo
             core._batch_lock.release()
         time.sleep(0.5)  # the worker now takes the cancelled job
         text = c.get("/metrics").text
-        assert 'focuspool_requests_total{transport="http",outcome="timeout"} 1' in text
+        assert metric_value(text, "focuspool_requests_total", transport="http", outcome="timeout") == 1
         assert 'outcome="ok"' not in text
         assert core.runtime.session_frames("slow") == 0  # never ran
 

@@ -11,7 +11,7 @@ import pytest
 
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
-from test_service_support import RunningServer, random_images, random_state, write_test_bundle
+from test_service_support import metric_value, RunningServer, random_images, random_state, write_test_bundle
 
 TOKEN = "s3cret-token-for-tests"
 MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}
@@ -229,14 +229,19 @@ def test_probes_metrics_and_docs(tb, client, rng):
     m = client.get("/metrics")
     assert m.status_code == 200 and m.headers["content-type"].startswith("text/plain")
     text = m.text
-    for needle in ('focuspool_requests_total{transport="http",outcome="ok"}',
-                   'focuspool_requests_total{transport="http",outcome="unauthorized"}',
-                   'focuspool_stage_seconds_bucket{stage="encode",le="0.001"}',
-                   'focuspool_stage_seconds_count{stage="sample"}', 'focuspool_stage_seconds_count{stage="queue"}',
-                   'focuspool_stage_seconds_count{stage="preprocess"}', "focuspool_queue_depth 0",
-                   'focuspool_model_info{name="service_test_bundle"', 'trained="false"} 1',
-                   "focuspool_request_seconds_bucket"):
-        assert needle in text, needle
+    for sample, labels in (("focuspool_requests_total", {"transport": "http", "outcome": "ok"}),
+                           ("focuspool_requests_total", {"transport": "http", "outcome": "unauthorized"}),
+                           ("focuspool_stage_seconds_bucket", {"stage": "encode", "le": "0.001"}),
+                           ("focuspool_stage_seconds_count", {"stage": "sample"}),
+                           ("focuspool_stage_seconds_count", {"stage": "queue"}),
+                           ("focuspool_stage_seconds_count", {"stage": "preprocess"}),
+                           ("focuspool_request_seconds_count", {"transport": "http"})):
+        assert metric_value(text, sample, **labels) is not None, (sample, labels)
+    assert metric_value(text, "focuspool_requests_total", transport="http", outcome="ok") >= 1
+    assert metric_value(text, "focuspool_queue_depth") == 0
+    info = [l for l in text.splitlines() if l.startswith("focuspool_model_info{")]
+    assert len(info) == 1 and 'name="service_test_bundle"' in info[0] and 'trained="false"' in info[0]
+    assert info[0].endswith(" 1.0")
     spec = client.get("/openapi.json").json()
     act = spec["paths"]["/v1/act"]["post"]
     assert set(act["requestBody"]["content"]) == {"application/msgpack", "application/json"}
@@ -291,8 +296,10 @@ def test_hot_reload_good_and_broken(tb, tmp_path, rng):
         assert info["model"]["version"] == v1 and info["last_reload"]["ok"] is False
         assert "sampler.onnx" in info["last_reload"]["error"]
         metrics = c.get("/metrics").text
-        assert "focuspool_last_reload_success 0" in metrics and 'focuspool_reloads_total{outcome="failed"} 1' in metrics
-        assert "sampler.onnx" not in metrics and 'focuspool_last_reload_error_info{kind="BundleError"} 1' in metrics
+        assert metric_value(metrics, "focuspool_last_reload_success") == 0
+        assert metric_value(metrics, "focuspool_reloads_total", outcome="failed") == 1
+        assert "sampler.onnx" not in metrics
+        assert metric_value(metrics, "focuspool_last_reload_error_info", kind="BundleError") == 1
         assert c.post("/v1/act", content=data, headers=MSG).status_code == 200  # old model still serves
         r = c.post("/v1/admin/reload", json={"bundle": str(other.path)})
         assert r.status_code == 200 and r.json()["ok"] is True, r.text
@@ -300,6 +307,6 @@ def test_hot_reload_good_and_broken(tb, tmp_path, rng):
         assert info["model"]["name"] == "second_model" and info["model"]["version"] != v1
         resp = P.decode_response(c.post("/v1/act", content=data, headers=MSG).content)
         assert resp.model["name"] == "second_model" and resp.history_started  # new model, fresh history
-        assert "focuspool_last_reload_success 1" in c.get("/metrics").text
+        assert metric_value(c.get("/metrics").text, "focuspool_last_reload_success") == 1
         # reload from the same directory (re-read from disk) with an empty body
         assert c.post("/v1/admin/reload").json()["ok"] is True

@@ -35,8 +35,11 @@ def test_the_api_keeps_to_its_schema(tmp_path):
                 case.call_and_validate(base_url=srv.url, headers={"Authorization": f"Bearer {TOKEN}"}, checks=checks)
 
             fuzz()
-        counted = srv.server.metrics.requests._values  # act requests by (transport, outcome)
-        outcomes = {k[1]: v for k, v in counted.items()}
+        outcomes: dict[str, float] = {}  # act requests by outcome
+        for family in srv.server.metrics.registry.collect():
+            for sample in family.samples:
+                if sample.name == "focuspool_requests_total":
+                    outcomes[sample.labels["outcome"]] = outcomes.get(sample.labels["outcome"], 0) + sample.value
     assert "POST /v1/act" in tried and "GET /v1/model" in tried and len(tried) >= 6
     # the fuzzer really reached the act endpoint, and was refused with 4xx codes, not 500s
     assert sum(outcomes.values()) >= 20 and "internal" not in outcomes, outcomes

@@ -23,7 +23,6 @@ This module holds no tests of the service itself: it is imported by the
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -34,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from clients.hashing import sha256_file
 
 DEFAULT_CAMERAS = (
     ("agentview", (84, 84), (76, 76)),
@@ -92,14 +93,6 @@ class TestBundle:
         flat = np.asarray(features_history, np.float32).reshape(-1)
         out = flat @ self.weights["W_smp"] + self.weights["b_smp"]
         return out.reshape(self.horizon, self.action_dim) + self.weights["noise_scale"] * noise
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _save(model, path: Path, external_data: bool) -> list[str]:
@@ -421,3 +414,15 @@ def served_ok(http_port) -> int:
     text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=2).text
     return int(sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
                    if line.startswith("focuspool_requests_total{") and 'outcome="ok"' in line))
+
+
+def metric_value(text: str, sample: str, **labels: str) -> float | None:
+    """The value of one sample of a /metrics text (labels matched exactly, in any order), or
+    None when the server did not export it; parsed with prometheus-client's own parser."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for family in text_string_to_metric_families(text):
+        for s in family.samples:
+            if s.name == sample and s.labels == labels:
+                return float(s.value)
+    return None

@@ -11,7 +11,7 @@ import pytest
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
 from clients.zenoh_client import ZenohPolicyClient
-from test_service_support import RunningServer, random_images, random_state, write_test_bundle, zenoh_peer
+from test_service_support import metric_value, RunningServer, random_images, random_state, write_test_bundle, zenoh_peer
 
 TOKEN = "zenoh-token-for-tests"
 NS = "test"
@@ -192,6 +192,6 @@ def test_zenoh_metrics_are_counted(srv):
     import httpx
 
     text = httpx.get(srv.url + "/metrics").text
-    assert 'focuspool_requests_total{transport="zenoh_query",outcome="ok"}' in text
-    assert 'focuspool_requests_total{transport="zenoh_query",outcome="unauthorized"}' in text
-    assert 'focuspool_requests_total{transport="zenoh_stream",outcome="ok"}' in text
+    assert metric_value(text, "focuspool_requests_total", transport="zenoh_query", outcome="ok") >= 1
+    assert metric_value(text, "focuspool_requests_total", transport="zenoh_query", outcome="unauthorized") >= 1
+    assert metric_value(text, "focuspool_requests_total", transport="zenoh_stream", outcome="ok") >= 1

@@ -9,7 +9,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from model import rotation  # noqa: E402
+from clients import rotation  # noqa: E402
 from clients.sim.env import (  # noqa: E402
     CAMERAS,
     TASKS,
@@ -71,7 +71,7 @@ def test_observation_contract(lift_env):
     # robot0_eef_quat is the grip site's orientation (what the controller tracks)
     site = lift_env.raw.robots[0].eef_site_id["right"]
     R = lift_env.raw.sim.data.site_xmat[site].reshape(3, 3)
-    R_obs = rotation.quat_to_matrix(torch.as_tensor(obs["robot0_eef_quat"])).numpy()
+    R_obs = rotation.quat_to_matrix(obs["robot0_eef_quat"])
     np.testing.assert_allclose(R_obs, R, atol=1e-6)
     np.testing.assert_allclose(obs["robot0_eef_pos"], lift_env.raw.sim.data.site_xpos[site], atol=1e-9)
 
@@ -102,7 +102,7 @@ def test_absolute_world_frame_control(lift_env):
     for _ in range(40):
         obs, _, _, info = lift_env.step(action)
     assert np.linalg.norm(obs["robot0_eef_pos"] - target_pos) < 0.01
-    R_obs = rotation.quat_to_matrix(torch.as_tensor(obs["robot0_eef_quat"])).numpy()
+    R_obs = rotation.quat_to_matrix(obs["robot0_eef_quat"])
     angle = np.degrees(np.arccos(np.clip((np.trace(target_rot.T @ R_obs) - 1) / 2, -1, 1)))
     assert angle < 3.0
     assert info["success"] is False and lift_env.t == 40
@@ -134,15 +134,15 @@ def test_action_conversion_round_trip():
     back = action10_to_raw7(a10)
     np.testing.assert_allclose(back[:, :3], raw7[:, :3])
     np.testing.assert_allclose(back[:, 6], raw7[:, 6])
-    R1 = rotation.axis_angle_to_matrix(torch.as_tensor(raw7[:, 3:6])).numpy()
-    R2 = rotation.axis_angle_to_matrix(torch.as_tensor(back[:, 3:6])).numpy()
+    R1 = rotation.axis_angle_to_matrix(raw7[:, 3:6])
+    R2 = rotation.axis_angle_to_matrix(back[:, 3:6])
     np.testing.assert_allclose(R2, R1, atol=1e-6)
     # rot6d holds the first two rows of the rotation matrix
     np.testing.assert_allclose(a10[:, 3:9], R1[:, :2, :].reshape(64, 6), atol=1e-9)
     # a scaled, slightly skewed rot6d (as a policy outputs) still maps to a rotation
     noisy = a10.copy()
     noisy[:, 3:9] = noisy[:, 3:9] * 1.7 + np.random.default_rng(1).normal(0, 0.01, (64, 6))
-    R3 = rotation.axis_angle_to_matrix(torch.as_tensor(action10_to_raw7(noisy)[:, 3:6])).numpy()
+    R3 = rotation.axis_angle_to_matrix(action10_to_raw7(noisy)[:, 3:6])
     assert np.abs(R3 - R1).max() < 0.05
 
 

@@ -14,7 +14,6 @@ crash never leaves a half-written checkpoint under the real name.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -26,6 +25,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+from clients.hashing import sha256_file
 from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
@@ -36,14 +36,6 @@ META_FILE = "meta.json"
 
 class CheckpointError(RuntimeError):
     pass
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _fsync(path: Path) -> None:

@@ -82,6 +82,8 @@ def record_episode(env, seed: int) -> dict | None:
         "dones": dones,
         "intrinsics": intrinsics,
         "extrinsics": {cam: np.stack(v) for cam, v in extrinsics.items()},
+        # the scene as robomimic files keep it: states + model XML replay every frame
+        "model_file": env.model_xml(),
     }
 
 

@@ -26,7 +26,7 @@ from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
 from .config import TrainConfig, config_from_dict, load_config_file, merge_overrides, parse_override, preset_dict
-from .data.dataset import DemoDataset
+from .data.dataset import DemoDataset, describe_target_report
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
 from .ema import EMA
@@ -193,6 +193,7 @@ class Trainer:
             cache_dir=cfg.cache_dir,
             sigma=cfg.prior.sigma,
         )
+        self._report_targets(cfg)
         self.policy = FocusPoolPolicy(pcfg)
         self.policy.set_normalizer(self.dataset.stats)
         if cfg.pretrained:
@@ -349,6 +350,8 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             (self.out / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+        self._log({"event": "data", "step": self.step, "attention_targets": self.target_report,
+                   "attention_prior": self.prior_state})
         progress = None
         if cfg.progress and self.rank == 0:
             from tqdm import tqdm
@@ -397,6 +400,24 @@ class Trainer:
             stop = bool(flag.item())
         return stop
 
+    def _report_targets(self, cfg: TrainConfig) -> None:
+        """Say which attention targets the data has and whether the prior is applied; the
+        logs never show a prior weight for a prior that is not applied."""
+        report = self.target_report = self.dataset.target_report()
+        applies = prior_weight(cfg, 0) > 0
+        self.prior_active = applies and self.dataset.has_attention_targets
+        if not applies:
+            state = f"off (not used by {cfg.policy.encoder.pooling.method}" + \
+                    (")" if cfg.prior.weight > 0 else "; prior.weight is 0)")
+        elif not self.prior_active:
+            state = "OFF: no frame of the training data has an attention target (see above); prior_weight is logged as 0"
+        else:
+            state = f"on, weight {cfg.prior.weight:g} decaying to 0 over {cfg.prior.decay_steps} steps"
+        self.prior_state = state
+        if self.rank == 0:
+            for line in [*describe_target_report(report), f"attention prior: {state}"]:
+                print(f"focuspool-train: {line}", file=sys.stderr)
+
     def _eval_due(self, epochs_done: int) -> bool:
         every = self.cfg.eval.every_epochs
         return every > 0 and (epochs_done % every == 0 or self.step >= self.total_steps)
@@ -439,7 +460,7 @@ class Trainer:
                 got = time.perf_counter()
                 wait_time += got - fetch_start
                 batch = _to_device(batch, self.device)
-                weight = prior_weight(cfg, self.step)
+                weight = prior_weight(cfg, self.step) if self.prior_active else 0.0
                 with autocast:
                     losses = self.model(batch, prior_weight=weight)
                 self.optimizer.zero_grad(set_to_none=True)

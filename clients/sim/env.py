@@ -30,10 +30,10 @@ import robosuite  # noqa: E402
 import robosuite.macros as macros  # noqa: E402
 from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from robosuite.models.grippers import XArm7Gripper  # noqa: E402
-from robosuite.utils import camera_utils  # noqa: E402
 from robosuite.utils import transform_utils as T  # noqa: E402
 
 from clients import rotation  # noqa: E402
+from clients.sim import geometry  # noqa: E402
 from clients.sim import tasks as _tasks  # noqa: E402,F401  (registers StackThree with robosuite)
 
 # Upright images for anything that still uses robosuite's own camera observables
@@ -62,9 +62,6 @@ CONTROL_FREQ = 20
 #: seed used when the robosuite model is built (fixes model-level randomness such
 #: as Lift's cube size); the per-episode scene comes from ``reset(seed)``
 MODEL_SEED = 0
-
-#: column signs turning a MuJoCo camera frame into an OpenCV one
-_GL_TO_CV = np.array([1.0, -1.0, -1.0])
 
 OBS_STATE_KEYS: tuple[str, ...] = (
     "robot0_eef_pos",
@@ -273,7 +270,6 @@ class SimEnv:
         self._eef_site = self.raw.robots[0].eef_site_id["right"]
         sim = self.raw.sim
         self._cam_ids = {cam: sim.model.camera_name2id(cam) for cam in CAMERAS}
-        self._intrinsics = {cam: self._intrinsic_matrix(cam) for cam in CAMERAS}
         if self.render:
             self._setup_rendering()
         self.t = 0
@@ -376,35 +372,16 @@ class SimEnv:
 
     # ------------------------------------------------------------ geometry
     def camera_geometry(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """``{camera: (K 3x3, E 4x4)}`` for the current frame and ``image_size``.
+        """``{camera: (K 3x3, E 4x4)}`` for the current frame and ``image_size``, in the
+        convention of :mod:`clients.sim.geometry` (world -> OpenCV camera; integer pixel
+        centres in the upright image)."""
+        model, data = self.raw.sim.model, self.raw.sim.data
+        return {cam: geometry.camera_matrices(model, data, self._cam_ids[cam], self.image_size, self.image_size)
+                for cam in CAMERAS}
 
-        ``E`` maps world to camera coordinates in OpenCV axes (x right, y down, z
-        forward); ``p = K @ (E @ [X, 1])[:3]`` gives ``(col, row) = p[:2] / p[2]`` in
-        the upright image, with pixel centres at integer coordinates (pixel ``i``
-        covers ``[i - 0.5, i + 0.5)``), as docs/architecture.md specifies."""
-        data = self.raw.sim.data
-        out = {}
-        for cam in CAMERAS:
-            cam_id = self._cam_ids[cam]
-            # MuJoCo cameras look down their -z axis with y up; OpenCV's look down
-            # +z with y down: flip the camera's y and z axes.
-            rot = np.array(data.cam_xmat[cam_id]).reshape(3, 3) * _GL_TO_CV
-            E = np.eye(4)
-            E[:3, :3] = rot.T
-            E[:3, 3] = -rot.T @ np.array(data.cam_xpos[cam_id])
-            out[cam] = (self._intrinsics[cam].copy(), E)
-        return out
-
-    def _intrinsic_matrix(self, cam: str) -> np.ndarray:
-        """robosuite's pinhole intrinsics with the principal point moved by -0.5 px:
-        robosuite puts pixel centres at ``i + 0.5``, the project at integer ``i``."""
-        K = np.array(
-            camera_utils.get_camera_intrinsic_matrix(self.raw.sim, cam, self.image_size, self.image_size),
-            dtype=np.float64,
-        )
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
-        return K
+    def model_xml(self) -> str:
+        """The scene's MuJoCo model XML (with :meth:`sim_state` it replays any frame)."""
+        return self.raw.sim.model.get_xml()
 
     def sim_state(self) -> np.ndarray:
         """Flattened MuJoCo state ``[time, qpos, qvel]``."""

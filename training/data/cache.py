@@ -25,7 +25,9 @@ from typing import Sequence
 import h5py
 import numpy as np
 
-from .reader import check_images, file_sha256
+from clients.hashing import sha256_file
+
+from .reader import check_images
 
 
 def cache_file_name(file_hash: str, names: Sequence[str], cam: str) -> str:
@@ -61,7 +63,7 @@ class ImageCache:
                     self.images[cam] = arr
                 else:
                     if file_hash is None:
-                        file_hash = file_sha256(path)
+                        file_hash = sha256_file(path)
                     final = os.path.join(cache_dir, cache_file_name(file_hash, self.names, cam))
                     self.images[cam] = self._memmap(f, cam, final, shape)
                     self.cache_files[cam] = final

@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, get_worker_info
 
+from clients.hashing import sha256_file
+
 from .cache import ImageCache
 from .keyframes import SIM_STOP_THRESHOLD, keyframes, next_keyframe
 from .reader import (
@@ -20,7 +22,6 @@ from .reader import (
     DEFAULT_ROT_SCALE,
     check_images,
     demo_names,
-    file_sha256,
     read_episode,
 )
 from .sampler import SequenceSampler
@@ -79,7 +80,7 @@ class DemoDataset(Dataset):
         self.action_mode = action_mode
         self.seed = seed
         self.sigma = sigma
-        self.dataset_sha256 = file_sha256(self.path)
+        self.dataset_sha256 = sha256_file(self.path)
 
         with h5py.File(self.path, "r") as f:
             self.names = demo_names(f, split)
@@ -134,8 +135,29 @@ class DemoDataset(Dataset):
 
     @property
     def has_attention_targets(self) -> bool:
-        """False when no demo has camera geometry (robomimic / MimicGen files)."""
-        return any(e.has_geometry(c) for e in self.episodes for c in self.cameras)
+        """False when no frame of any view has an attention target (no demo has camera
+        geometry, or the next keyframe never projects into the image)."""
+        return any(bool(v.any()) for v in self.target_valid.values())
+
+    def target_report(self) -> dict:
+        """Which attention targets exist, per view: frames with a target, demos with
+        camera matrices, where those came from (and why not, where they did not); and
+        where the end-effector orientation came from."""
+        views = {}
+        for cam in self.cameras:
+            sources: dict[str, int] = {}
+            for e in self.episodes:
+                src = e.geometry_source if e.has_geometry(cam) or e.geometry_source.startswith("none") else \
+                    "none: no matrices for this camera"
+                sources[src] = sources.get(src, 0) + 1
+            views[cam] = {"frames": int(self.target_valid[cam].size), "target_frames": int(self.target_valid[cam].sum()),
+                          "demos": len(self.episodes), "demos_with_geometry": sum(e.has_geometry(cam) for e in self.episodes),
+                          "sources": sources}
+        orientation: dict[str, int] = {}
+        for e in self.episodes:
+            orientation[e.orientation_source] = orientation.get(e.orientation_source, 0) + 1
+        return {"views": views, "orientation": orientation}
+
 
     def _generator(self) -> np.random.Generator:
         # A forked DataLoader worker inherits this object's generator; re-seed it from
@@ -190,3 +212,16 @@ class DemoDataset(Dataset):
         if not 0 <= index < len(self):
             raise IndexError(index)
         return self.get_item(index)
+
+
+def describe_target_report(report: dict) -> list[str]:
+    """The report as lines for a person (training prints them at the start)."""
+    lines = []
+    for cam, v in report["views"].items():
+        share = v["target_frames"] / max(v["frames"], 1)
+        src = "; ".join(f"{k} ({n} demos)" for k, n in v["sources"].items())
+        lines.append(f"attention targets, {cam}: {v['target_frames']:,} of {v['frames']:,} frames ({share:.0%}) in "
+                     f"{v['demos_with_geometry']}/{v['demos']} demos with camera matrices: {src}")
+    for src, n in report["orientation"].items():
+        lines.append(f"end-effector orientation ({n} demos): {src}")
+    return lines

@@ -8,15 +8,18 @@ Two flavours of file are understood (the layout is in docs/architecture.md):
 * robomimic / MimicGen files: the same ``obs`` keys, 7-d delta OSC actions
   ``dpos | daxisangle | gripper`` in [-1, 1], and no ``camera`` group.
   ``action_mode="delta"`` turns those actions into absolute 10-d targets (see
-  :func:`delta_to_absolute`); without camera geometry no attention target can be
-  built, so every target of such a file is marked invalid.
+  :func:`delta_to_absolute`). Such files carry each frame's MuJoCo state and the
+  model XML; replaying them (:mod:`training.data.replay`) gives the camera matrices
+  the attention prior needs and the grip-site orientation the controller tracks
+  (robosuite <= 1.5 reports the hand body's, 90 degrees from it: see
+  :func:`eef_quat_frame`). Where neither exists, every target of the file is
+  marked invalid and :attr:`Episode.geometry_source` says why.
 
 Images are not read here: they are large and go through :mod:`training.data.cache`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from dataclasses import dataclass, field
@@ -24,9 +27,10 @@ from typing import Sequence
 
 import h5py
 import numpy as np
-import torch
 
-from model.rotation import axis_angle_to_matrix, matrix_to_rot6d, quat_to_matrix
+from clients.rotation import axis_angle_to_matrix, matrix_to_quat, matrix_to_rot6d, quat_to_matrix
+
+from .replay import ReplayError, replay_states
 
 DEFAULT_CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
 ACTION_MODES = ("absolute", "delta")
@@ -55,6 +59,11 @@ class Episode:
     joint_vel: np.ndarray  # (T, J) float64
     intrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> (3, 3)
     extrinsics: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> (T, 4, 4)
+    #: where the camera matrices came from: "file", "derived from MuJoCo states", or
+    #: "none: <why>" (then no attention target can be built for this demo)
+    geometry_source: str = "file"
+    #: where the end-effector orientation came from (the grip-site frame in every case)
+    orientation_source: str = "robot0_eef_quat (grip site)"
 
     @property
     def length(self) -> int:
@@ -62,18 +71,6 @@ class Episode:
 
     def has_geometry(self, cam: str) -> bool:
         return cam in self.intrinsics and cam in self.extrinsics
-
-
-def file_sha256(path: str, chunk_bytes: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes, read in chunks (files can be many GB)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            block = f.read(chunk_bytes)
-            if not block:
-                break
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _demo_sort_key(name: str) -> tuple[int, str]:
@@ -123,8 +120,7 @@ def _read(group: h5py.Group, key: str, shape: tuple, dtype=None) -> np.ndarray:
 
 def quat_to_rot6d_np(quat: np.ndarray) -> np.ndarray:
     """(T, 4) xyzw quaternions -> (T, 6) rot6d (first two rows of R), float64."""
-    q = torch.as_tensor(np.asarray(quat, dtype=np.float64))
-    return matrix_to_rot6d(quat_to_matrix(q)).numpy()
+    return matrix_to_rot6d(quat_to_matrix(np.asarray(quat, dtype=np.float64)))
 
 
 def policy_state(eef_pos: np.ndarray, eef_quat: np.ndarray, gripper_qpos: np.ndarray) -> np.ndarray:
@@ -152,24 +148,29 @@ def delta_to_absolute(
     delta = np.asarray(delta, dtype=np.float64)
     clipped = np.clip(delta, -1.0, 1.0)
     target_pos = eef_pos + clipped[:, 0:3] * pos_scale
-    r_now = quat_to_matrix(torch.as_tensor(np.asarray(eef_quat, dtype=np.float64)))
-    r_delta = axis_angle_to_matrix(torch.as_tensor(clipped[:, 3:6] * rot_scale))
-    rot6d = matrix_to_rot6d(r_delta @ r_now).numpy()
+    r_now = quat_to_matrix(np.asarray(eef_quat, dtype=np.float64))
+    r_delta = axis_angle_to_matrix(clipped[:, 3:6] * rot_scale)
+    rot6d = matrix_to_rot6d(r_delta @ r_now)
     return np.concatenate([target_pos, rot6d, clipped[:, 6:7]], axis=-1)
+
+
+def env_args(f: h5py.File) -> dict:
+    """``data.attrs["env_args"]`` parsed (robomimic's environment metadata), or {}."""
+    raw = f["data"].attrs.get("env_args") if "data" in f else None
+    if raw is None:
+        return {}
+    try:
+        parsed = json.loads(raw if isinstance(raw, str) else bytes(raw).decode())
+    except (ValueError, AttributeError, TypeError):
+        return {}
+    return parsed if isinstance(parsed, dict) else {}
 
 
 def _declared_absolute(f: h5py.File) -> bool:
     """Whether ``data.attrs["env_args"]`` says the controller took absolute commands
     (robosuite <= 1.4 ``control_delta: false``, 1.5 ``input_type: "absolute"``), as in
     Diffusion Policy's converted ``*_abs.hdf5`` files: 7-d but not deltas."""
-    raw = f["data"].attrs.get("env_args") if "data" in f else None
-    if raw is None:
-        return False
-    try:
-        env_args = json.loads(raw if isinstance(raw, str) else bytes(raw).decode())
-        ctrl = env_args.get("env_kwargs", {}).get("controller_configs", {})
-    except (ValueError, AttributeError, TypeError):
-        return False
+    ctrl = env_args(f).get("env_kwargs", {}).get("controller_configs", {})
     if not isinstance(ctrl, dict):
         return False
     if ctrl.get("control_delta") is False:
@@ -179,6 +180,45 @@ def _declared_absolute(f: h5py.File) -> bool:
     return isinstance(right, dict) and right.get("input_type") == "absolute"
 
 
+def eef_quat_frame(f: h5py.File) -> tuple[str, str]:
+    """Which frame ``obs/robot0_eef_quat`` describes: ``("site", why)`` or ``("body", why)``.
+
+    The OSC controller tracks the gripper's grip *site*, and so do this project's
+    simulator and files. robosuite up to 1.5 (every release so far) reports the hand
+    *body's* orientation under ``robot0_eef_quat`` instead: for the Panda it sits 90
+    degrees about the tool axis from the site. Files written by focuspool say so in
+    ``env_args["focuspool"]``; other files are taken by their ``env_version``."""
+    args = env_args(f)
+    if "focuspool" in args:
+        return "site", "written by focuspool"
+    if not args:
+        return "site", "no env_args: provenance unknown, robot0_eef_quat taken as the grip site"
+    version = str(args.get("env_version") or "")
+    m = re.match(r"(\d+)\.(\d+)", version)
+    if m and (int(m.group(1)), int(m.group(2))) > (1, 5):
+        return "site", f"robosuite {version}"
+    why = f"robosuite {version}" if version else "env_args without env_version (taken as robosuite <= 1.5)"
+    return "body", why + ": robot0_eef_quat is the hand body's orientation, not the grip site's"
+
+
+def _model_xml(demo: h5py.Group) -> str | None:
+    """The demo's MuJoCo model XML: ``attrs["model_file"]`` (robomimic), or a dataset of
+    that name (focuspool, for scenes over the 64 KiB attribute limit)."""
+    raw = demo.attrs.get("model_file")
+    if raw is None and "model_file" in demo:
+        raw = demo["model_file"][()]
+    if raw is None:
+        return None
+    return raw if isinstance(raw, str) else bytes(raw).decode()
+
+
+def _image_hw(obs: h5py.Group, cam: str) -> tuple[int, int] | None:
+    key = f"{cam}_image"
+    if key not in obs or obs[key].ndim != 4:
+        return None
+    return int(obs[key].shape[1]), int(obs[key].shape[2])
+
+
 def read_episode(
     f: h5py.File,
     name: str,
@@ -186,7 +226,11 @@ def read_episode(
     cameras: Sequence[str] = DEFAULT_CAMERAS,
     pos_scale: float = DEFAULT_POS_SCALE,
     rot_scale: float = DEFAULT_ROT_SCALE,
+    derive_geometry: bool = True,
 ) -> Episode:
+    """One demo. ``derive_geometry``: for a demo without a ``camera`` group, replay its
+    MuJoCo states through its model XML to recover the camera matrices (and, where
+    needed, the grip-site orientation); False leaves such a demo without targets."""
     if action_mode not in ACTION_MODES:
         raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
     key = f"data/{name}"
@@ -208,6 +252,51 @@ def read_episode(
             f"'{demo.name}' attr num_samples={int(demo.attrs['num_samples'])} but obs have {T} frames"
         )
 
+    if action_mode == "delta" and _declared_absolute(f):
+        raise DemoFileError(
+            f"{f.filename}: env_args declares an absolute controller, so the 7-d '{demo.name}/actions' "
+            "are absolute pos | axis-angle | gripper, not deltas; that form is not supported"
+        )
+    # MuJoCo replay: needed for camera matrices the file lacks, or for the grip-site
+    # orientation where the file reports the hand body's.
+    frame, frame_why = eef_quat_frame(f)
+    need_geometry = "camera" not in demo
+    need_site = frame == "body" and "robot0_eef_quat_site" not in obs
+    replay, replay_why = None, ""
+    if need_geometry or need_site:
+        xml = _model_xml(demo)
+        if "states" not in demo or xml is None:
+            replay_why = "no MuJoCo states and model XML (data/<demo>/states, attrs['model_file']) to replay"
+        elif not derive_geometry and not need_site:
+            replay_why = "derivation from MuJoCo states turned off"
+        else:
+            hws = {c: hw for c in cameras if (hw := _image_hw(obs, c)) is not None} if need_geometry else {}
+            try:
+                replay = replay_states(xml, demo["states"][()], hws)
+            except ReplayError as exc:
+                raise DemoFileError(f"'{demo.name}': cannot replay its MuJoCo states: {exc}") from exc
+            if replay.site_pos is None:
+                raise DemoFileError(f"'{demo.name}': the model XML has no grip site (gripper0_[right_]grip_site)")
+            if replay.site_pos.shape[0] != T:
+                raise DemoFileError(f"'{demo.name}/states' has {replay.site_pos.shape[0]} frames, obs have {T}")
+            err = float(np.abs(replay.site_pos - eef_pos).max())
+            if err > 2e-3:  # eef_pos is the grip site in every robosuite version
+                raise DemoFileError(f"'{demo.name}': its states replay to a grip site up to {1000 * err:.1f} mm "
+                                    "from robot0_eef_pos (a model XML that does not belong to these states?)")
+
+    orientation_source = f"robot0_eef_quat (grip site; {frame_why})"
+    if frame == "body":
+        if "robot0_eef_quat_site" in obs:
+            eef_quat = _read(obs, "robot0_eef_quat_site", (T, 4), np.float64)
+            orientation_source = f"robot0_eef_quat_site ({frame_why})"
+        elif replay is not None:
+            eef_quat = matrix_to_quat(replay.site_rot)
+            orientation_source = f"grip site from the MuJoCo states ({frame_why})"
+        else:
+            raise DemoFileError(
+                f"{f.filename}: {frame_why}; the controller tracks the grip site, and '{demo.name}' has neither "
+                f"robot0_eef_quat_site nor MuJoCo states and a model XML to convert it")
+
     if "actions" not in demo:
         raise DemoFileError(f"missing key '{demo.name}/actions'")
     raw = demo["actions"][()]
@@ -221,22 +310,23 @@ def read_episode(
             raise DemoFileError(
                 f"'{demo.name}/actions' has shape {raw.shape}, expected ({T}, {DELTA_ACTION_DIM}) for action_mode='delta'"
             )
-        if _declared_absolute(f):
-            raise DemoFileError(
-                f"{f.filename}: env_args declares an absolute controller, so the 7-d '{demo.name}/actions' "
-                "are absolute pos | axis-angle | gripper, not deltas; that form is not supported"
-            )
         action = delta_to_absolute(raw, eef_pos, eef_quat, pos_scale, rot_scale)
 
     intrinsics: dict[str, np.ndarray] = {}
     extrinsics: dict[str, np.ndarray] = {}
-    if "camera" in demo:  # robomimic / MimicGen files have no camera group
+    geometry_source = "file"
+    if "camera" in demo:
         for cam in cameras:
             if cam not in demo["camera"]:
                 raise DemoFileError(f"missing key '{demo.name}/camera/{cam}'")
             g = demo["camera"][cam]
             intrinsics[cam] = _read(g, "intrinsics", (3, 3), np.float64)
             extrinsics[cam] = _read(g, "extrinsics", (T, 4, 4), np.float64)
+    elif replay is not None and replay.extrinsics and derive_geometry:
+        intrinsics, extrinsics = replay.intrinsics, replay.extrinsics
+        geometry_source = "derived from MuJoCo states"
+    else:  # robomimic / MimicGen files without states, recordings from an uncalibrated camera
+        geometry_source = "none: " + (replay_why or "no camera group and no images to size the cameras by")
 
     return Episode(
         name=name,
@@ -247,6 +337,8 @@ def read_episode(
         joint_vel=joint_vel,
         intrinsics=intrinsics,
         extrinsics=extrinsics,
+        geometry_source=geometry_source,
+        orientation_source=orientation_source,
     )
 
 

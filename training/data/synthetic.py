@@ -22,9 +22,8 @@ from typing import Sequence
 
 import h5py
 import numpy as np
-import torch
 
-from model.rotation import matrix_to_axis_angle, matrix_to_quat, matrix_to_rot6d
+from clients.rotation import matrix_to_axis_angle, matrix_to_quat, matrix_to_rot6d
 
 IMAGE_HW = (84, 84)
 FOVY_DEG = 45.0
@@ -147,14 +146,16 @@ def write_synthetic_file(
     info = {"names": names, "train": names[: n_demos - n_valid], "valid": names[n_demos - n_valid :], "episodes": {}}
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
-        data.attrs["env_args"] = json.dumps({"env_name": "Synthetic", "type": 1, "env_kwargs": {}})
+        # written by focuspool: robot0_eef_quat is the grip-site frame (reader.eef_quat_frame)
+        data.attrs["env_args"] = json.dumps({"env_name": "Synthetic", "type": 1, "env_kwargs": {},
+                                             "focuspool": {"synthetic": True}})
         data.attrs["total"] = int(sum(lengths))
         for name, T in zip(names, lengths):
             ep = synthetic_episode(T, rng)
             info["episodes"][name] = ep
             pos, rot, cmd = ep["pos"], ep["rot"], ep["cmd"]
-            quat = matrix_to_quat(torch.as_tensor(rot)).numpy()
-            rot6d = matrix_to_rot6d(torch.as_tensor(rot)).numpy()
+            quat = matrix_to_quat(rot)
+            rot6d = matrix_to_rot6d(rot)
             # The eye-in-hand camera sits 8 cm up the gripper's z axis, looking along it.
             cam_pos = pos - 0.08 * rot[:, :, 2]
             E_hand = np.stack([world_to_camera(c, R) for c, R in zip(cam_pos, rot)])
@@ -189,8 +190,8 @@ def write_synthetic_file(
             nxt = np.r_[np.arange(1, T), T - 1]
             if robomimic:
                 dpos = (pos[nxt] - pos) / 0.05
-                rel = torch.as_tensor(rot[nxt] @ np.transpose(rot, (0, 2, 1)))
-                daa = matrix_to_axis_angle(rel).numpy() / 0.5
+                rel = rot[nxt] @ np.transpose(rot, (0, 2, 1))
+                daa = matrix_to_axis_angle(rel) / 0.5
                 g["actions"] = np.concatenate([dpos, daa, cmd[:, None]], axis=1)
             else:
                 g["actions"] = np.concatenate([pos[nxt], rot6d[nxt], cmd[:, None]], axis=1)

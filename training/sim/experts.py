@@ -32,9 +32,8 @@ from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import numpy as np
-import torch
 
-from model import rotation
+from clients import rotation
 from clients.sim.env import SimEnv, make_env, pose_to_action10
 
 #: Grip-site orientation with the fingers pointing straight down at the robot's
@@ -86,10 +85,10 @@ def yaw_of_quat(quat_xyzw) -> float:
 
 
 def tilt_matrix(axis_angle) -> np.ndarray:
-    """Rotation matrix of an axis-angle vector (via model.rotation)."""
+    """Rotation matrix of an axis-angle vector."""
     if not np.any(axis_angle):
         return np.eye(3)
-    return rotation.axis_angle_to_matrix(torch.as_tensor(np.asarray(axis_angle, dtype=np.float64))).numpy()
+    return rotation.axis_angle_to_matrix(np.asarray(axis_angle, dtype=np.float64))
 
 
 def rot_z(angle: float) -> np.ndarray:

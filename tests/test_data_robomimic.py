@@ -1,0 +1,225 @@
+"""External (robomimic-layout) demo files: camera matrices derived from the MuJoCo states,
+the robosuite eef-orientation convention, and what training says about its targets.
+
+The file is made the way robomimic's own tools make one, by this test: a short scripted
+episode of delta OSC actions in robosuite's Lift, recorded by robosuite's
+DataCollectionWrapper (MuJoCo states + model XML), laid out as robosuite's
+gather_demonstrations_as_hdf5 writes it (data/demo_1: attrs model_file, states, actions)
+with robomimic's env_args, and observations replayed from the states as robomimic's
+dataset_states_to_obs does (robosuite 1.5's obs keys, upright images). No camera matrices."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import robosuite  # noqa: E402
+import robosuite.macros as macros  # noqa: E402
+from robosuite.controllers import load_composite_controller_config  # noqa: E402
+from robosuite.utils import camera_utils  # noqa: E402
+from robosuite.wrappers import DataCollectionWrapper  # noqa: E402
+
+from clients.rotation import axis_angle_to_matrix, quat_to_matrix, rot6d_to_matrix, rotation_angle  # noqa: E402
+from training.data.dataset import DemoDataset, describe_target_report  # noqa: E402
+from training.data.reader import eef_quat_frame, read_episode, read_episodes  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+CAMS = ("agentview", "robot0_eye_in_hand")
+HW = 84
+STEPS = STATE_COUNT = 30
+
+
+def _make_env(cameras: bool):
+    kwargs = dict(env_name="Lift", robots="Panda", has_renderer=False, ignore_done=True, control_freq=20,
+                  controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"))
+    if cameras:
+        kwargs.update(has_offscreen_renderer=True, use_camera_obs=True, camera_names=list(CAMS),
+                      camera_heights=HW, camera_widths=HW)
+    else:
+        kwargs.update(has_offscreen_renderer=False, use_camera_obs=False)
+    return robosuite.make(**kwargs), kwargs
+
+
+@pytest.fixture(scope="module")
+def robomimic_file(tmp_path_factory):
+    root = tmp_path_factory.mktemp("robomimic")
+    raw_dir = root / "raw"
+    env, kwargs = _make_env(cameras=False)
+    env = DataCollectionWrapper(env, str(raw_dir))
+    env.reset()
+    actions = []
+    rng = np.random.default_rng(3)
+    for t in range(STEPS):
+        # delta OSC: down and sideways, with a turn about the tool axis so that the
+        # orientation frame matters; the gripper closes half way
+        a = np.array([0.2, -0.1, -0.4, 0.0, 0.0, 0.6, 1.0 if t > STEPS // 2 else -1.0])
+        a[:6] += rng.normal(0, 0.05, 6)
+        actions.append(a)
+        env.step(a)
+    env.close()
+    (ep_dir,) = glob.glob(str(raw_dir / "ep_*"))
+    states = []
+    for npz in sorted(glob.glob(os.path.join(ep_dir, "state_*.npz"))):
+        with np.load(npz, allow_pickle=False) as z:  # states only: numeric, no pickle
+            states.extend(z["states"])
+    del states[-1]  # as gather_demonstrations_as_hdf5: the wrapper's last state follows the last action
+    states = np.asarray(states)
+    assert len(states) == len(actions) == STATE_COUNT
+    xml = open(os.path.join(ep_dir, "model.xml")).read()
+
+    # dataset_states_to_obs: replay each state in a rendering env and record its observation
+    render_env, render_kwargs = _make_env(cameras=True)
+    render_env.reset()
+    obs_log: dict[str, list] = {}
+    truth = {"site_rot": [], "cube": [], "proj": {c: [] for c in CAMS}}
+    for s in states:
+        render_env.sim.set_state_from_flattened(s)
+        render_env.sim.forward()
+        o = render_env._get_observations(force_update=True)
+        for k in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_joint_vel"):
+            obs_log.setdefault(k, []).append(np.asarray(o[k], dtype=np.float64))
+        for c in CAMS:
+            img = o[f"{c}_image"]
+            # robomimic stores images upright
+            obs_log.setdefault(f"{c}_image", []).append(img[::-1] if macros.IMAGE_CONVENTION == "opengl" else img)
+            M = camera_utils.get_camera_transform_matrix(render_env.sim, c, HW, HW)
+            truth["proj"][c].append(camera_utils.project_points_from_world_to_camera(
+                np.asarray(o["robot0_eef_pos"])[None], M, HW, HW)[0])
+        truth["site_rot"].append(quat_to_matrix(np.asarray(o["robot0_eef_quat_site"])))
+        truth["cube"].append(np.asarray(o["cube_pos"]))
+    render_env.close()
+
+    path = root / "lift_robomimic.hdf5"
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        env_kwargs = {k: v for k, v in render_kwargs.items() if k not in ("env_name",)}
+        data.attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1, "env_version": robosuite.__version__,
+                                             "env_kwargs": env_kwargs})
+        g = data.create_group("demo_1")
+        g.attrs["model_file"] = xml
+        g.attrs["num_samples"] = len(states)
+        g.create_dataset("states", data=states)
+        g.create_dataset("actions", data=np.asarray(actions))
+        obs = g.create_group("obs")
+        for k, v in obs_log.items():
+            obs.create_dataset(k, data=np.stack(v))
+        f.create_group("mask").create_dataset("train", data=np.array([b"demo_1"]))
+    return path, states, np.asarray(actions), truth
+
+
+def _project(K, E, X):
+    p = K @ (E @ np.append(X, 1.0))[:3]
+    return p[:2] / p[2]  # (col, row)
+
+
+def test_camera_matrices_are_derived_from_the_states_and_match_robosuites_projection(robomimic_file):
+    path, states, _, truth = robomimic_file
+    (ep,) = read_episodes(str(path), split=None, action_mode="delta")
+    assert ep.geometry_source == "derived from MuJoCo states"
+    for c in CAMS:
+        assert ep.has_geometry(c) and ep.extrinsics[c].shape == (len(states), 4, 4)
+        for t in range(len(states)):
+            col, row = _project(ep.intrinsics[c], ep.extrinsics[c][t], ep.eef_pos[t])
+            r_rs, c_rs = truth["proj"][c][t]  # robosuite's (row, col), rounded to whole pixels
+            assert abs(row - r_rs) <= 1.0 and abs(col - c_rs) <= 1.0, (c, t, (row, col), (r_rs, c_rs))
+    # the eye-in-hand camera moves with the arm: its extrinsics change from frame to frame
+    assert np.abs(ep.extrinsics["robot0_eye_in_hand"][0] - ep.extrinsics["robot0_eye_in_hand"][-1]).max() > 1e-3
+    # with derivation turned off the same file has no targets, and says why
+    with h5py.File(path, "r") as f:
+        off = read_episode(f, "demo_1", "delta", CAMS, derive_geometry=False)
+    assert not off.has_geometry("agentview") and off.geometry_source.startswith("none: ")
+
+
+def test_robosuite_15_body_orientation_is_converted_to_the_grip_site(robomimic_file):
+    path, states, actions, truth = robomimic_file
+    with h5py.File(path, "r") as f:
+        frame, why = eef_quat_frame(f)
+        body = quat_to_matrix(f["data/demo_1/obs/robot0_eef_quat"][()])
+    assert frame == "body" and robosuite.__version__ in why
+    (ep,) = read_episodes(str(path), split=None, action_mode="delta")
+    assert "grip site from the MuJoCo states" in ep.orientation_source
+    site = np.stack(truth["site_rot"])
+    state_rot = rot6d_to_matrix(ep.state[:, 3:9].astype(np.float64))
+    assert rotation_angle(state_rot, site).max() < 1e-3  # the state is the site frame (float32 rounding)
+    assert np.degrees(rotation_angle(body, site)).min() > 80  # the file's own quaternion is 90 degrees off
+    # delta -> absolute composes the delta with the site frame the controller tracks
+    target = rot6d_to_matrix(ep.action[:, 3:9].astype(np.float64))
+    expect = axis_angle_to_matrix(np.clip(actions[:, 3:6], -1, 1) * 0.5) @ site
+    assert rotation_angle(target, expect).max() < 1e-3
+    # and it did turn about the tool axis: the conversion matters for the targets too
+    assert np.degrees(rotation_angle(site[0], site[-1])) > 10
+
+
+def test_a_file_this_project_wrote_replays_to_its_own_matrices(tmp_path):
+    from clients.demo_file import DemoWriter
+    from clients.sim.env import SimEnv, describe_env
+    from training.collect import record_episode
+
+    env = SimEnv("lift", "Panda", render=True, image_size=HW)
+    try:
+        ep = None
+        for seed in range(5):
+            ep = record_episode(env, seed)
+            if ep is not None:
+                break
+        assert ep is not None
+    finally:
+        env.close()
+    out = tmp_path / "ours.hdf5"
+    w = DemoWriter(out, describe_env("lift", "Panda", image_size=HW, fast_render=True), resume=False)
+    w.append(ep)
+    w.finish(split_seed=0)
+    path = out
+    with h5py.File(path, "r") as f:
+        filed = read_episode(f, "demo_0", cameras=CAMS)
+        assert isinstance(f["data/demo_0"].attrs["model_file"], str)
+    with h5py.File(path, "a") as f:
+        del f["data/demo_0/camera"]
+    with h5py.File(path, "r") as f:
+        derived = read_episode(f, "demo_0", cameras=CAMS)
+        assert eef_quat_frame(f)[0] == "site"
+    assert filed.geometry_source == "file" and derived.geometry_source == "derived from MuJoCo states"
+    for c in CAMS:
+        np.testing.assert_allclose(derived.intrinsics[c], filed.intrinsics[c], atol=1e-9)
+        # the XML round trip (saved, recompiled) moves frames by ~1e-6: far under a pixel
+        np.testing.assert_allclose(derived.extrinsics[c], filed.extrinsics[c], atol=1e-5)
+        for t in range(filed.length):
+            a = _project(filed.intrinsics[c], filed.extrinsics[c][t], filed.eef_pos[t])
+            b = _project(derived.intrinsics[c], derived.extrinsics[c][t], derived.eef_pos[t])
+            assert np.abs(a - b).max() < 1e-3
+    np.testing.assert_array_equal(derived.state, filed.state)  # a site-frame file is left as it is
+
+
+def test_training_start_says_which_targets_exist_and_whether_the_prior_is_applied(robomimic_file, tmp_path,
+                                                                                   capsys):
+    path, *_ = robomimic_file
+    ds = DemoDataset(str(path), split=None, action_mode="delta", crop=76, grid_hw=(10, 10), cameras=CAMS)
+    rep = ds.target_report()
+    assert rep["views"]["agentview"]["target_frames"] > 0
+    assert rep["views"]["agentview"]["sources"] == {"derived from MuJoCo states": 1}
+    lines = describe_target_report(rep)
+    assert any(l.startswith("attention targets, agentview:") and "derived from MuJoCo states" in l for l in lines)
+
+    # the same file without its states: no targets, and training says the prior is off and logs 0
+    bare = tmp_path / "bare.hdf5"
+    with h5py.File(path, "r") as src, h5py.File(bare, "w") as dst:
+        src.copy("data", dst)
+        src.copy("mask", dst)
+        del dst["data/demo_1/states"]
+        dst["data/demo_1/obs"].create_dataset("robot0_eef_quat_site", data=np.zeros((STATE_COUNT, 4)) + [0, 0, 0, 1])
+    from training.config import config_from_dict, preset_dict
+    from training.train import Trainer
+
+    d = preset_dict("smoke")
+    d.update(data=str(bare), out=str(tmp_path / "run"), action_mode="delta", batch_size=2)
+    trainer = Trainer(config_from_dict(d), resume=False, overwrite=False)
+    err = capsys.readouterr().err
+    assert "attention targets, agentview: 0 of" in err and "none: no MuJoCo states" in err
+    assert "attention prior: OFF" in err and not trainer.prior_active
