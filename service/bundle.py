@@ -202,6 +202,12 @@ def read_manifest(bundle_dir: str | os.PathLike) -> tuple[Manifest, bytes]:
         data = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"{MANIFEST} is not valid JSON: {exc}") from None
+    return parse_manifest(data), raw
+
+
+def parse_manifest(data: Any) -> Manifest:
+    """Validate a manifest's content against the models above: the one check that both
+    the loader (on reading) and the exporter (before writing) apply."""
     if not isinstance(data, dict):
         raise BundleError(f"{MANIFEST} must hold a JSON object")
     # Say "wrong format" plainly before listing field errors of a format we do not read.
@@ -213,10 +219,9 @@ def read_manifest(bundle_dir: str | os.PathLike) -> tuple[Manifest, bytes]:
             f"(this runtime reads {list(SUPPORTED_FORMAT_VERSIONS)})"
         )
     try:
-        manifest = Manifest.model_validate(data)
+        return Manifest.model_validate(data)
     except ValidationError as exc:
         raise BundleError(f"{MANIFEST}: {_format_validation_error(exc)}") from None
-    return manifest, raw
 
 
 def verify_files(bundle_dir: str | os.PathLike, manifest: Manifest) -> None:

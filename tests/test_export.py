@@ -114,6 +114,18 @@ def test_a_ddpm_policy_is_refused_before_anything_is_written(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
+def test_the_manifest_is_validated_by_the_loaders_models_before_it_is_written(tmp_path, monkeypatch):
+    """Export and loading share service.bundle's Manifest: an exporter that writes a manifest the
+    server would refuse fails at export, naming the field, and leaves nothing behind."""
+    import training.export as export
+
+    policy = make_policy("avgpool", "l2", "diffusion")
+    monkeypatch.setattr(export, "STATE_LAYOUT", [{"key": "eef pos", "dim": 3}, *export.STATE_LAYOUT[1:]])
+    with pytest.raises(ValueError, match=r"state\.0\.key"):
+        export_bundle(policy, tmp_path / "b", name="b", trained=False)
+    assert not (tmp_path / "b").exists() and not list(tmp_path.iterdir())
+
+
 def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     """focuspool-export --data/--training-commit/--evaluation, and --annotate afterwards."""
     import json

@@ -34,13 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
+from clients import layout
 from clients.hashing import sha256_file
 
 DEFAULT_CAMERAS = (
     ("agentview", (84, 84), (76, 76)),
     ("robot0_eye_in_hand", (84, 84), (76, 76)),
 )
-DEFAULT_STATE = (("eef_pos", 3), ("eef_rot6d", 6), ("gripper", 1))
+DEFAULT_STATE = layout.STATE_LAYOUT
 
 
 @dataclass

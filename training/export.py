@@ -16,13 +16,16 @@ import numpy as np
 import torch
 from torch import nn
 
+from clients import layout
+from clients.hashing import sha256_file
 from model.policy import FocusPoolPolicy
+from service.bundle import parse_manifest, verify_consistency
 
-from .checkpoint import load_policy, sha256_file
+from .checkpoint import load_policy
 
 FORMAT_VERSION = 1
-STATE_LAYOUT = [{"key": "eef_pos", "dim": 3}, {"key": "eef_rot6d", "dim": 6}, {"key": "gripper", "dim": 1}]
-ACTION_LAYOUT = [{"key": "pos", "dim": 3}, {"key": "rot6d", "dim": 6}, {"key": "gripper", "dim": 1}]
+STATE_LAYOUT = layout.manifest_layout(layout.STATE_LAYOUT)
+ACTION_LAYOUT = layout.manifest_layout(layout.ACTION_LAYOUT)
 
 
 class EncoderGraph(nn.Module):
@@ -107,11 +110,27 @@ def export_bundle(
         # at every step. The same weights serve with DDIM.
         raise ValueError("DDPM sampling draws new noise every step and cannot be exported; use --sampler ddim")
     policy = policy.eval()
-    cfg = policy.cfg
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    try:
+        _write_bundle(policy, tmp, name=name, trained=trained, image_hw=image_hw, provenance=provenance,
+                      normalizer_stats=normalizer_stats, int8_calibration=int8_calibration)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a failed export leaves nothing behind
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out
+
+
+def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: bool, image_hw: tuple[int, int],
+                  provenance: dict[str, Any] | None, normalizer_stats: dict[str, Any] | None,
+                  int8_calibration: list[dict[str, np.ndarray]] | None) -> None:
+    """Everything of :func:`export_bundle` that writes into the temporary directory."""
+    cfg = policy.cfg
     cams = cfg.encoder.cameras
     crop_h, crop_w = cfg.encoder.image_hw
     g = torch.Generator().manual_seed(0)
@@ -171,11 +190,10 @@ def export_bundle(
         "provenance": {**(provenance or {}), "export_parity_max_abs": parity},
         "files": {f: sha256_file(tmp / f) for f in files},
     }
+    # The loader's own models and consistency checks, before anything is written: an
+    # exporter bug fails here, naming the field, rather than at the server.
+    verify_consistency(parse_manifest(json.loads(json.dumps(manifest))))
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return out
 
 
 def _normalizer_stats(policy: FocusPoolPolicy, given: dict[str, Any] | None) -> dict[str, Any]:

@@ -24,12 +24,12 @@ class TorchPolicy:
     """``reset`` / ``act`` for a :class:`model.policy.FocusPoolPolicy` (in eval mode)."""
 
     def __init__(self, policy: FocusPoolPolicy, name: str = "torch", state_keys: tuple[tuple[str, int], ...] | None = None):
-        from clients.sim.env import STATE_KEYS
+        from clients.layout import STATE_LAYOUT
 
         self.policy = policy.eval()
         self.cfg = policy.cfg
         self.name = name
-        self.state_keys = tuple(state_keys or STATE_KEYS)
+        self.state_keys = tuple(state_keys or STATE_LAYOUT)
         if sum(d for _, d in self.state_keys) != self.cfg.state_dim:
             raise ValueError(f"state keys {self.state_keys} do not add up to the policy's state_dim {self.cfg.state_dim}")
         self.history: deque = deque(maxlen=self.cfg.n_obs_steps)

@@ -32,7 +32,7 @@ from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from robosuite.models.grippers import XArm7Gripper  # noqa: E402
 from robosuite.utils import transform_utils as T  # noqa: E402
 
-from clients import rotation  # noqa: E402
+from clients import layout, rotation  # noqa: E402
 from clients.sim import geometry  # noqa: E402
 from clients.sim import tasks as _tasks  # noqa: E402,F401  (registers StackThree with robosuite)
 
@@ -49,7 +49,7 @@ TASKS: dict[str, str] = {
     "stack_three": "StackThree",
 }
 ROBOTS: tuple[str, ...] = ("Panda", "XArm7")
-CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+CAMERAS = layout.CAMERAS
 #: steps at 20 Hz; generous for the scripted experts, which finish well inside them
 DEFAULT_HORIZONS: dict[str, int] = {
     "lift": 200,
@@ -130,27 +130,21 @@ def pose_to_action10(pos, rot_matrix, gripper: float) -> np.ndarray:
     return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d, [float(gripper)]])
 
 
-#: The policy's state keys and sizes, in the order of the flat state vector; the
-#: exported bundles' manifests name the same keys (docs/architecture.md).
-STATE_KEYS: tuple[tuple[str, int], ...] = (("eef_pos", 3), ("eef_rot6d", 6), ("gripper", 1))
+#: The policy's state keys and sizes (kept here for callers of the simulator; the one
+#: home is ``clients.layout``).
+STATE_KEYS = layout.STATE_LAYOUT
 
 
 def policy_state_dict(obs: dict) -> dict[str, np.ndarray]:
-    """The policy's state by key: ``eef_pos``, ``eef_rot6d`` (of the grip-site
-    quaternion) and ``gripper`` (the summed finger opening), float32."""
-    rot6d = rotation.quat_to_rot6d(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
+    """The policy's state by key (``clients.layout.state_parts``) from a simulator
+    observation: the grip-site pose and the summed finger opening."""
     gripper = np.abs(np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64)).sum(axis=-1, keepdims=True)
-    return {
-        "eef_pos": np.asarray(obs["robot0_eef_pos"], dtype=np.float64).astype(np.float32),
-        "eef_rot6d": rot6d.astype(np.float32),
-        "gripper": gripper.astype(np.float32),
-    }
+    return layout.state_parts(obs["robot0_eef_pos"], rotation.quat_to_matrix(obs["robot0_eef_quat"]), gripper)
 
 
 def policy_state(obs: dict) -> np.ndarray:
-    """The policy's 10-d state: ``eef_pos | rot6d(eef_quat) | gripper`` as float32."""
-    parts = policy_state_dict(obs)
-    return np.concatenate([parts[k] for k, _ in STATE_KEYS], axis=-1)
+    """The policy's 10-d state vector ``eef_pos | rot6d(eef_quat) | gripper``, float32."""
+    return layout.flat_state(policy_state_dict(obs))
 
 
 # ------------------------------------------------------------ XArm7 fix-up

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import rotation
+from .. import layout
 from ..policy import Observation
 from .backend import ArmBackend, ArmError, ArmState, Camera
 from .safety import SafetyLayer, Target
@@ -19,12 +19,8 @@ from .streamer import ServoStreamer
 
 
 def state_dict(state: ArmState) -> dict[str, np.ndarray]:
-    """The policy's state keys (``clients.sim.env.STATE_KEYS``) from an arm state."""
-    return {
-        "eef_pos": np.asarray(state.pos, dtype=np.float32),
-        "eef_rot6d": rotation.matrix_to_rot6d(state.rot).astype(np.float32),
-        "gripper": np.array([state.gripper], dtype=np.float32),
-    }
+    """The policy's state by key (``clients.layout.state_parts``) from an arm state."""
+    return layout.state_parts(state.pos, state.rot, [state.gripper])
 
 
 class XArmRobot:

@@ -28,14 +28,15 @@ from typing import Sequence
 import h5py
 import numpy as np
 
+from clients import layout
 from clients.rotation import axis_angle_to_matrix, matrix_to_quat, matrix_to_rot6d, quat_to_matrix
 
 from .replay import ReplayError, replay_states
 
-DEFAULT_CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+DEFAULT_CAMERAS = layout.CAMERAS
 ACTION_MODES = ("absolute", "delta")
-STATE_DIM = 10
-ACTION_DIM = 10
+STATE_DIM = layout.STATE_DIM
+ACTION_DIM = layout.ACTION_DIM
 DELTA_ACTION_DIM = 7
 # robosuite OSC_POSE defaults: input in [-1, 1] maps to +-0.05 m and +-0.5 rad.
 DEFAULT_POS_SCALE = 0.05
@@ -124,9 +125,10 @@ def quat_to_rot6d_np(quat: np.ndarray) -> np.ndarray:
 
 
 def policy_state(eef_pos: np.ndarray, eef_quat: np.ndarray, gripper_qpos: np.ndarray) -> np.ndarray:
-    """The 10-d policy state ``eef_pos | rot6d(eef_quat) | sum(|gripper_qpos|)``, float32."""
+    """The 10-d policy state ``eef_pos | rot6d(eef_quat) | sum(|gripper_qpos|)``, float32
+    (``clients.layout``, as the simulator and the xArm client build it)."""
     opening = np.abs(gripper_qpos).sum(axis=-1, keepdims=True)
-    return np.concatenate([eef_pos, quat_to_rot6d_np(eef_quat), opening], axis=-1).astype(np.float32)
+    return layout.flat_state(layout.state_parts(eef_pos, quat_to_matrix(eef_quat), opening))
 
 
 def delta_to_absolute(
