@@ -35,7 +35,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.config import PolicyConfig  # noqa: E402
 from model.policy import FocusPoolPolicy  # noqa: E402

@@ -32,7 +32,6 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,10 +39,10 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+
+from service.testing import free_port  # noqa: E402
 
 TOKEN = "serve-load-token"
 REPLY_TIMEOUT_S = 1.0
@@ -55,16 +54,9 @@ ROOT = HERE.parent
 # ---------------------------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def make_bundle(realistic: bool = False) -> Path:
-    """A two-view 84x84 test bundle (tests/test_service_support.py; needs the onnx package)."""
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_service_support import write_test_bundle
+    """A two-view 84x84 synthetic bundle (training.synthetic_bundle; needs the onnx package)."""
+    from training.synthetic_bundle import write_test_bundle
 
     import atexit
     import shutil

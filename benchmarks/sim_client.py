@@ -28,8 +28,6 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from clients.remote import connect_policy  # noqa: E402
 from clients.sim.episodes import run_episodes, sim_executor_config  # noqa: E402

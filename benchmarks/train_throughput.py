@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training.config import build_config  # noqa: E402
 from training.data.synthetic import write_synthetic_file  # noqa: E402

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "onnxruntime", "onnx", "fastapi", "uvicorn", "starlette", "model", "training", "service")
 

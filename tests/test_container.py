@@ -3,9 +3,10 @@ service up with the compose file as a user would (from docker/, token required, 
 directory: the image's own default bundle), then talk to it from the host over HTTP and
 Zenoh, reload it with SIGHUP, and check that it is locked down.
 
-Needs a Docker engine, compose (v2 plugin or Debian's docker-compose 1.29) and a base image;
-`scripts/container_prereqs.sh` (run by .ci/run) provides all three on a machine without a
-container registry. Where they are missing the tests skip and say why."""
+Needs a Docker engine, compose (v2 plugin or Debian's docker-compose 1.29), a base image and,
+offline, a wheelhouse of the server's dependencies: the fixture runs
+`scripts/container_prereqs.sh`, which provides them on a machine without a container registry
+(cached: seconds after the first run). Where they cannot be had the tests skip and say why."""
 
 from __future__ import annotations
 
@@ -25,7 +26,10 @@ from clients import protocol as P
 from clients.http_client import HttpPolicyClient
 from clients.zenoh_client import ZenohPolicyClient
 from service.config import DEFAULT_BUNDLE_DIR
-from test_service_support import free_port
+from service.testing import free_port
+
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -91,9 +95,22 @@ class Deployment:
         return self.compose_run("logs", "--tail", "40", "policy-server").stdout[-4000:]
 
 
+def _prerequisites() -> str | None:
+    """Run scripts/container_prereqs.sh (engine, compose, local base, wheelhouse; each step is
+    skipped when done, so this takes seconds after the first time). None when ready, else why not."""
+    try:
+        out = _run(["bash", str(ROOT / "scripts" / "container_prereqs.sh")], timeout=1800, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return "scripts/container_prereqs.sh did not finish in 30 min"
+    if out.returncode != 0:
+        lines = [line for line in out.stderr.splitlines() if line.startswith("container-prereqs:")]
+        return "; ".join(lines[-2:]) or f"scripts/container_prereqs.sh exited {out.returncode}"
+    return None
+
+
 @pytest.fixture(scope="module")
 def deployment():
-    why = _why_no_engine()
+    why = _prerequisites() or _why_no_engine()
     if why:
         pytest.skip(why)
     base = _base_image()

@@ -85,7 +85,7 @@ def test_delta_to_absolute_hand_case():
     np.testing.assert_allclose(out[0, 3:9], R_target[:2].reshape(6), atol=1e-12)
     assert not np.allclose(out[0, 3:9], (R_now @ _rz(0.5))[:2].reshape(6), atol=1e-3)
     assert out[0, 9] == 0.7
-    out = delta_to_absolute(np.array([[0, 0, 0, 0, 0, 0, 3.0]]), np.zeros((1, 3)), quat.numpy(), pos_scale=0.1)
+    out = delta_to_absolute(np.array([[0, 0, 0, 0, 0, 0, 3.0]]), np.zeros((1, 3)), quat, pos_scale=0.1)
     assert out[0, 9] == 1.0
 
 

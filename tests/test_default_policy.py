@@ -1,11 +1,15 @@
 """The shipped default bundle is a trained policy: served for real and driven by the
 simulator client over Zenoh, it lifts the cube (issue 20's quickstart promise)."""
 
+import pytest
 import json
 
 from clients.sim import cli
 from service.config import DEFAULT_BUNDLE_DIR
-from test_service_support import RunningServer
+from service.testing import RunningServer
+
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 # Seeds outside every range in docs/results.md; a fixed noise stream makes the run
 # repeatable (the outcome then depends on the seed and the model only).

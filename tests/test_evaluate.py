@@ -10,6 +10,9 @@ from clients.stats import wilson_interval
 from training.evaluate import evaluate_policy, main
 from clients.sim.video import overlay_attention
 
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 
 def test_wilson_interval_bounds():
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0

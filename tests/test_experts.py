@@ -14,6 +14,9 @@ from concurrent.futures import ProcessPoolExecutor  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 SEEDS = list(range(1000, 1010))
 # longest first, so the two workers finish together
 CASES = [

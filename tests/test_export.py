@@ -15,6 +15,9 @@ from service.runtime import PolicyRuntime
 from training.checkpoint import save_checkpoint
 from training.export import export_bundle
 
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 IDENTITY = [False] * 3 + [True] * 6 + [False]
 

@@ -1,10 +1,14 @@
 """Smoke runs of the service benchmarks (short, so that they keep working; the
 performance targets themselves are not asserted: the shared CI cores make them noisy)."""
 
+import pytest
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,8 +7,8 @@ import shutil
 import pytest
 
 from service.bundle import BundleError, load_bundle, read_manifest, verify_bundle
-from test_service_support import read_manifest as read_json
-from test_service_support import rehash, write_manifest, write_test_bundle
+from training.synthetic_bundle import read_manifest as read_json
+from training.synthetic_bundle import rehash, write_manifest, write_test_bundle
 
 
 @pytest.fixture(scope="module")

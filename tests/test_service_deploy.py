@@ -20,7 +20,8 @@ import yaml
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
 from service.config import DEFAULT_BUNDLE_DIR, SettingsError, load_settings
-from test_service_support import free_port, random_images, random_state, write_test_bundle
+from service.testing import free_port
+from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"

@@ -19,8 +19,8 @@ import pytest
 from clients import protocol as P
 from clients.zenoh_client import ZenohPolicyClient
 from service.bundle import BundleError, load_bundle
-from test_service_support import metric_value, RunningServer, random_images, random_state, read_manifest, write_manifest, \
-    write_test_bundle
+from service.testing import metric_value, RunningServer
+from training.synthetic_bundle import random_images, random_state, read_manifest, write_manifest, write_test_bundle
 
 TOKEN = "hostile-token"
 MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}
@@ -157,7 +157,7 @@ def test_a_manifest_must_say_trained_as_a_boolean(tmp_path):
 def test_the_zenoh_client_reports_its_own_timeout_as_timeout():
     import zenoh
 
-    from test_service_support import free_port
+    from service.testing import free_port
 
     port = free_port()
     cfg = zenoh.Config()
@@ -279,7 +279,7 @@ def test_a_symlinked_directory_in_a_bundle_is_refused(tmp_path):
 def test_stream_observations_on_an_invalid_robot_id_are_counted(tb):
     import zenoh
 
-    from test_service_support import zenoh_peer
+    from service.testing import zenoh_peer
 
     with RunningServer(tb.path, token=TOKEN) as s, httpx.Client(base_url=s.url, timeout=10) as c:
         session = zenoh_peer(s.zenoh_endpoint)
@@ -387,7 +387,7 @@ def test_image_files_are_sized_from_their_header_and_decoded_exactly(client, tb)
 def test_a_decompression_bomb_costs_the_server_no_memory_and_others_are_served(tb, tmp_path):
     import threading
 
-    from test_service_support import free_port
+    from service.testing import free_port
 
     bomb = _png_bomb()
     assert len(bomb) < 1_000_000

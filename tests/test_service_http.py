@@ -11,7 +11,8 @@ import pytest
 
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
-from test_service_support import metric_value, RunningServer, random_images, random_state, write_test_bundle
+from service.testing import metric_value, RunningServer
+from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 TOKEN = "s3cret-token-for-tests"
 MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}

@@ -11,7 +11,11 @@ from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (content_type_conformance, response_schema_conformance,
                                                status_code_conformance)
 
-from test_service_support import RunningServer, write_test_bundle
+from service.testing import RunningServer
+from training.synthetic_bundle import write_test_bundle
+
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 TOKEN = "fuzz-token"
 

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from clients import protocol as P
-from test_service_support import RunningServer, free_port, random_images, random_state, write_test_bundle
+from service.testing import free_port, RunningServer
+from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 CONF = Path(__file__).resolve().parents[1] / "docker" / "nginx.conf"
 TOKEN = "proxy-token"
@@ -25,7 +26,8 @@ MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 # scripts/setup.sh installs nginx-light where it runs as root with apt; elsewhere these
 # tests cannot run and say so
-pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (apt-get install nginx-light)")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(NGINX is None, reason="nginx is not installed (apt-get install nginx-light)")]
 
 
 def conf_seconds(name: str) -> float:

@@ -11,7 +11,7 @@ import pytest
 
 from clients.errors import InvalidField
 from service.runtime import PolicyRuntime
-from test_service_support import random_images, random_state, write_test_bundle
+from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,11 @@ from clients.sim.env import make_env
 from clients.sim.episodes import run_episode, sim_executor_config
 from service.config import DEFAULT_BUNDLE_DIR
 from service.local_policy import LocalBundlePolicy
-from test_service_support import RunningServer, free_port, serve_subprocess, served_ok, write_test_bundle
+from service.testing import free_port, RunningServer, serve_subprocess, served_ok
+from training.synthetic_bundle import write_test_bundle
+
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 TOKEN = "sim-token"
 

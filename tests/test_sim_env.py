@@ -22,6 +22,9 @@ from clients.sim.env import (  # noqa: E402
     raw7_to_action10,
 )
 
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 STATE_KEYS = {
     "robot0_eef_pos",
     "robot0_eef_quat",

@@ -16,6 +16,9 @@ from training.data.synthetic import write_synthetic_file
 from training.plots import read_metrics
 from training.train import Trainer, _build_cli_config, _parser, prior_weight
 
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 
 

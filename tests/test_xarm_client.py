@@ -25,7 +25,11 @@ from clients.xarm.run import run_policy
 from clients.xarm.safety import SafetyLayer, SafetyLimits
 from clients.xarm.sim import SimXArmBackend
 from clients.xarm.streamer import ServoStreamer
-from test_service_support import RunningServer, free_port, serve_subprocess, served_ok, write_test_bundle
+from service.testing import free_port, RunningServer, serve_subprocess, served_ok
+from training.synthetic_bundle import write_test_bundle
+
+# starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
+pytestmark = pytest.mark.slow
 
 TOKEN = "xarm-token"
 REPO = Path(__file__).resolve().parents[1]

@@ -1,7 +1,5 @@
-"""Test bundles for the service: small real ONNX graphs that honour docs/bundle.md.
-
-Until the torch exporter produces real bundles, the service tests (and the
-benchmarks) build bundles here with ``onnx.helper``. The graphs are simple enough
+"""Synthetic policy bundles: small real ONNX graphs that honour docs/bundle.md, built
+with ``onnx.helper`` (no torch, no training), for tests and benchmarks of the server. The graphs are simple enough
 that their outputs can be recomputed in numpy:
 
 encoder.onnx, per frame:
@@ -17,8 +15,8 @@ sampler.onnx:
 sampler so that a call costs a few milliseconds like a small real policy; its
 outputs are then not recomputed in numpy (the light graphs are for checking).
 
-This module holds no tests of the service itself: it is imported by the
-``test_service_*`` modules and by ``benchmarks/``.
+Used by the service tests and by ``benchmarks/`` (installed with the project, so neither
+edits ``sys.path``); needs the ``onnx`` package (the ``train`` and ``dev`` extras).
 """
 
 from __future__ import annotations
@@ -341,89 +339,3 @@ def random_images(bundle: TestBundle, rng: np.random.Generator) -> dict:
 
 def random_state(bundle: TestBundle, rng: np.random.Generator) -> dict:
     return {k: rng.normal(0, 1, d).astype(np.float32) for k, d in bundle.state}
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class RunningServer:
-    """A real PolicyServer (uvicorn on 127.0.0.1 + a Zenoh peer on loopback tcp) in this process."""
-
-    def __init__(self, bundle_path, **overrides):
-        from service.config import load_settings
-        from service.server import PolicyServer
-
-        self.http_port = overrides.pop("http_port", None) or free_port()
-        self.zenoh_port = free_port()
-        self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        settings = dict(bundle=str(bundle_path), http_host="127.0.0.1", http_port=self.http_port,
-                        zenoh_listen=[self.zenoh_endpoint], zenoh_multicast_scouting=False,
-                        log_level="warning", warmup_runs=1, namespace="test")
-        settings.update(overrides)
-        self.settings = load_settings(settings, config_file=None)
-        self.server = PolicyServer(self.settings)
-        self.url = f"http://127.0.0.1:{self.http_port}"
-
-    def __enter__(self):
-        self.server.start_background()
-        return self
-
-    def __exit__(self, *exc):
-        self.server.stop()
-
-
-def zenoh_peer(endpoint: str):
-    """A robot-side Zenoh session: peer mode, connects to the server, multicast scouting off."""
-    import zenoh
-
-    from clients.zenoh_client import zenoh_client_config
-
-    return zenoh.open(zenoh_client_config([endpoint]))
-
-
-def serve_subprocess(http_port, zenoh_port, bundle, token):
-    """``focuspool-serve`` in its own process group (so a test can kill -9 it), ready."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
-    cmd = [sys.executable, "-m", "service.cli", "--bundle", str(bundle), "--http-port", str(http_port),
-           "--http-host", "127.0.0.1",
-           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-zenoh-multicast-scouting", "--token", token,
-           "--namespace", "test", "--log-level", "warning"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    import httpx
-
-    deadline = time.time() + 90
-    while True:
-        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-        try:
-            if httpx.get(f"http://127.0.0.1:{http_port}/readyz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        assert time.time() < deadline, "server did not come up"
-        time.sleep(0.2)
-
-
-def served_ok(http_port) -> int:
-    """Act requests the server has answered with a chunk (from /metrics)."""
-    import httpx
-
-    text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=2).text
-    return int(sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
-                   if line.startswith("focuspool_requests_total{") and 'outcome="ok"' in line))
-
-
-def metric_value(text: str, sample: str, **labels: str) -> float | None:
-    """The value of one sample of a /metrics text (labels matched exactly, in any order), or
-    None when the server did not export it; parsed with prometheus-client's own parser."""
-    from prometheus_client.parser import text_string_to_metric_families
-
-    for family in text_string_to_metric_families(text):
-        for s in family.samples:
-            if s.name == sample and s.labels == labels:
-                return float(s.value)
-    return None
