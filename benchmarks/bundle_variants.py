@@ -27,7 +27,6 @@ import time
 from functools import partial
 from pathlib import Path
 
-
 import numpy as np  # noqa: E402
 
 CAMS = ("agentview", "robot0_eye_in_hand")

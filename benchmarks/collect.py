@@ -21,7 +21,6 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-
 import torch  # noqa: E402
 
 from clients.sim.env import ROBOTS, TASKS, make_env  # noqa: E402
@@ -101,10 +100,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--demos", type=int, default=10, help="rendered Lift demos to time (default 10)")
     p.add_argument("--full-quality", action="store_true", help="also time robosuite's full-quality rendering")
-    p.add_argument("--seeds", type=int, default=10, help="seeds per task and robot for the success table (default 10; use 50 for the reported table)")
+    p.add_argument("--seeds", type=int, default=10, help="seeds per task and robot for the success table (default 10; "
+                                                         "use 50 for the reported table)")
     p.add_argument("--seed-start", type=int, default=0, help="first seed of the success table (default 0)")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), help=f"tasks for the table (default: {' '.join(TASKS)})")
-    p.add_argument("--robots", nargs="+", default=list(ROBOTS), help=f"robots for the table (default: {' '.join(ROBOTS)})")
+    p.add_argument(
+        "--robots", nargs="+", default=list(ROBOTS), help=f"robots for the table (default: {' '.join(ROBOTS)})"
+    )
     p.add_argument("--skip-speed", action="store_true", help="skip the rendered-demo timing")
     p.add_argument("--skip-table", action="store_true", help="skip the success table")
     p.add_argument("--json", type=Path, help="also write the results to this JSON file")
@@ -128,7 +130,10 @@ def main(argv=None) -> int:
             )
         out["speed"] = runs
     if not args.skip_table:
-        print(f"Expert success without rendering, seeds {args.seed_start}..{args.seed_start + args.seeds - 1}:", flush=True)
+        print(
+            f"Expert success without rendering, seeds {args.seed_start}..{args.seed_start + args.seeds - 1}:",
+            flush=True,
+        )
         out["success"] = success_table(args.tasks, args.robots, args.seeds, args.seed_start)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

@@ -35,7 +35,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-
 from model.config import PolicyConfig  # noqa: E402
 from model.policy import FocusPoolPolicy  # noqa: E402
 from service.runtime import PolicyRuntime, make_session_options  # noqa: E402
@@ -88,7 +87,6 @@ def macs_per_chunk(policy: FocusPoolPolicy) -> tuple[float, float]:
 
 def single_core_peak(seconds: float = 1.5) -> dict[str, float]:
     """GFLOP/s (float32) and GOP/s (int8) of one onnxruntime thread on a large MatMul."""
-    import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
@@ -181,8 +179,16 @@ def bench_step_loop(policy: FocusPoolPolicy, workdir: Path, calls: int, threads:
     cond_dim = cfg.n_obs_steps * policy.encoder.feature_dim
     x, t, c = torch.zeros(2, cfg.horizon, cfg.action_dim), torch.tensor([10.0]), torch.zeros(2, cond_dim)
     batch = torch.export.Dim("batch", min=1, max=64)
-    torch.onnx.export(policy.denoiser, (x, t, c), str(path), input_names=["sample", "timestep", "global_cond"], output_names=["eps"],
-                      dynamic_shapes=({0: batch}, None, {0: batch}), dynamo=True, verbose=False)
+    torch.onnx.export(
+        policy.denoiser,
+        (x, t, c),
+        str(path),
+        input_names=["sample", "timestep", "global_cond"],
+        output_names=["eps"],
+        dynamic_shapes=({0: batch}, None, {0: batch}),
+        dynamo=True,
+        verbose=False,
+    )
     sess = ort.InferenceSession(str(path), make_session_options(threads), providers=["CPUExecutionProvider"])
     sampler: DiffusionSampler = policy.sampler
     abars = sampler.alphas_cumprod.numpy()
@@ -242,9 +248,17 @@ def main() -> int:
             best = min(torch_by_threads, key=lambda n: np.percentile(torch_by_threads[n], 50))
             t_torch = torch_by_threads[best]
             chunk_macs = enc_macs + smp_macs  # one new frame encoded + the sampling loop
-            result = {"preset": preset, "calls": calls, "ort": percentiles(t_ort), "torch": percentiles(t_torch),
-                      "macs": chunk_macs, "torch_macs": 2 * enc_macs + smp_macs,
-                      "torch_threads": best, "parts": {k: percentiles(v) for k, v in parts.items()}, "torch_all": {n: percentiles(v) for n, v in torch_by_threads.items()}}
+            result = {
+                "preset": preset,
+                "calls": calls,
+                "ort": percentiles(t_ort),
+                "torch": percentiles(t_torch),
+                "macs": chunk_macs,
+                "torch_macs": 2 * enc_macs + smp_macs,
+                "torch_threads": best,
+                "parts": {k: percentiles(v) for k, v in parts.items()},
+                "torch_all": {n: percentiles(v) for n, v in torch_by_threads.items()},
+            }
             if not args.no_alternatives:
                 result["ort_reencode"] = percentiles(bench_runtime(runtime, max(30, calls // 5), 3, reencode=True))
                 result["step_loop"] = percentiles(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
@@ -258,8 +272,15 @@ def main() -> int:
                     t_b = bench_runtime(rt, calls, args.warmup, parts=bparts)
                     rt.close()
                     macs, label = bundle_macs(b)
-                    bundle_rows.append({"label": label, "ort": percentiles(t_b), "macs": macs,
-                                        "torch": result["torch"], "parts": {k: percentiles(v) for k, v in bparts.items()}})
+                    bundle_rows.append(
+                        {
+                            "label": label,
+                            "ort": percentiles(t_b),
+                            "macs": macs,
+                            "torch": result["torch"],
+                            "parts": {k: percentiles(v) for k, v in bparts.items()},
+                        }
+                    )
 
     load1 = os.getloadavg()
     print(f"\nsingle-core peak (onnxruntime, 1 thread, 1024^3 MatMul): float32 {peak['float32']:.1f} GFLOP/s, "
@@ -277,11 +298,15 @@ def main() -> int:
               f"({100 * gflops / peak['float32']:.0f}% of the float32 peak)")
         print(f"        onnxruntime parts: encode one frame p50 {r['parts']['encode_ms'][0]:.1f} ms, "
               f"sampling loop p50 {r['parts']['sample_ms'][0]:.1f} ms")
-        print("        torch by threads: " + ", ".join(f"{n}: p50 {a:.1f} / p99 {b:.1f} ms" for n, (a, b) in r["torch_all"].items()))
+        print(
+            "        torch by threads: "
+            + ", ".join(f"{n}: p50 {a:.1f} / p99 {b:.1f} ms" for n, (a, b) in r["torch_all"].items())
+        )
     if not args.no_alternatives:
         print("\ndesign alternatives (onnxruntime p50 / p99 per chunk):")
         for r in rows:
-            print(f"  {r['preset']}: bundle as shipped (new frame only, unrolled sampler) {r['ort'][0]:.1f} / {r['ort'][1]:.1f} ms; "
+            print(f"  {r['preset']}: bundle as shipped (new frame only, unrolled sampler) {r['ort'][0]:.1f} / "
+                  f"{r['ort'][1]:.1f} ms; "
                   f"re-encoding both frames {r['ort_reencode'][0]:.1f} / {r['ort_reencode'][1]:.1f} ms")
         print(f"  {r['preset']}: sampling only: unrolled graph {r['parts']['sample_ms'][0]:.1f} / "
               f"{r['parts']['sample_ms'][1]:.1f} ms; numpy loop over a 1-step graph "

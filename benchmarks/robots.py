@@ -29,7 +29,6 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 import numpy as np  # noqa: E402
-
 from serve_load import ServerProcess, percentiles  # noqa: E402
 
 DEFAULT_BUNDLE = HERE.parent / "service" / "default_bundle"
@@ -179,7 +178,8 @@ def main() -> int:
     load1 = os.getloadavg()
     print(f"\n{args.bundle.name}, {args.transport}, robots at {args.rate:g} Hz (executor, low_water {args.low_water}), "
           f"{args.duration:g} s measured per count; load average before {load0[0]:.2f}, after {load1[0]:.2f}")
-    print(f"{'robots':>6} {'underruns':>9} {'failed':>6} {'chunks':>6} {'rtt p50':>8} {'rtt p99':>8} {'Hz/robot':>8} holds")
+    print(f"{'robots':>6} {'underruns':>9} {'failed':>6} {'chunks':>6} {'rtt p50':>8} {'rtt p99':>8} {'Hz/robot':>8} "
+          "holds")
     for r in rows + ([base] if base else []):
         label = f"{r['robots']}" + (" *" if r["mode"] == "per_tick" else "")
         print(f"{label:>6} {r['underruns']:>9} {r['failures']:>6} {r['chunks']:>6} {r['rtt_ms']['p50']:>6.1f}ms "

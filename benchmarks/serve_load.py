@@ -56,10 +56,10 @@ ROOT = HERE.parent
 
 def make_bundle(realistic: bool = False) -> Path:
     """A two-view 84x84 synthetic bundle (training.synthetic_bundle; needs the onnx package)."""
-    from training.synthetic_bundle import write_test_bundle
-
     import atexit
     import shutil
+
+    from training.synthetic_bundle import write_test_bundle
 
     root = Path(tempfile.mkdtemp(prefix="focuspool-bench-"))
     atexit.register(shutil.rmtree, root, True)

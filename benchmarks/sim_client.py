@@ -29,9 +29,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from serve_load import ServerProcess  # noqa: E402
+
 from clients.remote import connect_policy  # noqa: E402
 from clients.sim.episodes import run_episodes, sim_executor_config  # noqa: E402
-from serve_load import ServerProcess  # noqa: E402
 
 TOKEN = "sim-bench-token"
 

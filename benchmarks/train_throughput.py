@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 from training.config import build_config  # noqa: E402
 from training.data.synthetic import write_synthetic_file  # noqa: E402
 from training.train import Trainer  # noqa: E402

@@ -22,10 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-
 import numpy as np  # noqa: E402
-
 from serve_load import ServerProcess, make_bundle, percentiles  # noqa: E402
+
 from clients import protocol as P  # noqa: E402
 from clients.http_client import HttpPolicyClient  # noqa: E402
 from clients.zenoh_client import ZenohPolicyClient  # noqa: E402

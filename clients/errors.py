@@ -118,10 +118,26 @@ class InternalError(ServiceError):
     http_status = 500
 
 
-ERROR_CLASSES = {cls.code: cls for cls in (
-    BadRequest, InvalidField, StaleRequest, UnsupportedVersion, Unauthorized, Forbidden, NotFound, MethodNotAllowed, PayloadTooLarge,
-    UnsupportedMediaType, Overloaded, NotReady, Superseded, Timeout, InternalError,
-)}
+ERROR_CLASSES = {
+    cls.code: cls
+    for cls in (
+        BadRequest,
+        InvalidField,
+        StaleRequest,
+        UnsupportedVersion,
+        Unauthorized,
+        Forbidden,
+        NotFound,
+        MethodNotAllowed,
+        PayloadTooLarge,
+        UnsupportedMediaType,
+        Overloaded,
+        NotReady,
+        Superseded,
+        Timeout,
+        InternalError,
+    )
+}
 
 
 def error_from_dict(err: dict) -> ServiceError:

@@ -11,7 +11,19 @@ import threading
 from typing import Any, Callable
 
 from .errors import ServiceError, Timeout, error_from_dict
-from .protocol import (MSGPACK, ActRequest, ActResponse, act_key, action_key, auth_attachment, decode_response, encode_request, error_key, model_key, obs_key)
+from .protocol import (
+    MSGPACK,
+    ActRequest,
+    ActResponse,
+    act_key,
+    action_key,
+    auth_attachment,
+    decode_response,
+    encode_request,
+    error_key,
+    model_key,
+    obs_key,
+)
 
 
 def zenoh_client_config(connect: list[str], mode: str = "peer", multicast_scouting: bool = False,

@@ -22,9 +22,9 @@ class FocusPoolPolicy(nn.Module):
     absolute actions (B, horizon, action_dim). Normalisation happens inside, with the
     statistics set by :meth:`set_normalizer` and saved in the state dict."""
 
-    def __init__(self, cfg: PolicyConfig = PolicyConfig()) -> None:
+    def __init__(self, cfg: PolicyConfig | None = None) -> None:
         super().__init__()
-        self.cfg = cfg
+        self.cfg = cfg = cfg if cfg is not None else PolicyConfig()
         self.state_normalizer = Normalizer(cfg.state_dim)
         self.action_normalizer = Normalizer(cfg.action_dim)
         self.encoder = ObservationEncoder(cfg.encoder, cfg.state_dim)
@@ -60,7 +60,9 @@ class FocusPoolPolicy(nn.Module):
         new_head = head.model_copy(update={"sampler": sampler, "inference_steps": steps or head.inference_steps})
         self.cfg = PolicyConfig.model_validate({**self.cfg.model_dump(), "head": new_head.model_dump()})
 
-    def global_condition(self, obs: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor | None]:
+    def global_condition(
+        self, obs: Mapping[str, Any]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor | None]:
         state = self.state_normalizer.normalize(obs["state"])
         enc = self.encoder.encode_sequence(obs["images"], state)
         return enc.features.flatten(1), enc.attention, enc.aux_loss

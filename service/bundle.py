@@ -26,8 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from clients.hashing import sha256_file
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
+
+from clients.hashing import sha256_file
 
 FORMAT = "focuspool-bundle"
 SUPPORTED_FORMAT_VERSIONS = (1,)

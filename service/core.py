@@ -23,8 +23,9 @@ from typing import Callable
 import numpy as np
 
 from clients.errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
-from .metrics import ServiceMetrics, reload_error_kind
 from clients.protocol import ActRequest, ActResponse
+
+from .metrics import ServiceMetrics, reload_error_kind
 from .runtime import ActResult, Observation, PolicyRuntime
 
 log = logging.getLogger(__name__)

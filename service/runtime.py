@@ -44,10 +44,11 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .bundle import Bundle, Manifest, load_bundle
 from clients.errors import InvalidField
 from clients.protocol import crop_origin
 from clients.rotation import action10_to_sim7
+
+from .bundle import Bundle, Manifest, load_bundle
 
 log = logging.getLogger(__name__)
 
@@ -284,7 +285,7 @@ class PolicyRuntime:
     # -- validation + preprocessing ---------------------------------------------------------
     def preprocess_image(self, camera: str, image: Any) -> np.ndarray:
         """uint8 (H, W, 3) -> centre-cropped float32 (3, h, w) in [0, 1]."""
-        for name, (ih, iw), (ch, cw) in self._cams:
+        for name, (ih, iw), (ch, cw) in self._cams:  # noqa: B007 (the match is used after break)
             if name == camera:
                 break
         else:

@@ -29,13 +29,25 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from . import PROTOCOL_VERSION, __version__
 from clients import protocol as P
+from clients.errors import (
+    BadRequest,
+    Forbidden,
+    InvalidField,
+    MethodNotAllowed,
+    NotFound,
+    NotReady,
+    PayloadTooLarge,
+    ServiceError,
+    Timeout,
+    Unauthorized,
+    UnsupportedMediaType,
+)
+
+from . import PROTOCOL_VERSION, __version__
 from .bundle import BundleError
 from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
-from clients.errors import (BadRequest, Forbidden, InvalidField, MethodNotAllowed, NotFound, NotReady,
-                            PayloadTooLarge, ServiceError, Timeout, Unauthorized, UnsupportedMediaType)
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime

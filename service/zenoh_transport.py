@@ -22,8 +22,9 @@ from collections import OrderedDict
 from typing import Any, Callable
 
 from clients import protocol as P
-from .core import InferenceCore, Job
 from clients.errors import BadRequest, InvalidField, PayloadTooLarge, ServiceError, Superseded, Unauthorized
+
+from .core import InferenceCore, Job
 
 log = logging.getLogger(__name__)
 

@@ -111,5 +111,7 @@ def test_geodesic_interpolation_and_angle():
     a, b = r.rpy_to_matrix([np.pi, 0, 0]), r.rpy_to_matrix([np.pi, 0.4, 0.9])
     total = r.rotation_angle(a, b)
     mid = r.interpolate_rotation(a, b, 0.25)
-    assert r.rotation_angle(a, mid) == pytest.approx(0.25 * total) and r.rotation_angle(mid, b) == pytest.approx(0.75 * total)
+    assert r.rotation_angle(a, mid) == pytest.approx(0.25 * total) and r.rotation_angle(mid, b) == pytest.approx(
+        0.75 * total
+    )
     np.testing.assert_allclose(r.interpolate_rotation(a, b, 1.0), b, atol=1e-12)

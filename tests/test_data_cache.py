@@ -4,8 +4,8 @@ import os
 import h5py
 import numpy as np
 
-from training.data.cache import ImageCache
 from clients.hashing import sha256_file
+from training.data.cache import ImageCache
 from training.data.synthetic import write_synthetic_file
 
 CAMS = ("agentview", "robot0_eye_in_hand")

@@ -140,7 +140,11 @@ def test_delta_mode_refuses_declared_absolute_7d_actions(tmp_path):
     assert len(read_episodes(path, split=None, action_mode="delta")) == 1
     with h5py.File(path, "a") as f:
         f["data"].attrs["env_args"] = json.dumps(
-            {"env_name": "Lift", "type": 1, "env_kwargs": {"controller_configs": {"type": "OSC_POSE", "control_delta": False}}}
+            {
+                "env_name": "Lift",
+                "type": 1,
+                "env_kwargs": {"controller_configs": {"type": "OSC_POSE", "control_delta": False}},
+            }
         )
     with pytest.raises(DemoFileError, match="absolute controller"):
         read_episodes(path, split=None, action_mode="delta")

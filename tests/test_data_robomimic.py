@@ -205,7 +205,7 @@ def test_training_start_says_which_targets_exist_and_whether_the_prior_is_applie
     assert rep["views"]["agentview"]["target_frames"] > 0
     assert rep["views"]["agentview"]["sources"] == {"derived from MuJoCo states": 1}
     lines = describe_target_report(rep)
-    assert any(l.startswith("attention targets, agentview:") and "derived from MuJoCo states" in l for l in lines)
+    assert any(x.startswith("attention targets, agentview:") and "derived from MuJoCo states" in x for x in lines)
 
     # the same file without its states: no targets, and training says the prior is off and logs 0
     bare = tmp_path / "bare.hdf5"

@@ -47,7 +47,9 @@ def test_validity_behind_outside_image_and_outside_crop():
     assert not valid and heat.sum() == 0
 
     # outside the 84x84 image (col 90) -> invalid before any crop
-    pix, valid = episode_target_pixels(np.array([[0.485, 0.0, 1.0]]), np.array([0]), K, _translate(0, 0, 0)[None], (84, 84))
+    pix, valid = episode_target_pixels(
+        np.array([[0.485, 0.0, 1.0]]), np.array([0]), K, _translate(0, 0, 0)[None], (84, 84)
+    )
     np.testing.assert_allclose(pix[0], [90.0, 41.5])
     assert not valid[0]
 

@@ -1,8 +1,9 @@
 """The shipped default bundle is a trained policy: served for real and driven by the
 simulator client over Zenoh, it lifts the cube (issue 20's quickstart promise)."""
 
-import pytest
 import json
+
+import pytest
 
 from clients.sim import cli
 from service.config import DEFAULT_BUNDLE_DIR

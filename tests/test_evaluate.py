@@ -3,12 +3,12 @@ import json
 import numpy as np
 import pytest
 
+from clients.sim.video import overlay_attention
+from clients.stats import wilson_interval
 from model.config import HeadConfig, PolicyConfig
 from model.policy import FocusPoolPolicy
 from training.checkpoint import load_policy, save_checkpoint
-from clients.stats import wilson_interval
 from training.evaluate import evaluate_policy, main
-from clients.sim.video import overlay_attention
 
 # starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
 pytestmark = pytest.mark.slow

@@ -26,13 +26,23 @@ def make_policy(pooling: str, stage: str, head: str) -> FocusPoolPolicy:
     torch.manual_seed(0)
     cfg = PolicyConfig(
         encoder=EncoderConfig(stage=stage, pooling=PoolingConfig(method=pooling)),
-        head=HeadConfig(kind=head, sampler="flow" if head == "flow" else "ddim", down_dims=(32, 64, 128), inference_steps=4),
+        head=HeadConfig(
+            kind=head, sampler="flow" if head == "flow" else "ddim", down_dims=(32, 64, 128), inference_steps=4
+        ),
     )
     policy = FocusPoolPolicy(cfg)
     policy.set_normalizer(
         {
-            "state": {"min": [-0.3, -0.3, 0.8] + [-1] * 6 + [0.0], "max": [0.3, 0.3, 1.2] + [1] * 6 + [0.08], "identity": IDENTITY},
-            "action": {"min": [-0.3, -0.3, 0.8] + [-1] * 6 + [-1.0], "max": [0.3, 0.3, 1.2] + [1] * 6 + [1.0], "identity": IDENTITY},
+            "state": {
+                "min": [-0.3, -0.3, 0.8] + [-1] * 6 + [0.0],
+                "max": [0.3, 0.3, 1.2] + [1] * 6 + [0.08],
+                "identity": IDENTITY,
+            },
+            "action": {
+                "min": [-0.3, -0.3, 0.8] + [-1] * 6 + [-1.0],
+                "max": [0.3, 0.3, 1.2] + [1] * 6 + [1.0],
+                "identity": IDENTITY,
+            },
         }
     )
     return policy.eval()
@@ -43,7 +53,9 @@ def frames(n=2, seed=0):
     out = []
     for _ in range(n):
         images = {c: rng.integers(0, 256, (84, 84, 3), dtype=np.uint8) for c in ("agentview", "robot0_eye_in_hand")}
-        state = np.concatenate([rng.uniform(-0.2, 0.2, 3) + [0, 0, 1.0], rng.uniform(-1, 1, 6), rng.uniform(0, 0.08, 1)])
+        state = np.concatenate(
+            [rng.uniform(-0.2, 0.2, 3) + [0, 0, 1.0], rng.uniform(-1, 1, 6), rng.uniform(0, 0.08, 1)]
+        )
         out.append((images, state.astype(np.float32)))
     return out
 
@@ -91,8 +103,23 @@ def test_export_cli_from_checkpoint(tmp_path):
     ckpt = save_checkpoint(tmp_path / "ckpt", policy, {"step": 12, "dataset_sha256": "ab" * 32, "image_hw": [84, 84]})
     out = tmp_path / "bundle"
     proc = subprocess.run(
-        [sys.executable, "-m", "training.export", "--ckpt", str(ckpt), "--out", str(out), "--sampler", "ddim", "--steps", "2"],
-        cwd=REPO, capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "training.export",
+            "--ckpt",
+            str(ckpt),
+            "--out",
+            str(out),
+            "--sampler",
+            "ddim",
+            "--steps",
+            "2",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     manifest = json.loads((out / "manifest.json").read_text())
@@ -101,8 +128,21 @@ def test_export_cli_from_checkpoint(tmp_path):
     assert manifest["sampler"] == {"kind": "ddim", "steps": 2}
     assert manifest["provenance"]["export_parity_max_abs"] < 1e-4
     bad = subprocess.run(
-        [sys.executable, "-m", "training.export", "--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--sampler", "flow"],
-        cwd=REPO, capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "training.export",
+            "--ckpt",
+            str(ckpt),
+            "--out",
+            str(tmp_path / "b2"),
+            "--sampler",
+            "flow",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert bad.returncode == 1 and "does not fit" in bad.stderr
     assert not (tmp_path / "b2").exists()

@@ -1,11 +1,12 @@
 """Smoke runs of the service benchmarks (short, so that they keep working; the
 performance targets themselves are not asserted: the shared CI cores make them noisy)."""
 
-import pytest
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 # starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
 pytestmark = pytest.mark.slow

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 
-from service.core import InferenceCore, ReloadError
 from clients.errors import Overloaded, StaleRequest
 from clients.protocol import ActRequest
+from service.core import InferenceCore, ReloadError
 from service.runtime import PolicyRuntime
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 

@@ -238,14 +238,14 @@ def test_compose_proxy_fronts_the_server_with_the_tested_nginx_conf():
 
 def test_dockerfile():
     text = (DOCKER / "Dockerfile").read_text()
-    lines = [l.strip() for l in text.splitlines() if l.strip() and not l.strip().startswith("#")]
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.strip().startswith("#")]
     assert lines[0] == "ARG BASE_IMAGE=python:3.11-slim"  # the default base for users
-    assert [l for l in lines if l.startswith("FROM")] == ["FROM ${BASE_IMAGE} AS build", "FROM ${BASE_IMAGE}"]
-    installs = [l for l in lines if "pip install" in l]
-    assert installs and all("[" not in l and "torch" not in l for l in installs)  # base package only
-    users = [l for l in lines if l.startswith("USER ")]
+    assert [line for line in lines if line.startswith("FROM")] == ["FROM ${BASE_IMAGE} AS build", "FROM ${BASE_IMAGE}"]
+    installs = [line for line in lines if "pip install" in line]
+    assert installs and all("[" not in line and "torch" not in line for line in installs)  # base package only
+    users = [line for line in lines if line.startswith("USER ")]
     assert users and not users[-1].split()[1].startswith(("root", "0"))
-    hc = [l for l in lines if l.startswith("HEALTHCHECK")]
+    hc = [line for line in lines if line.startswith("HEALTHCHECK")]
     assert hc and "/healthz" in text
     assert lines[-1] == 'ENTRYPOINT ["focuspool-serve"]'
     # at the context root: docker-compose 1.29 and the classic builder read only <context>/.dockerignore

@@ -19,7 +19,7 @@ import pytest
 from clients import protocol as P
 from clients.zenoh_client import ZenohPolicyClient
 from service.bundle import BundleError, load_bundle
-from service.testing import metric_value, RunningServer
+from service.testing import RunningServer, metric_value
 from training.synthetic_bundle import random_images, random_state, read_manifest, write_manifest, write_test_bundle
 
 TOKEN = "hostile-token"
@@ -277,7 +277,6 @@ def test_a_symlinked_directory_in_a_bundle_is_refused(tmp_path):
 
 
 def test_stream_observations_on_an_invalid_robot_id_are_counted(tb):
-    import zenoh
 
     from service.testing import zenoh_peer
 
@@ -290,7 +289,10 @@ def test_stream_observations_on_an_invalid_robot_id_are_counted(tb):
             deadline = time.time() + 10
             while time.time() < deadline:
                 text = c.get("/metrics").text
-                if metric_value(text, "focuspool_requests_total", transport="zenoh_stream", outcome="invalid_field") == 1:
+                if (
+                    metric_value(text, "focuspool_requests_total", transport="zenoh_stream", outcome="invalid_field")
+                    == 1
+                ):
                     break
                 time.sleep(0.1)
             else:

@@ -11,7 +11,7 @@ import pytest
 
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
-from service.testing import metric_value, RunningServer
+from service.testing import RunningServer, metric_value
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 TOKEN = "s3cret-token-for-tests"
@@ -240,7 +240,7 @@ def test_probes_metrics_and_docs(tb, client, rng):
         assert metric_value(text, sample, **labels) is not None, (sample, labels)
     assert metric_value(text, "focuspool_requests_total", transport="http", outcome="ok") >= 1
     assert metric_value(text, "focuspool_queue_depth") == 0
-    info = [l for l in text.splitlines() if l.startswith("focuspool_model_info{")]
+    info = [line for line in text.splitlines() if line.startswith("focuspool_model_info{")]
     assert len(info) == 1 and 'name="service_test_bundle"' in info[0] and 'trained="false"' in info[0]
     assert info[0].endswith(" 1.0")
     spec = client.get("/openapi.json").json()

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from clients import protocol as P
-from service.testing import free_port, RunningServer
+from service.testing import RunningServer, free_port
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 CONF = Path(__file__).resolve().parents[1] / "docker" / "nginx.conf"

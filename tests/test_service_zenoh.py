@@ -11,7 +11,7 @@ import pytest
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
 from clients.zenoh_client import ZenohPolicyClient
-from service.testing import metric_value, RunningServer, zenoh_peer
+from service.testing import RunningServer, metric_value, zenoh_peer
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 TOKEN = "zenoh-token-for-tests"

@@ -5,8 +5,6 @@ killed mid-episode, and the in-process bundle behind the same interface."""
 import json
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -21,7 +19,7 @@ from clients.sim.env import make_env
 from clients.sim.episodes import run_episode, sim_executor_config
 from service.config import DEFAULT_BUNDLE_DIR
 from service.local_policy import LocalBundlePolicy
-from service.testing import free_port, RunningServer, serve_subprocess, served_ok
+from service.testing import RunningServer, free_port, serve_subprocess, served_ok
 from training.synthetic_bundle import write_test_bundle
 
 # starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`

@@ -131,7 +131,9 @@ def test_action_conversion_round_trip():
     axis = torch.nn.functional.normalize(torch.randn(64, 3, generator=g, dtype=torch.float64), dim=-1)
     angle = torch.cat([torch.tensor([0.0, 1e-8, np.pi - 1e-6]), torch.rand(61, generator=g) * np.pi]).double()
     aa = (axis * angle[:, None]).numpy()
-    raw7 = np.concatenate([np.random.default_rng(0).uniform(-1, 1, (64, 3)), aa, np.sign(angle[:, None].numpy() - 1)], 1)
+    raw7 = np.concatenate(
+        [np.random.default_rng(0).uniform(-1, 1, (64, 3)), aa, np.sign(angle[:, None].numpy() - 1)], 1
+    )
     a10 = raw7_to_action10(raw7)
     assert a10.shape == (64, 10)
     back = action10_to_raw7(a10)

@@ -43,7 +43,10 @@ def test_prior_weight_schedule():
     assert prior_weight(avg, 0) == 0.0
     afa = build_config("paper", overrides=[parse_override("policy.encoder.pooling.method=afa")])
     assert prior_weight(afa, 0) == 0.0
-    afa_on = build_config("paper", overrides=[parse_override("policy.encoder.pooling.method=afa"), parse_override("prior.apply_to_afa=true")])
+    afa_on = build_config(
+        "paper",
+        overrides=[parse_override("policy.encoder.pooling.method=afa"), parse_override("prior.apply_to_afa=true")],
+    )
     assert prior_weight(afa_on, 0) == pytest.approx(2e-4)
 
 
@@ -74,7 +77,10 @@ def test_resumed_run_matches_uninterrupted_run(demo_file, tmp_path):
     a, b = _params(straight.policy), _params(resumed.policy)
     for k in a:
         assert torch.allclose(a[k], b[k], atol=1e-6), k
-    ea, eb = load_file(str(tmp_path / "a/latest/policy.safetensors")), load_file(str(tmp_path / "b/latest/policy.safetensors"))
+    ea, eb = (
+        load_file(str(tmp_path / "a/latest/policy.safetensors")),
+        load_file(str(tmp_path / "b/latest/policy.safetensors")),
+    )
     for k in ea:
         assert torch.allclose(ea[k], eb[k], atol=1e-6), k
     # The run changed the weights, so the equality above is not trivial.
@@ -93,7 +99,13 @@ def test_metrics_history_drops_steps_superseded_by_a_resume(tmp_path):
     log = tmp_path / "metrics.jsonl"
     log.write_text("".join(json.dumps(x) + "\n" for x in lines))
     history = read_metrics(log)
-    assert [(r["step"], r["loss"]) for r in history if "loss" in r] == [(1, 1.0), (2, 1.0), (3, 0.5), (4, 0.5), (5, 0.5)]
+    assert [(r["step"], r["loss"]) for r in history if "loss" in r] == [
+        (1, 1.0),
+        (2, 1.0),
+        (3, 0.5),
+        (4, 0.5),
+        (5, 0.5),
+    ]
     assert not [r for r in history if r.get("event") == "eval"]
 
 
@@ -257,7 +269,9 @@ def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unch
     stopped._signal = signal.SIGTERM  # as if the handler had run during step 1
     assert stopped.fit()["interrupted"] and read_meta(tmp_path / "b/latest")["step"] == 1
     assert not [r for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
-    resumed = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1), resume=True)
+    resumed = Trainer(
+        _one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1), resume=True
+    )
     resumed.fit()
     evals = [r["step"] for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
     assert evals == [1, 2, 3]  # the evaluation the stop skipped ran first

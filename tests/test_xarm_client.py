@@ -25,7 +25,7 @@ from clients.xarm.run import run_policy
 from clients.xarm.safety import SafetyLayer, SafetyLimits
 from clients.xarm.sim import SimXArmBackend
 from clients.xarm.streamer import ServoStreamer
-from service.testing import free_port, RunningServer, serve_subprocess, served_ok
+from service.testing import RunningServer, free_port, serve_subprocess, served_ok
 from training.synthetic_bundle import write_test_bundle
 
 # starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
@@ -208,9 +208,9 @@ def test_dry_run_on_the_real_backend_sends_no_motion_command(server, tmp_path, m
     """focuspool-xarm run --backend real --dry-run, end to end: the SDK object is the
     recording stand-in (no arm here), the cameras are OpenCV reading video files."""
     import imageio.v2 as imageio
+    from test_xarm_safety import RecordingXArmAPI
 
     from clients.xarm import sdk
-    from test_xarm_safety import RecordingXArmAPI
 
     cams = {}
     for role, colour in (("agentview", (200, 30, 30)), ("robot0_eye_in_hand", (30, 200, 30))):
@@ -288,9 +288,10 @@ def test_bad_configuration_fails_at_start_naming_the_field(capsys):
 
 
 def test_a_recorded_demonstration_loads_in_the_reader_and_trains(tmp_path):
-    from training.data.reader import read_episodes
-    from training.data.dataset import DemoDataset  # noqa: F401  (the trainer's dataset reads this file)
     from test_training import smoke_cfg
+
+    from training.data.dataset import DemoDataset  # noqa: F401  (the trainer's dataset reads this file)
+    from training.data.reader import read_episodes
     from training.train import Trainer
 
     wp = tmp_path / "wp.json"
@@ -307,8 +308,9 @@ def test_a_recorded_demonstration_loads_in_the_reader_and_trains(tmp_path):
     e = eps[0]
     # absolute targets: the first waypoint is 4 cm in x and 6 cm down from the start pose
     np.testing.assert_allclose(e.action[-1, :3], e.eef_pos[0], atol=1e-3)
-    assert np.linalg.norm(e.action[:, :3] - e.eef_pos[0], axis=1).max() == pytest.approx(np.hypot(np.hypot(0.04, 0.03), 0.06),
-                                                                           abs=2e-3)
+    assert np.linalg.norm(e.action[:, :3] - e.eef_pos[0], axis=1).max() == pytest.approx(
+        np.hypot(np.hypot(0.04, 0.03), 0.06), abs=2e-3
+    )
     assert set(np.unique(e.gripper_cmd)) == {-1.0, 1.0}
     assert e.extrinsics["robot0_eye_in_hand"].shape == (len(e.action), 4, 4)
     trainer = Trainer(smoke_cfg(out, tmp_path / "run"))
@@ -372,10 +374,10 @@ def test_opencv_camera_reads_a_video_source_at_the_model_size(tmp_path):
 
 def test_a_controller_error_that_appears_while_running_stops_the_loop(tmp_path):
     import imageio.v2 as imageio
+    from test_xarm_safety import RecordingXArmAPI
 
     from clients.xarm.backend import ArmError
     from clients.xarm.sdk import XArmSdkBackend
-    from test_xarm_safety import RecordingXArmAPI
 
     path = tmp_path / "cam.mp4"
     imageio.mimwrite(path, [np.zeros((84, 84, 3), np.uint8)] * 10, fps=10, macro_block_size=1)

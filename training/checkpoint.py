@@ -56,7 +56,10 @@ def save_checkpoint(
     directory = Path(directory)
     recover_checkpoint(directory)
     # Leftovers of a writer that died mid-save are never the checkpoint.
-    for stale in [*directory.parent.glob(f".{directory.name}.tmp-*"), *directory.parent.glob(f".{directory.name}.old-*")]:
+    for stale in [
+        *directory.parent.glob(f".{directory.name}.tmp-*"),
+        *directory.parent.glob(f".{directory.name}.old-*"),
+    ]:
         shutil.rmtree(stale, ignore_errors=True)
     suffix = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp = directory.with_name(f".{directory.name}.tmp-{suffix}")
@@ -90,7 +93,9 @@ def save_checkpoint(
 
 def _aside_copy(directory: Path) -> Path | None:
     """The newest whole copy that a save moved aside, when the checkpoint itself is gone."""
-    candidates = sorted(directory.parent.glob(f".{directory.name}.old-*"), key=lambda p: p.stat().st_mtime, reverse=True)
+    candidates = sorted(
+        directory.parent.glob(f".{directory.name}.old-*"), key=lambda p: p.stat().st_mtime, reverse=True
+    )
     for aside in candidates:
         if (aside / META_FILE).is_file():
             return aside
@@ -138,7 +143,8 @@ def load_policy(directory: str | Path) -> tuple[FocusPoolPolicy, dict[str, Any]]
     policy = FocusPoolPolicy(PolicyConfig.model_validate(meta["policy_config"]))
     missing, unexpected = policy.load_state_dict(load_policy_weights(directory), strict=False)
     if missing or unexpected:
-        raise CheckpointError(f"checkpoint {directory} does not fit its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+        raise CheckpointError(f"checkpoint {directory} does not fit its config: missing {missing[:5]}, unexpected "
+                              f"{unexpected[:5]}")
     return policy.eval(), meta
 
 

@@ -25,7 +25,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import traceback  # noqa: E402
@@ -36,7 +35,6 @@ from typing import Iterator  # noqa: E402
 import numpy as np  # noqa: E402
 
 from clients.demo_file import DemoWriter  # noqa: E402
-
 
 
 # ------------------------------------------------------------------ episodes

@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--workers", type=int, default=2, help="parallel simulator processes (default 2)")
     parser.add_argument("--max-steps", type=int, help="step limit per episode (default: the task's horizon)")
-    parser.add_argument("--sampler", choices=["ddpm", "ddim", "flow"], help="inference sampler (default: the checkpoint's)")
+    parser.add_argument("--sampler", choices=["ddpm", "ddim", "flow"], help="inference sampler (default: the "
+                                                                            "checkpoint's)")
     parser.add_argument("--steps", type=int, help="inference steps of the sampler (default: the checkpoint's)")
     parser.add_argument("--videos", type=int, default=0, help="record the first N episodes with attention overlays")
     parser.add_argument("--noise-stream", type=int, metavar="N",
@@ -107,7 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     ev = meta.get("train_config", {}).get("eval", {})
     task = args.task or ev.get("task", "lift")
     robot = args.robot or ev.get("robot", "Panda")
-    out = Path(args.out) if args.out else default_out_dir(args.ckpt, int(meta.get("step", 0)), args.seed_start, args.episodes)
+    out = (
+        Path(args.out)
+        if args.out
+        else default_out_dir(args.ckpt, int(meta.get("step", 0)), args.seed_start, args.episodes)
+    )
     out.mkdir(parents=True, exist_ok=True)
     result = evaluate_policy(
         policy, task, robot, args.episodes, seed_start=args.seed_start, workers=args.workers,
@@ -126,8 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     tmp.write_text(json.dumps(summary, indent=2))
     tmp.replace(out / "summary.json")
     lo, hi = summary["ci95"]
-    print(f"{task}/{robot}: success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.1%} "
-          f"(95% CI {lo:.1%}-{hi:.1%}), mean steps {summary['mean_steps']:.0f}; per-seed results in {out / 'summary.json'}")
+    print(
+        f"{task}/{robot}: success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.1%} "
+        f"(95% CI {lo:.1%}-{hi:.1%}), mean steps {summary['mean_steps']:.0f}; "
+        f"per-seed results in {out / 'summary.json'}"
+    )
     return 0
 
 

@@ -134,11 +134,17 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
     cams = cfg.encoder.cameras
     crop_h, crop_w = cfg.encoder.image_hw
     g = torch.Generator().manual_seed(0)
-    frame = tuple(torch.rand(2, 3, crop_h, crop_w, generator=g) for _ in cams) + (torch.randn(2, cfg.state_dim, generator=g),)
+    frame = tuple(torch.rand(2, 3, crop_h, crop_w, generator=g) for _ in cams) + (
+        torch.randn(2, cfg.state_dim, generator=g),
+    )
     encoder = EncoderGraph(policy)
     with torch.no_grad():
         enc_out = encoder(*frame)
-    attn_cams = [c for c in cams if c in policy.encoder(dict(zip(cams, frame[:-1])), frame[-1]).attention] if len(enc_out) > 1 else []
+    attn_cams = (
+        [c for c in cams if c in policy.encoder(dict(zip(cams, frame[:-1])), frame[-1]).attention]
+        if len(enc_out) > 1
+        else []
+    )
     enc_inputs = [f"image_{c}" for c in cams] + ["state"]
     enc_outputs = ["features"] + [f"attention_{c}" for c in attn_cams]
     _export(encoder, frame, tmp / "encoder.onnx", enc_inputs, enc_outputs)
@@ -307,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
                              "untrained in its manifest (the server's built-in default bundle)")
     parser.add_argument("--out", help="bundle directory to write (replaced if it exists)")
     parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's)")
-    parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the checkpoint's)")
+    parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the "
+                                                  "checkpoint's)")
     parser.add_argument("--name", help="bundle name (default: the output directory's name)")
     parser.add_argument("--data", help="the demonstration file the checkpoint was trained on: its demo count is "
                         "recorded (its sha256 must match the checkpoint's)")

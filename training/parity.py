@@ -81,10 +81,10 @@ class _Server:
 
 
 def _torch_factory(ckpt: str, steps: int | None, tag: str):
+    import torch
+
     from .checkpoint import load_policy
     from .torch_policy import TorchPolicy
-
-    import torch
 
     torch.set_num_threads(1)
     policy, _ = load_policy(ckpt)

@@ -57,8 +57,13 @@ def quantize_encoder(src: Path, dst: Path, feeds: Iterable[dict[str, np.ndarray]
     """Write the int8 (QDQ) form of the encoder graph ``src`` to ``dst`` (one file,
     no external data). Returns what was done, for the manifest."""
     import onnx
-    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, \
-        quantize_static
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     feeds = list(feeds)

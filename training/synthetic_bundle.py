@@ -22,11 +22,7 @@ edits ``sys.path``); needs the ``onnx`` package (the ``train`` and ``dev`` extra
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -23,7 +23,9 @@ from model.policy import FocusPoolPolicy
 class TorchPolicy:
     """``reset`` / ``act`` for a :class:`model.policy.FocusPoolPolicy` (in eval mode)."""
 
-    def __init__(self, policy: FocusPoolPolicy, name: str = "torch", state_keys: tuple[tuple[str, int], ...] | None = None):
+    def __init__(
+        self, policy: FocusPoolPolicy, name: str = "torch", state_keys: tuple[tuple[str, int], ...] | None = None
+    ):
         from clients.layout import STATE_LAYOUT
 
         self.policy = policy.eval()
@@ -31,7 +33,8 @@ class TorchPolicy:
         self.name = name
         self.state_keys = tuple(state_keys or STATE_LAYOUT)
         if sum(d for _, d in self.state_keys) != self.cfg.state_dim:
-            raise ValueError(f"state keys {self.state_keys} do not add up to the policy's state_dim {self.cfg.state_dim}")
+            raise ValueError(f"state keys {self.state_keys} do not add up to the policy's state_dim "
+                             f"{self.cfg.state_dim}")
         self.history: deque = deque(maxlen=self.cfg.n_obs_steps)
         self._image_hw: dict[str, tuple[int, int]] = {}
 

@@ -212,12 +212,15 @@ class Trainer:
         self.order = _EpochOrder(len(self.dataset), cfg.batch_size, cfg.seed, self.rank, self.world)
         if self.order.batches_per_epoch() == 0:
             raise ValueError(
-                f"batch_size {cfg.batch_size} x {self.world} process(es) exceeds the {len(self.dataset)} training windows"
+                f"batch_size {cfg.batch_size} x {self.world} process(es) exceeds the {len(self.dataset)} training "
+                "windows"
             )
         self.total_steps = cfg.epochs * self.order.batches_per_epoch()
         if cfg.max_steps is not None:
             self.total_steps = min(self.total_steps, cfg.max_steps)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg.optim.warmup_steps, self.total_steps))
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lr_lambda(cfg.optim.warmup_steps, self.total_steps)
+        )
         self.step = 0
         self._saved_step = -1
         self._signal: int | None = None  # set by the handler, this process only
@@ -304,11 +307,14 @@ class Trainer:
             raise ValueError(f"cannot resume {latest}: its policy config differs from this run's")
         for key in _RESUME_FIXED:
             if saved[key] != getattr(self.cfg, key):
-                raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has {getattr(self.cfg, key)}")
+                raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has "
+                                 f"{getattr(self.cfg, key)}")
         if meta["dataset_sha256"] != self.dataset.dataset_sha256:
-            raise ValueError(f"cannot resume {latest}: {self.cfg.data} is not the data set it was trained on (sha256 differs)")
+            raise ValueError(f"cannot resume {latest}: {self.cfg.data} is not the data set it was trained on (sha256 "
+                             "differs)")
         if int(meta.get("world_size", 1)) != self.world:
-            raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this run has {self.world}")
+            raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this "
+                             f"run has {self.world}")
         changed = sorted(k for k, v in self.cfg.model_dump(mode="json").items() if saved.get(k) != v and k != "preset")
         if changed and self.rank == 0:
             print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
@@ -368,7 +374,9 @@ class Trainer:
         self.save_latest()
         if self._stopped:
             # signal -1: another rank was signalled
-            self._log({"event": "interrupted", "step": self.step, "signal": -1 if self._signal is None else self._signal})
+            self._log(
+                {"event": "interrupted", "step": self.step, "signal": -1 if self._signal is None else self._signal}
+            )
             return {"step": self.step, **last, "best_success": self.best_success, "interrupted": True}
         if self.rank == 0 and self.step >= self.total_steps:
             if not (self.out / "best").exists():
@@ -410,7 +418,9 @@ class Trainer:
             state = f"off (not used by {cfg.policy.encoder.pooling.method}" + \
                     (")" if cfg.prior.weight > 0 else "; prior.weight is 0)")
         elif not self.prior_active:
-            state = "OFF: no frame of the training data has an attention target (see above); prior_weight is logged as 0"
+            state = (
+                "OFF: no frame of the training data has an attention target (see above); prior_weight is logged as 0"
+            )
         else:
             state = f"on, weight {cfg.prior.weight:g} decaying to 0 over {cfg.prior.decay_steps} steps"
         self.prior_state = state
@@ -631,7 +641,10 @@ def main(argv: list[str] | None = None) -> int:
     result = trainer.fit()
     print(json.dumps(result))
     if result.get("interrupted"):
-        print(f"focuspool-train: stopped at step {result['step']}; continue with --resume --out {cfg.out}", file=sys.stderr)
+        print(
+            f"focuspool-train: stopped at step {result['step']}; continue with --resume --out {cfg.out}",
+            file=sys.stderr,
+        )
         return 130
     return 0
 

@@ -153,9 +153,11 @@ def report(s: dict) -> str:
     lines = [
         f"{s['task']}/{s['robot']} via {s['transport']} ({s['model']['name']}): success {s['successes']}/"
         f"{s['episodes']} = {s['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%})",
-        f"  episode steps: mean {s['mean_steps']:.0f}, min {s['steps']['p0'] or 0:.0f}, max {s['steps']['p100'] or 0:.0f}"
+        f"  episode steps: mean {s['mean_steps']:.0f}, min {s['steps']['p0'] or 0:.0f}, "
+        f"max {s['steps']['p100'] or 0:.0f}"
         + (f"; successes {s['mean_steps_success']:.0f}" if s["mean_steps_success"] else ""),
-        f"  chunks {ex['chunks']}: round trip p50 {ms(rt['p50'])} ms, p99 {ms(rt['p99'])} ms; delay p50 {ms(dl['p50'])} "
+        f"  chunks {ex['chunks']}: round trip p50 {ms(rt['p50'])} ms, p99 {ms(rt['p99'])} ms; delay p50 "
+        f"{ms(dl['p50'])} "
         f"ms ({ex['delay_ticks_mean'] or 0:.2f} ticks mean), {ex['dropped_steps']} stale steps dropped, "
         f"{ex['blended_steps']} blended",
         f"  underruns {ex['underruns']} ({(ex.get('underruns_per_min') or 0):.1f}/min at {s['rate_hz']:g} Hz), "

@@ -21,8 +21,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from ..lifetime import die_with_parent
 from ..executor import ChunkExecutor, ExecutorConfig, ExecutorStats, ExecutorStopped
+from ..lifetime import die_with_parent
 from ..policy import Observation, Policy, PolicyUnavailable, noise_stream
 from ..stats import percentiles, wilson_interval
 from .env import CAMERAS, CONTROL_FREQ, SimEnv, make_env, policy_state_dict

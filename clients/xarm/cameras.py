@@ -177,7 +177,9 @@ class RealSenseCamera(_Calibrated):
         try:
             frames = self.pipeline.wait_for_frames(self.timeout_ms)
         except RuntimeError as exc:
-            raise ArmError(f"the RealSense camera {self.serial} delivered no frame within {self.timeout_ms} ms") from exc
+            raise ArmError(
+                f"the RealSense camera {self.serial} delivered no frame within {self.timeout_ms} ms"
+            ) from exc
         color = frames.get_color_frame()
         if not color:
             raise ArmError(f"the RealSense camera {self.serial} delivered a frame set without a colour frame")

@@ -249,8 +249,14 @@ def _run(args, limits: SafetyLimits) -> int:
 
 def _record(args, limits: SafetyLimits) -> int:
     from ..demo_file import DemoWriter
-    from .record import (KeyboardGripper, WaypointDriver, load_waypoints, record_driven, record_guided,
-                         recording_env_args)
+    from .record import (
+        KeyboardGripper,
+        WaypointDriver,
+        load_waypoints,
+        record_driven,
+        record_guided,
+        recording_env_args,
+    )
     from .robot import XArmRobot
     from .run import Interrupted
 

@@ -25,8 +25,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .. import rotation
-from .backend import ArmBackend, ArmError, ArmState, CameraFrame
 from ..sim.env import CAMERAS, CONTROL_FREQ, SimEnv, make_env, policy_state_dict
+from .backend import ArmBackend, ArmError, ArmState, CameraFrame
 
 
 class SimXArmBackend(ArmBackend):
