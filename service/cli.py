@@ -18,7 +18,9 @@ import logging
 import sys
 import typing
 
-from .config import ServeSettings, SettingsError, load_settings
+from clients.cli_support import add_debug_flag, run_cli
+
+from .config import ServeSettings, load_settings
 
 
 def _is_bool(annotation) -> bool:
@@ -39,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="YAML or JSON settings file (also FOCUSPOOL_CONFIG)")
     p.add_argument("--check", action="store_true", help="verify and load the bundle, print a summary, exit")
     p.add_argument("--print-settings", action="store_true", help="print the effective settings and exit")
+    add_debug_flag(p)
     for name, f in ServeSettings.model_fields.items():
         flag = "--" + name.replace("_", "-")
         help_ = f.description or name
@@ -56,14 +59,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = vars(build_parser().parse_args(argv))
+    debug = args.pop("debug")
+    return run_cli("focuspool-serve", lambda: _serve(args), debug)
+
+
+def _serve(args: dict) -> int:
     check = args.pop("check")
     print_settings = args.pop("print_settings")
     config_file = args.pop("config", None)
-    try:
-        settings = load_settings(args, config_file)
-    except SettingsError as exc:
-        print(f"focuspool-serve: {exc}", file=sys.stderr)
-        return 2
+    settings = load_settings(args, config_file)  # SettingsError (a ValueError) names every bad field
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if print_settings:
         print(json.dumps(settings.public_dict(), indent=2))
@@ -80,11 +84,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         server.run()
     except BundleError as exc:
-        print(f"focuspool-serve: bundle refused: {exc}", file=sys.stderr)
-        return 1
-    except (OSError, RuntimeError) as exc:  # a port is taken, Zenoh cannot start, ...
-        print(f"focuspool-serve: {exc}", file=sys.stderr)
-        return 1
+        raise BundleError(f"bundle refused: {exc}") from exc
+    except RuntimeError as exc:  # Zenoh cannot open its endpoint, ...: the user's to fix, like a taken port
+        raise OSError(f"cannot start: {exc}") from exc
     return 0
 
 

@@ -204,16 +204,16 @@ def test_refuses_to_clobber_and_reports_a_capped_run(tmp_path, capsys):
 
     out = tmp_path / "x.hdf5"
     out.write_bytes(b"")
-    with pytest.raises(SystemExit, match="exists"):
-        collect.main(["--task", "lift", "--episodes", "1", "--out", str(out)])
+    assert collect.main(["--task", "lift", "--episodes", "1", "--out", str(out)]) == 2  # a usage error
+    assert "exists; pass --overwrite" in capsys.readouterr().err
     out.unlink()
     (tmp_path / "x.hdf5.partial").write_bytes(b"")
-    with pytest.raises(SystemExit, match="--resume"):
-        collect.main(["--task", "lift", "--episodes", "1", "--out", str(out)])
+    assert collect.main(["--task", "lift", "--episodes", "1", "--out", str(out)]) == 2
+    assert "pass --resume to continue it" in capsys.readouterr().err
     # one attempt allowed, two demos asked for: a clear failure, the demo kept
     rc = collect.main(["--task", "lift", "--episodes", "2", "--workers", "0", "--max-attempts", "1",
                        "--out", str(out), "--overwrite"])
-    assert rc == 1
+    assert rc == collect.EXIT_INCOMPLETE == 3
     assert "only 1 of 2" in capsys.readouterr().err
     assert not out.exists()
     with h5py.File(tmp_path / "x.hdf5.partial", "r") as f:

@@ -144,7 +144,7 @@ def test_export_cli_from_checkpoint(tmp_path):
         text=True,
         timeout=600,
     )
-    assert bad.returncode == 1 and "does not fit" in bad.stderr
+    assert bad.returncode == 2 and "does not fit" in bad.stderr
     assert not (tmp_path / "b2").exists()
 
 
@@ -205,7 +205,7 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     other = tmp_path / "other.hdf5"
     with h5py.File(other, "w") as f:
         f.create_group("data/demo_0")
-    assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 1  # wrong data
+    assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 2  # wrong data
 
 
 def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path):

@@ -117,7 +117,8 @@ def test_cli_reports_a_taken_port(tmp_path):
                       ["--http-port", str(free_port()), "--zenoh-listen", f"tcp/127.0.0.1:{port}"]):
             out = subprocess.run([*cli_command(), "--bundle", str(tb.path), "--log-level", "error", *flags],
                                  capture_output=True, text=True, timeout=60, env=clean_env())
-            assert out.returncode == 1 and str(port) in out.stderr, out.stderr
+            assert out.returncode == 2 and str(port) in out.stderr, out.stderr  # the user's to fix
+            assert "Traceback" not in out.stderr
 
 
 def test_cli_without_bundle_explains_the_default(tmp_path):
@@ -130,7 +131,7 @@ def test_cli_without_bundle_explains_the_default(tmp_path):
             "from service.cli import main; sys.exit(main(['--check']))")
     out = subprocess.run([sys.executable, "-c", code, str(missing)], capture_output=True, text=True, timeout=60,
                          env=clean_env(), cwd=Path(__file__).resolve().parents[1])
-    assert out.returncode == 1, out.stderr
+    assert out.returncode == 2, out.stderr
     assert "no --bundle given and the default bundle is absent" in out.stderr and str(missing) in out.stderr
     assert "--bundle" in out.stderr
 
@@ -154,7 +155,7 @@ def test_cli_check_refuses_a_tampered_bundle(tmp_path):
     (tb.path / "encoder.onnx").write_bytes(b"x")
     out = subprocess.run([*cli_command(), "--bundle", str(tb.path), "--check"], capture_output=True, text=True,
                          timeout=60, env=clean_env())
-    assert out.returncode == 1 and "encoder.onnx" in out.stderr
+    assert out.returncode == 2 and "encoder.onnx" in out.stderr
 
 
 # --------------------------------------------------------------------------------- docker

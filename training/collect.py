@@ -34,7 +34,12 @@ from typing import Iterator  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from clients.cli_support import add_debug_flag, run_cli  # noqa: E402
 from clients.demo_file import DemoWriter  # noqa: E402
+
+#: exit status when the cap on attempts ended the run before --episodes demos: a result to resume,
+#: not an error (clients.cli_support: 2 is a usage error, 1 a bug)
+EXIT_INCOMPLETE = 3
 
 
 # ------------------------------------------------------------------ episodes
@@ -156,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="give up after this many episodes in this run (default: max(2 x episodes, episodes + 20))")
     add("--overwrite", action="store_true", help="replace an existing <out> or <out>.partial instead of refusing")
     add("-v", "--verbose", action="store_true", help="print a line for every demo written and every failed seed")
+    add_debug_flag(p)
     return p
 
 
@@ -169,16 +175,13 @@ def build_inspect_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", type=int, default=0, help="demo index, i.e. data/demo_<N> (default 0)")
     p.add_argument("--out", required=True, help="output PNG path")
     p.add_argument("--every", type=int, default=10, help="draw every N-th frame (default 10)")
+    add_debug_flag(p)
     return p
 
 
-def inspect_main(argv: list[str]) -> int:
-    args = build_inspect_parser().parse_args(argv)
-    try:
-        from training.data.inspect import render_demo_targets
-    except ImportError as e:
-        print(f"focuspool-collect inspect: training.data.inspect is not available ({e})", file=sys.stderr)
-        return 2
+def inspect_main(args: argparse.Namespace) -> int:
+    from training.data.inspect import render_demo_targets
+
     render_demo_targets(args.file, args.demo, args.out, every=args.every)
     print(f"wrote {args.out}")
     return 0
@@ -199,13 +202,13 @@ def collect(args: argparse.Namespace) -> int:
 
     task, robot = canonical_task(args.task), canonical_robot(args.robot)
     if args.episodes < 1:
-        raise SystemExit("--episodes must be at least 1")
+        raise ValueError("--episodes must be at least 1")
     out: Path = args.out
     partial = out.with_name(out.name + ".partial")
     if out.exists() and not args.overwrite:
-        raise SystemExit(f"{out} exists; pass --overwrite to replace it")
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
     if partial.exists() and not (args.resume or args.overwrite):
-        raise SystemExit(
+        raise FileExistsError(
             f"{partial} is left from an interrupted run; pass --resume to continue it or --overwrite to start over"
         )
     if args.overwrite and not args.resume and partial.exists():
@@ -303,7 +306,7 @@ def collect(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             writer.close()
-            return 1
+            return EXIT_INCOMPLETE
         writer.finish(split_seed=args.seed_start)
     except KeyboardInterrupt:
         writer.close()
@@ -324,8 +327,10 @@ def collect(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "inspect":
-        return inspect_main(argv[1:])
-    return collect(build_parser().parse_args(argv))
+        args = build_inspect_parser().parse_args(argv[1:])
+        return run_cli("focuspool-collect inspect", lambda: inspect_main(args), args.debug)
+    args = build_parser().parse_args(argv)
+    return run_cli("focuspool-collect", lambda: collect(args), args.debug)
 
 
 if __name__ == "__main__":

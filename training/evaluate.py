@@ -11,6 +11,7 @@ import sys
 from functools import partial
 from pathlib import Path
 
+from clients.cli_support import add_debug_flag, run_cli
 from clients.sim.episodes import EpisodesResult, run_episodes, sim_executor_config
 from model.policy import FocusPoolPolicy
 
@@ -66,8 +67,6 @@ def default_out_dir(ckpt: str | Path, step: int, seed_start: int, episodes: int)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .checkpoint import load_policy
-
     parser = argparse.ArgumentParser(
         prog="focuspool-eval",
         description="Run a checkpoint's EMA policy closed-loop in the simulator and report its success rate "
@@ -96,15 +95,18 @@ def main(argv: list[str] | None = None) -> int:
         "beside the checkpoint)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
-    try:
-        if args.episodes < 1 or args.workers < 1:
-            raise ValueError("--episodes and --workers must be at least 1")
-        policy, meta = load_policy(args.ckpt)
-        policy.use_sampler(args.sampler, args.steps)
-    except Exception as exc:
-        print(f"focuspool-eval: error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli("focuspool-eval", lambda: _evaluate(args), args.debug)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from .checkpoint import load_policy
+
+    if args.episodes < 1 or args.workers < 1:
+        raise ValueError("--episodes and --workers must be at least 1")
+    policy, meta = load_policy(args.ckpt)
+    policy.use_sampler(args.sampler, args.steps)
     ev = meta.get("train_config", {}).get("eval", {})
     task = args.task or ev.get("task", "lift")
     robot = args.robot or ev.get("robot", "Panda")

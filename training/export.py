@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from clients import layout
+from clients.cli_support import add_debug_flag, run_cli
 from clients.hashing import sha256_file
 from model.policy import FocusPoolPolicy
 from service.bundle import parse_manifest, verify_consistency
@@ -325,58 +326,55 @@ def main(argv: list[str] | None = None) -> int:
                         help="quantize the encoder to int8 (static, QDQ), calibrated on frames of --data; check the "
                         "result closed-loop before serving it (benchmarks/bundle_variants.py)")
     parser.add_argument("--calibration-frames", type=int, default=200, help="frames for --int8-encoder (200)")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
+    if not args.annotate and not args.out:
+        parser.error("--out is required")
+    return run_cli("focuspool-export", lambda: _export_cli(args), args.debug)
+
+
+def _export_cli(args: argparse.Namespace) -> int:
     if args.annotate:
-        try:
-            if not args.evaluation:
-                raise ValueError("--annotate needs --evaluation FILE")
-            annotate_bundle(args.annotate, _evaluation_record(args.evaluation))
-        except Exception as exc:
-            print(f"focuspool-export: error: {exc}", file=sys.stderr)
-            return 1
+        if not args.evaluation:
+            raise ValueError("--annotate needs --evaluation FILE")
+        annotate_bundle(args.annotate, _evaluation_record(args.evaluation))
         print(f"recorded {args.evaluation} in {Path(args.annotate) / 'manifest.json'}")
         return 0
-    if not args.out:
-        parser.error("--out is required")
-    try:
-        if args.untrained:
-            from .config import build_config
+    if args.untrained:
+        from .config import build_config
 
-            torch.manual_seed(0)
-            policy, meta = FocusPoolPolicy(build_config(args.untrained).policy), {"step": 0}
-        else:
-            policy, meta = load_policy(args.ckpt)
-        policy.use_sampler(args.sampler, args.steps)
-        calibration = None
-        if args.int8_encoder:
-            if not args.data:
-                raise ValueError("--int8-encoder needs --data, the demonstrations to calibrate on")
-            from .quantize import calibration_feeds
+        torch.manual_seed(0)
+        policy, meta = FocusPoolPolicy(build_config(args.untrained).policy), {"step": 0}
+    else:
+        policy, meta = load_policy(args.ckpt)
+    policy.use_sampler(args.sampler, args.steps)
+    calibration = None
+    if args.int8_encoder:
+        if not args.data:
+            raise ValueError("--int8-encoder needs --data, the demonstrations to calibrate on")
+        from .quantize import calibration_feeds
 
-            calibration = calibration_feeds(args.data, policy.cfg.encoder.cameras, tuple(policy.cfg.encoder.image_hw),
-                                            frames=args.calibration_frames)
-        out = export_bundle(
-            policy,
-            args.out,
-            name=args.name or Path(args.out).name,
-            trained=int(meta.get("step", 0)) > 0,
-            image_hw=tuple(meta.get("image_hw", (84, 84))),
-            provenance={
-                "checkpoint": str(args.ckpt) if args.ckpt else f"untrained {args.untrained} preset",
-                "dataset_sha256": meta.get("dataset_sha256"),
-                "dataset": _dataset_record(args.data, meta.get("dataset_sha256")) if args.data else None,
-                "training_config": meta.get("train_config"),
-                "training_commit": args.training_commit,
-                "step": meta.get("step"),
-                "evaluation": meta.get("evaluation"),
-                "closed_loop": _evaluation_record(args.evaluation) if args.evaluation else None,
-            },
-            normalizer_stats=meta.get("normalizer_stats"),
-            int8_calibration=calibration,
-        )
-    except Exception as exc:  # the CLI reports one clear line instead of a traceback
-        print(f"focuspool-export: error: {exc}", file=sys.stderr)
-        return 1
+        calibration = calibration_feeds(args.data, policy.cfg.encoder.cameras, tuple(policy.cfg.encoder.image_hw),
+                                        frames=args.calibration_frames)
+    out = export_bundle(
+        policy,
+        args.out,
+        name=args.name or Path(args.out).name,
+        trained=int(meta.get("step", 0)) > 0,
+        image_hw=tuple(meta.get("image_hw", (84, 84))),
+        provenance={
+            "checkpoint": str(args.ckpt) if args.ckpt else f"untrained {args.untrained} preset",
+            "dataset_sha256": meta.get("dataset_sha256"),
+            "dataset": _dataset_record(args.data, meta.get("dataset_sha256")) if args.data else None,
+            "training_config": meta.get("train_config"),
+            "training_commit": args.training_commit,
+            "step": meta.get("step"),
+            "evaluation": meta.get("evaluation"),
+            "closed_loop": _evaluation_record(args.evaluation) if args.evaluation else None,
+        },
+        normalizer_stats=meta.get("normalizer_stats"),
+        int8_calibration=calibration,
+    )
     print(f"wrote bundle {out}")
     return 0
 

@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
 from clients.stats import wilson_interval
 
 METHODS = ("focuspool", "afa", "avgpool", "spatial_softmax", "rcp")
@@ -321,6 +322,7 @@ def _parser() -> argparse.ArgumentParser:
     add("--workers", type=int, default=2, help="parallel simulator processes for collection and evaluation")
     add("--out", default="runs/suite", help="suite directory (default runs/suite)")
     add("--dry-run", action="store_true", help="print the grid and what is done, run nothing")
+    add_debug_flag(p)
     return p
 
 
@@ -336,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"focuspool-suite: error: {exc}", file=sys.stderr)
         return 2
+    return run_cli("focuspool-suite", lambda: _main(args, cells), args.debug)
+
+
+def _main(args: argparse.Namespace, cells: list[Cell]) -> int:
     suite = Suite(args)
     if args.dry_run:
         for c in cells:
@@ -348,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         return suite.run(cells)
     except KeyboardInterrupt:
         print("focuspool-suite: interrupted; run the same command again to continue", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

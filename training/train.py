@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from clients.cli_support import add_debug_flag, run_cli
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
@@ -623,21 +624,22 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true", help="delete the run already in OUT and start over")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any config field, e.g. --set optim.lr=3e-4 --set eval.episodes=10")
+    add_debug_flag(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    try:
-        if args.resume and args.overwrite:
-            raise ValueError("--resume and --overwrite contradict each other")
-        cfg = _build_cli_config(args)
-        if not Path(cfg.data).is_file():
-            raise FileNotFoundError(f"data file not found: {cfg.data} (collect one with focuspool-collect)")
-        trainer = Trainer(cfg, resume=args.resume, overwrite=args.overwrite)
-    except Exception as exc:
-        print(f"focuspool-train: error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli("focuspool-train", lambda: _train(args), args.debug)
+
+
+def _train(args: argparse.Namespace) -> int:
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite contradict each other")
+    cfg = _build_cli_config(args)
+    if not Path(cfg.data).is_file():
+        raise FileNotFoundError(f"data file not found: {cfg.data} (collect one with focuspool-collect)")
+    trainer = Trainer(cfg, resume=args.resume, overwrite=args.overwrite)
     result = trainer.fit()
     print(json.dumps(result))
     if result.get("interrupted"):

@@ -19,6 +19,7 @@ import sys
 from functools import partial
 from pathlib import Path
 
+from ..cli_support import add_debug_flag, run_cli
 from ..remote import connect_policy, is_http_address, zenoh_endpoints
 
 DEFAULT_SEED_START = 300_000  # apart from training's 100000+ and focuspool-eval's 200000+
@@ -73,11 +74,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="session ids are PREFIX-<pid of the simulator process> (default sim-HOSTNAME), so that "
                    "concurrent runs never share a session")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_debug_flag(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    return run_cli("focuspool-sim", lambda: _main(args), args.debug)
+
+
+def _main(args: argparse.Namespace) -> int:
     token = args.token if args.token is not None else os.environ.get("FOCUSPOOL_TOKEN")
     try:
         if args.episodes < 1 or args.workers < 1:

@@ -23,6 +23,7 @@ import os
 import sys
 from pathlib import Path
 
+from ..cli_support import add_debug_flag, run_cli
 from ..executor import ExecutorConfig
 from .backend import ArmError
 from .safety import SafetyLayer, SafetyLimits, Target
@@ -61,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(q: argparse.ArgumentParser) -> None:
+        add_debug_flag(q)
         q.add_argument("--backend", choices=["sim", "real"], default="sim",
                        help="sim: robosuite's XArm7 on this machine (default); real: an arm through xarm-python-sdk")
         q.add_argument("--ip", help="the arm's address (real backend)")
@@ -145,6 +147,10 @@ def _log(args):
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    return run_cli("focuspool-xarm", lambda: _main(args), args.debug)
+
+
+def _main(args: argparse.Namespace) -> int:
     try:
         limits = load_limits(args.backend, args.limits, args.set)
         if args.episodes < 1 or not args.rate > 0:
