@@ -102,48 +102,17 @@ def test_export_cli_from_checkpoint(tmp_path):
     policy = make_policy("focuspool", "l2", "diffusion")
     ckpt = save_checkpoint(tmp_path / "ckpt", policy, {"step": 12, "dataset_sha256": "ab" * 32, "image_hw": [84, 84]})
     out = tmp_path / "bundle"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "training.export",
-            "--ckpt",
-            str(ckpt),
-            "--out",
-            str(out),
-            "--sampler",
-            "ddim",
-            "--steps",
-            "2",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    export = [sys.executable, "-m", "training.export", "--ckpt", str(ckpt)]
+    proc = subprocess.run([*export, "--out", str(out), "--sampler", "ddim", "--steps", "2"],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["trained"] is True and manifest["provenance"]["step"] == 12
     assert manifest["provenance"]["dataset_sha256"] == "ab" * 32
     assert manifest["sampler"] == {"kind": "ddim", "steps": 2}
     assert manifest["provenance"]["export_parity_max_abs"] < 1e-4
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "training.export",
-            "--ckpt",
-            str(ckpt),
-            "--out",
-            str(tmp_path / "b2"),
-            "--sampler",
-            "flow",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    bad = subprocess.run([*export, "--out", str(tmp_path / "b2"), "--sampler", "flow"],
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "does not fit" in bad.stderr
     assert not (tmp_path / "b2").exists()
 
