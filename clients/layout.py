@@ -8,6 +8,9 @@ what a graph was trained on. numpy only: robots import it too.
 
 from __future__ import annotations
 
+from collections import deque
+from typing import Any
+
 import numpy as np
 
 from clients import rotation
@@ -40,3 +43,20 @@ def flat_state(parts: dict[str, np.ndarray]) -> np.ndarray:
 def manifest_layout(layout: tuple[tuple[str, int], ...]) -> list[dict]:
     """A layout as bundle manifests write it: ``[{"key": ..., "dim": ...}, ...]``."""
     return [{"key": k, "dim": d} for k, d in layout]
+
+
+def action_start(n_obs_steps: int) -> int:
+    """The first row of a predicted chunk to execute: the row of the newest observed frame
+    (a chunk spans the To observed frames' times and beyond; rows before are the past)."""
+    return int(n_obs_steps) - 1
+
+
+def observe(history: deque, item: Any, n_obs_steps: int) -> None:
+    """Add one frame's item (features, or preprocessed inputs) to a session's To-frame
+    history: the first frame of a session fills every slot (as training pads an episode's
+    start with its first frame), later frames push the oldest out. ``history`` is a deque
+    with ``maxlen=n_obs_steps``."""
+    if not history:
+        history.extend([item] * int(n_obs_steps))
+    else:
+        history.append(item)

@@ -22,6 +22,7 @@ from typing import Callable
 
 import numpy as np
 
+from clients import layout
 from clients.errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
 from clients.protocol import ActRequest, ActResponse
 
@@ -330,7 +331,7 @@ class InferenceCore:
             action=result.action,
             action_sim7=result.action_sim7 if job.request.sim7 else None,
             attention=result.attention if job.request.attention else {},
-            n_action_steps=m.n_action_steps, action_start=m.n_obs_steps - 1,
+            n_action_steps=m.n_action_steps, action_start=layout.action_start(m.n_obs_steps),
             model={"name": m.name, "version": result.model_version, "trained": m.trained},
             timing=timing, encoded=result.encoded, history_started=result.history_started,
         )

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clients import layout
 from clients.policy import Chunk, Observation, PolicySpec
 
 from .runtime import PolicyRuntime
@@ -48,7 +49,7 @@ class LocalBundlePolicy:
         m = self.runtime.manifest
         timing = dict(res.timing)
         timing["round_trip_ms"] = (time.perf_counter() - t0) * 1e3
-        return Chunk(actions=res.action, start=m.n_obs_steps - 1, n_steps=m.n_action_steps,
+        return Chunk(actions=res.action, start=layout.action_start(m.n_obs_steps), n_steps=m.n_action_steps,
                      attention=dict(res.attention),
                      model={"name": m.name, "version": self.runtime.version, "trained": m.trained},
                      timing=timing, frame_id=res.frame_id, actions_sim7=res.action_sim7)

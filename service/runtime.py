@@ -44,6 +44,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from clients import layout
 from clients.errors import InvalidField
 from clients.protocol import crop_origin
 from clients.rotation import action10_to_sim7
@@ -435,12 +436,13 @@ class PolicyRuntime:
             att = {c: atts[i][j] for i, c in enumerate(self.cameras)} if atts else {}
             h = self._histories.get(o.session_id)
             if h is None:
-                h = _History(deque([feats[j]] * self.n_obs_steps, maxlen=self.n_obs_steps), att, o.frame_id, now)
+                h = _History(deque(maxlen=self.n_obs_steps), att, o.frame_id, now)
+                layout.observe(h.features, feats[j], self.n_obs_steps)
                 self._histories[o.session_id] = h
                 self.stats.sessions_started += 1
                 started.add(k)
             else:
-                h.features.append(feats[j])
+                layout.observe(h.features, feats[j], self.n_obs_steps)
                 h.attention, h.frame_id, h.frames = att, o.frame_id, h.frames + 1
         self.stats.repeated_frames += len(obs) - len(to_encode)
         hists = []

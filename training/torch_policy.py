@@ -15,9 +15,10 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from clients import layout
 from clients.policy import Chunk, Observation, PolicySpec
-from clients.protocol import crop_origin
 from model.policy import FocusPoolPolicy
+from service.runtime import crop_chw
 
 
 class TorchPolicy:
@@ -67,18 +68,13 @@ class TorchPolicy:
         for cam in self.cfg.encoder.cameras:
             img = obs.images[cam]
             self._image_hw[cam] = tuple(img.shape[:2])
-            top, left = crop_origin(img.shape[:2], (ch, cw))
-            crop = img[top:top + ch, left:left + cw].transpose(2, 0, 1).astype(np.float32) / 255.0
-            images[cam] = torch.from_numpy(crop)
+            images[cam] = torch.from_numpy(crop_chw(img, (ch, cw)))
         return {"images": images, "state": self._state(obs.state)}
 
     def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
         t0 = time.perf_counter()
         frame = self._frame(observation)
-        if not self.history:
-            self.history.extend([frame] * self.cfg.n_obs_steps)
-        else:
-            self.history.append(frame)
+        layout.observe(self.history, frame, self.cfg.n_obs_steps)
         # The policy may live on a GPU (evaluation inside a CUDA training run).
         device = next(self.policy.parameters()).device
         cams = self.cfg.encoder.cameras
@@ -91,7 +87,7 @@ class TorchPolicy:
         ms = (time.perf_counter() - t0) * 1e3
         return Chunk(
             actions=action[0].float().cpu().numpy(),
-            start=self.cfg.n_obs_steps - 1,
+            start=layout.action_start(self.cfg.n_obs_steps),
             n_steps=self.cfg.n_action_steps,
             attention={c: a[0, -1].float().cpu().numpy() for c, a in attention.items()},
             model={"name": self.name, "trained": None},
