@@ -23,6 +23,8 @@ class PoolingConfig(_Strict):
     state_conditioning: bool = Field(True, description="FiLM the FocusPool query with the state")
     cond_noise_std: float = Field(0.01, ge=0.0, description="Gaussian noise on the query's state during training")
     keypoints: int = Field(32, ge=1, description="spatial softmax keypoints")
+    rcp_queue: int = Field(1024, ge=1, description="RcP: negatives kept in the MoCo queue")
+    rcp_momentum: float = Field(0.99, ge=0.0, lt=1.0, description="RcP: momentum of the key encoder")
     out_dim: int = Field(128, ge=1)
 
 

@@ -37,7 +37,8 @@ def build_pooling(cfg: EncoderConfig, in_channels: int) -> nn.Module:
     if p.method == "spatial_softmax":
         return SpatialSoftmax(in_channels, p.keypoints, p.out_dim)
     if p.method == "rcp":
-        return RobotCentricPool(in_channels, fourier_bands=p.fourier_bands, cond_dim=cond_dim, out_dim=p.out_dim)
+        return RobotCentricPool(in_channels, fourier_bands=p.fourier_bands, cond_dim=cond_dim, out_dim=p.out_dim,
+                                queue_size=p.rcp_queue, momentum=p.rcp_momentum)
     raise ValueError(f"unknown pooling method {p.method!r}")
 
 

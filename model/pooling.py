@@ -166,10 +166,12 @@ class SpatialSoftmax(nn.Module):
 class RobotCentricPool(nn.Module):
     """RcP: a state-derived query picks one location (one-hot readout).
 
-    The forward pass reads the single best token; gradients flow through the
-    soft attention (straight-through). An InfoNCE term over the batch aligns the
-    query with the token it selected, MoCo style (the other samples' selections
-    are the negatives).
+    The forward pass reads the single best token; gradients flow through the soft
+    attention (straight-through). The query is aligned with the location it picked,
+    MoCo style: the positive is that location's key from a momentum copy of the key
+    encoder, the negatives are a queue of earlier batches' positives (``queue_size``),
+    and the loss is InfoNCE at ``temperature``. The momentum encoder and the queue are
+    buffers of training only; inference reads the online keys.
     """
 
     def __init__(
@@ -180,6 +182,8 @@ class RobotCentricPool(nn.Module):
         cond_dim: int = 4,
         out_dim: int = 128,
         temperature: float = 0.1,
+        queue_size: int = 1024,
+        momentum: float = 0.99,
     ) -> None:
         super().__init__()
         self.fourier = FourierFeatures(fourier_bands)
@@ -188,7 +192,26 @@ class RobotCentricPool(nn.Module):
         self.query = nn.Sequential(nn.Linear(cond_dim, 256), nn.GELU(), nn.Linear(256, embed_dim))
         self.out = nn.Linear(token_dim, out_dim)
         self.temperature = temperature
+        self.momentum = momentum
         init_weights(self)
+        # the momentum key encoder starts as a copy of the online one and only follows it
+        self.key_momentum = nn.Linear(token_dim, embed_dim)
+        self.key_momentum.load_state_dict(self.key.state_dict())
+        self.key_momentum.requires_grad_(False)
+        self.register_buffer("queue", F.normalize(torch.randn(queue_size, embed_dim), dim=-1))
+        self.register_buffer("queue_ptr", torch.zeros((), dtype=torch.long))
+
+    @torch.no_grad()
+    def _momentum_update(self) -> None:
+        for online, slow in zip(self.key.parameters(), self.key_momentum.parameters()):
+            slow.mul_(self.momentum).add_(online.detach(), alpha=1.0 - self.momentum)
+
+    @torch.no_grad()
+    def _enqueue(self, keys: torch.Tensor) -> None:
+        n, size = keys.shape[0], self.queue.shape[0]
+        idx = (self.queue_ptr + torch.arange(n, device=keys.device)) % size
+        self.queue[idx] = keys.to(self.queue.dtype)
+        self.queue_ptr.copy_((self.queue_ptr + n) % size)
 
     def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
         b, _, h, w = features.shape
@@ -200,9 +223,15 @@ class RobotCentricPool(nn.Module):
         hard = F.one_hot(soft.argmax(-1), h * w).to(soft.dtype)
         select = hard - soft.detach() + soft
         picked = (select[:, None] @ tokens).squeeze(1)
-        picked_key = (select[:, None] @ keys).squeeze(1)
         aux = None
-        if self.training and b > 1:
-            sim = query @ picked_key.t() / self.temperature
-            aux = F.cross_entropy(sim, torch.arange(b, device=sim.device))
+        if self.training:
+            with torch.no_grad():
+                self._momentum_update()
+                slow_keys = F.normalize(self.key_momentum(tokens.detach()), dim=-1)
+                positive = (hard[:, None] @ slow_keys).squeeze(1)  # (B, E): the picked location, slow encoder
+            pos = (query * positive).sum(-1, keepdim=True)
+            neg = query @ self.queue.detach().clone().to(query.dtype).t()
+            sim = torch.cat([pos, neg], dim=1) / self.temperature
+            aux = F.cross_entropy(sim, torch.zeros(b, dtype=torch.long, device=sim.device))
+            self._enqueue(positive)
         return PoolOutput(self.out(picked), soft.view(b, h, w), aux)

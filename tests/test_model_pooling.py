@@ -88,3 +88,26 @@ def test_gradients_reach_query_film_networks_and_backbone():
         }
         for name, g in grads.items():
             assert g is not None and g.abs().sum() > 0, f"{cam}: no gradient at {name}"
+
+
+def test_rcp_aligns_with_a_momentum_encoder_and_a_queue_of_negatives():
+    from model.pooling import RobotCentricPool
+
+    torch.manual_seed(0)
+    pool = RobotCentricPool(32, queue_size=6, momentum=0.9).train()
+    assert torch.equal(pool.key_momentum.weight, pool.key.weight)  # starts as a copy
+    assert not any(p.requires_grad for p in pool.key_momentum.parameters())
+    opt = torch.optim.SGD([p for p in pool.parameters() if p.requires_grad], lr=1.0)
+    feats, cond = torch.randn(4, 32, 3, 3), torch.randn(4, 4)
+    queue0 = pool.queue.clone()
+    out = pool(feats, cond)
+    # the four picked locations' slow keys entered the queue, the rest is untouched
+    assert int(pool.queue_ptr) == 4 and (pool.queue != queue0).any(1).sum() == 4
+    assert out.aux_loss is not None and torch.isfinite(out.aux_loss)
+    (out[0].pow(2).mean() + out.aux_loss).backward()  # the policy's loss reaches the keys through the readout
+    opt.step()
+    gap = (pool.key.weight - pool.key_momentum.weight).abs().max()
+    assert gap > 0  # the online keys moved, the slow ones did not (no gradient)
+    pool(feats, cond)  # the next step pulls the slow encoder 10% of the way, and wraps the queue
+    assert (pool.key.weight - pool.key_momentum.weight).abs().max() < gap and int(pool.queue_ptr) == 2
+    assert pool.eval()(feats, cond).aux_loss is None  # inference has no contrastive term
