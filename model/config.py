@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-PoolingMethod = Literal["focuspool", "afa", "avgpool", "spatial_softmax", "rcp"]
+PoolingMethod = Literal["focuspool", "afa", "avgpool", "spatial_softmax", "rcp", "rvt2_crop"]
 
 
 class _Strict(BaseModel):
@@ -25,6 +25,7 @@ class PoolingConfig(_Strict):
     keypoints: int = Field(32, ge=1, description="spatial softmax keypoints")
     rcp_queue: int = Field(1024, ge=1, description="RcP: negatives kept in the MoCo queue")
     rcp_momentum: float = Field(0.99, ge=0.0, lt=1.0, description="RcP: momentum of the key encoder")
+    crop_zoom: float = Field(4.0, ge=1.0, description="RVT-2-style crop: zoom of the crop around the heatmap's pick")
     out_dim: int = Field(128, ge=1)
 
 

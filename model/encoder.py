@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .config import EncoderConfig
-from .pooling import AvgPool, FocusPool, PoolOutput, RobotCentricPool, SpatialSoftmax
+from .pooling import AvgPool, CropPool, FocusPool, PoolOutput, RobotCentricPool, SpatialSoftmax
 from .resnet import ResNet18Trunk
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -39,6 +39,8 @@ def build_pooling(cfg: EncoderConfig, in_channels: int) -> nn.Module:
     if p.method == "rcp":
         return RobotCentricPool(in_channels, fourier_bands=p.fourier_bands, cond_dim=cond_dim, out_dim=p.out_dim,
                                 queue_size=p.rcp_queue, momentum=p.rcp_momentum)
+    if p.method == "rvt2_crop":
+        return CropPool(in_channels, p.out_dim, zoom=p.crop_zoom, norm=cfg.norm)
     raise ValueError(f"unknown pooling method {p.method!r}")
 
 
@@ -74,7 +76,10 @@ class ObservationEncoder(nn.Module):
         pooled, attention, aux = [], {}, []
         for cam in self.cfg.cameras:
             x = (images[cam] - self.pixel_mean) / self.pixel_std
-            out: PoolOutput = self.pools[cam](self.backbones[cam](x), cond)
+            pool = self.pools[cam]
+            feats = self.backbones[cam](x)
+            # the crop baseline reads the image itself too, where its heatmap points
+            out: PoolOutput = pool(feats, cond, x) if isinstance(pool, CropPool) else pool(feats, cond)
             pooled.append(out.feature)
             if out.attention is not None:
                 attention[cam] = out.attention

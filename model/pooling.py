@@ -235,3 +235,52 @@ class RobotCentricPool(nn.Module):
             aux = F.cross_entropy(sim, torch.zeros(b, dtype=torch.long, device=sim.device))
             self._enqueue(positive)
         return PoolOutput(self.out(picked), soft.view(b, h, w), aux)
+
+
+def zoom_crop(image: torch.Tensor, centre: torch.Tensor, zoom: float) -> torch.Tensor:
+    """A ``zoom`` x crop of ``image`` (B, C, H, W) around ``centre`` (B, 2: x, y in the [-1, 1]
+    coordinates of ``grid_sample(align_corners=False)``), resampled bilinearly to (H, W);
+    outside the image reads zeros."""
+    b = image.shape[0]
+    scale = torch.full((b,), 1.0 / zoom, device=image.device, dtype=image.dtype)
+    zero = torch.zeros_like(scale)
+    centre = centre.to(image.dtype)
+    theta = torch.stack((torch.stack((scale, zero, centre[:, 0]), -1),
+                         torch.stack((zero, scale, centre[:, 1]), -1)), 1)  # (B, 2, 3)
+    grid = F.affine_grid(theta, list(image.shape), align_corners=False)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+class CropPool(nn.Module):
+    """The RVT-2-style crop baseline: look where a heatmap says, closer.
+
+    A heatmap over the stage's grid (a 1x1 convolution of the trunk's features, trained
+    towards the next keyframe's pixel by the attention-prior targets at a constant weight)
+    picks a location: its expected cell centre. A ``zoom`` x crop of the input image around
+    it, resampled to the input's size, goes through a second, full ResNet-18 (to layer4),
+    average-pooled, then Linear -> ``out_dim``. The pick is detached: the heatmap is
+    trained by its own target only, as RVT-2 trains its first stage, and the crop branch by
+    the policy's loss. The heatmap is returned as the attention map.
+    """
+
+    def __init__(self, in_channels: int, out_dim: int = 128, zoom: float = 4.0, norm: str = "group") -> None:
+        super().__init__()
+        from .resnet import ResNet18Trunk
+
+        self.heat = nn.Conv2d(in_channels, 1, 1)
+        self.trunk = ResNet18Trunk("l4", norm)
+        self.out = nn.Linear(self.trunk.out_channels, out_dim)
+        self.zoom = float(zoom)
+        init_weights(self)
+
+    def forward(self, features: torch.Tensor, cond: torch.Tensor, image: torch.Tensor) -> PoolOutput:
+        b, _, h, w = features.shape
+        heat = torch.softmax(self.heat(features).flatten(1), dim=-1)  # (B, h*w)
+        # cell centres in the [-1, 1] coordinates of grid_sample(align_corners=False), where
+        # -1 and 1 are the image's outer edges: cell i of n is centred at (2i + 1) / n - 1
+        ys = (2 * torch.arange(h, device=heat.device, dtype=heat.dtype) + 1) / h - 1
+        xs = (2 * torch.arange(w, device=heat.device, dtype=heat.dtype) + 1) / w - 1
+        yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+        centre = (heat @ torch.stack((xx.reshape(-1), yy.reshape(-1)), dim=-1)).detach()  # (B, 2): x, y
+        feat = self.trunk(zoom_crop(image, centre, self.zoom)).mean(dim=(2, 3))
+        return PoolOutput(self.out(feat), heat.view(b, h, w), None)

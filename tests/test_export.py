@@ -73,7 +73,8 @@ def torch_obs(seq):
 
 @pytest.mark.parametrize(
     "pooling,stage,head",
-    [("focuspool", "l2", "diffusion"), ("focuspool", "l1", "flow"), ("spatial_softmax", "l4", "diffusion")],
+    [("focuspool", "l2", "diffusion"), ("focuspool", "l1", "flow"), ("spatial_softmax", "l4", "diffusion"),
+     ("rvt2_crop", "l2", "diffusion")],
 )
 def test_runtime_matches_torch_predict_action(tmp_path, pooling, stage, head):
     policy = make_policy(pooling, stage, head)

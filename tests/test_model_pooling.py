@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -111,3 +112,32 @@ def test_rcp_aligns_with_a_momentum_encoder_and_a_queue_of_negatives():
     pool(feats, cond)  # the next step pulls the slow encoder 10% of the way, and wraps the queue
     assert (pool.key.weight - pool.key_momentum.weight).abs().max() < gap and int(pool.queue_ptr) == 2
     assert pool.eval()(feats, cond).aux_loss is None  # inference has no contrastive term
+
+
+def test_crop_baseline_zooms_where_its_heatmap_points():
+    from model.pooling import CropPool, zoom_crop
+
+    img = torch.zeros(1, 3, 76, 76)
+    img[:, :, 16:24, 51:59] = 1.0  # an 8x8 patch centred on pixel (row 19.5, col 54.5)
+    centre = torch.tensor([[(55.0 / 76) * 2 - 1, (20.0 / 76) * 2 - 1]])
+    crop = zoom_crop(img, centre, 4.0)
+    assert crop.shape == img.shape
+    assert crop[0, :, 28:48, 28:48].mean() > 0.9  # 4x: the patch fills the middle of the crop
+    assert crop[0, :, :8, :8].abs().max() < 1e-6 and crop[0, :, -8:, -8:].abs().max() < 1e-6
+
+    torch.manual_seed(0)
+    pool = CropPool(16, out_dim=8).eval()
+    with torch.no_grad():
+        pool.heat.weight.zero_()
+        pool.heat.weight[0, 0] = 50.0  # the heatmap follows feature channel 0
+    feats = torch.zeros(1, 16, 10, 10)
+    feats[0, 0, 2, 7] = 1.0  # a peak in cell (row 2, col 7)
+    out = pool(feats, torch.zeros(1, 4), img)
+    assert out.feature.shape == (1, 8) and out.aux_loss is None
+    assert out.attention.shape == (1, 10, 10) and out.attention[0, 2, 7] > 0.99
+    # the pick is that cell's centre: x = (2*7 + 1)/10 - 1 = 0.5, y = (2*2 + 1)/10 - 1 = -0.5
+    seen = {}
+    pool.trunk.register_forward_pre_hook(lambda m, args: seen.setdefault("crop", args[0]))
+    pool(feats, torch.zeros(1, 4), img)
+    np.testing.assert_allclose(seen["crop"].numpy(), zoom_crop(img, torch.tensor([[0.5, -0.5]]), 4.0).numpy(),
+                               atol=1e-2)

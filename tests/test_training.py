@@ -34,6 +34,17 @@ def smoke_cfg(data, out, **extra):
     return build_config("smoke", overrides=overrides)
 
 
+def test_the_crop_baseline_trains_its_heatmap_on_the_targets_throughout(demo_file, tmp_path, capsys):
+    crop = build_config("paper", overrides=[parse_override("policy.encoder.pooling.method=rvt2_crop")])
+    assert prior_weight(crop, 0) == prior_weight(crop, 10**6) == crop.prior.crop_heatmap_weight == 1.0
+    trainer = Trainer(smoke_cfg(demo_file, tmp_path / "crop", **{"policy.encoder.pooling.method": "rvt2_crop",
+                                                                  "max_steps": 3}))
+    assert "attention prior: on: the crop baseline's heatmap trains on the targets" in capsys.readouterr().err
+    trainer.fit()
+    steps = [r for r in read_metrics(tmp_path / "crop/metrics.jsonl") if "loss" in r]
+    assert steps and all(r["prior_weight"] == 1.0 and r["prior_loss"] > 0 for r in steps)
+
+
 def test_prior_weight_schedule():
     cfg = build_config("paper")
     assert prior_weight(cfg, 0) == pytest.approx(2e-4)

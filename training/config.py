@@ -34,6 +34,8 @@ class PriorConfig(_Strict):
     decay_steps: int = Field(5000, ge=1, description="steps over which the weight falls linearly to 0")
     sigma: float = Field(1.3, gt=0, description="Gaussian target width in pooling-grid cells")
     apply_to_afa: bool = Field(False, description="also regularise AFA's attention (the paper's ablation)")
+    crop_heatmap_weight: float = Field(1.0, ge=0, description="rvt2_crop: constant weight of its heatmap's loss on "
+                                       "the same targets (its first stage's own objective; no decay)")
 
 
 class EvalConfig(_Strict):

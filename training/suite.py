@@ -29,13 +29,15 @@ import os
 import subprocess
 import sys
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
 from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
 from clients.stats import wilson_interval
+from model.config import PoolingMethod
 
-METHODS = ("focuspool", "afa", "avgpool", "spatial_softmax", "rcp")
+METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
 STAGES = ("l1", "l2", "l3", "l4")
 # What the paper compares FocusPool against (all other methods are baselines).
 PROPOSED = "focuspool"

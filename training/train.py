@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 import time
+import typing
 from datetime import timedelta
 from pathlib import Path
 from typing import Any, Iterator
@@ -23,6 +24,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from clients.cli_support import add_debug_flag, run_cli
+from model.config import PoolingMethod
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
@@ -38,6 +40,8 @@ def prior_weight(cfg: TrainConfig, step: int) -> float:
     """Linear decay from the initial weight to 0 over ``decay_steps``; only methods that
     the prior applies to get a non-zero weight."""
     method = cfg.policy.encoder.pooling.method
+    if method == "rvt2_crop":  # the crop baseline's heatmap learns the targets throughout
+        return cfg.prior.crop_heatmap_weight
     if method != "focuspool" and not (method == "afa" and cfg.prior.apply_to_afa):
         return 0.0
     return cfg.prior.weight * max(0.0, 1.0 - step / cfg.prior.decay_steps)
@@ -422,6 +426,8 @@ class Trainer:
             state = (
                 "OFF: no frame of the training data has an attention target (see above); prior_weight is logged as 0"
             )
+        elif cfg.policy.encoder.pooling.method == "rvt2_crop":
+            state = f"on: the crop baseline's heatmap trains on the targets at weight {cfg.prior.crop_heatmap_weight:g}"
         else:
             state = f"on, weight {cfg.prior.weight:g} decaying to 0 over {cfg.prior.decay_steps} steps"
         self.prior_state = state
@@ -607,7 +613,7 @@ def _parser() -> argparse.ArgumentParser:
                              "or seconds-long for tests; 'custom' is the bare reference defaults")
     parser.add_argument("--config", help="YAML or JSON file of TrainConfig fields, applied over the preset "
                                          "(its own 'preset:' key picks the preset when --preset is not given)")
-    parser.add_argument("--pooling", choices=["focuspool", "afa", "avgpool", "spatial_softmax", "rcp"],
+    parser.add_argument("--pooling", choices=typing.get_args(PoolingMethod),
                         help="pooling method (policy.encoder.pooling.method)")
     parser.add_argument("--stage", choices=["l1", "l2", "l3", "l4"], help="ResNet-18 stage read by the pooling")
     parser.add_argument("--head", choices=["diffusion", "flow"],
