@@ -14,7 +14,8 @@ from training.checkpoint import CheckpointError, load_policy, read_meta, save_ch
 from training.config import build_config, parse_override
 from training.data.synthetic import write_synthetic_file
 from training.plots import read_metrics
-from training.train import Trainer, _build_cli_config, _parser, prior_weight
+from training.train import Trainer, prior_weight
+from training.train_cli import _build_cli_config, _parser
 
 # starts simulators, servers, trainings or exports: left out of `pytest -m "not slow"`
 pytestmark = pytest.mark.slow

@@ -2,36 +2,31 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import json
 import math
 import os
-import random
 import shutil
 import signal
 import sys
 import threading
 import time
-import typing
 from datetime import timedelta
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
-import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader
 
-from clients.cli_support import add_debug_flag, run_cli
-from model.config import PoolingMethod
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig, config_from_dict, load_config_file, merge_overrides, parse_override, preset_dict
+from .config import TrainConfig
 from .data.dataset import DemoDataset, describe_target_report
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
+from .determinism import EpochOrder, SeededWindows, rng_state, seed_all, set_rng_state
 from .ema import EMA
 from .pretrained import load_resnet18_file
 
@@ -55,75 +50,6 @@ def lr_lambda(warmup: int, total: int):
         return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
     return f
-
-
-class _SeededWindows(Dataset):
-    """Crop offsets derived from (seed, epoch, position) instead of a stateful RNG, so a
-    resumed run sees exactly the samples and augmentations an uninterrupted one would,
-    whatever the number of loader workers."""
-
-    def __init__(self, base: DemoDataset, seed: int) -> None:
-        self.base, self.seed = base, seed
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, key: tuple[int, int, int]) -> dict:
-        epoch, position, index = key
-        rng = np.random.default_rng([self.seed, epoch, position])
-        offsets = {}
-        for cam in self.base.cameras:
-            h, w = self.base.image_hw[cam]
-            offsets[cam] = (int(rng.integers(0, h - self.base.crop + 1)), int(rng.integers(0, w - self.base.crop + 1)))
-        return self.base.get_item(index, offsets)
-
-
-class _EpochOrder(Sampler):
-    """A permutation per epoch from (seed, epoch); this rank's share of it, starting at
-    ``start`` batches in (to resume mid-epoch)."""
-
-    def __init__(self, n: int, batch_size: int, seed: int, rank: int = 0, world: int = 1) -> None:
-        self.n, self.batch_size, self.seed, self.rank, self.world = n, batch_size, seed, rank, world
-        self.epoch, self.start = 0, 0
-
-    def batches_per_epoch(self) -> int:
-        return self.n // (self.batch_size * self.world)
-
-    def __len__(self) -> int:
-        return (self.batches_per_epoch() - self.start) * self.batch_size
-
-    def __iter__(self) -> Iterator[tuple[int, int, int]]:
-        order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n)
-        per_rank = self.batches_per_epoch() * self.batch_size
-        mine = order[self.rank * per_rank : (self.rank + 1) * per_rank]
-        for pos in range(self.start * self.batch_size, per_rank):
-            yield (self.epoch, self.rank * per_rank + pos, int(mine[pos]))
-
-
-def _rng_state(device: torch.device) -> dict[str, Any]:
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": torch.from_numpy(np.frombuffer(json.dumps(_np_state()).encode(), dtype=np.uint8).copy()),
-        "python": torch.from_numpy(np.frombuffer(json.dumps(random.getstate()).encode(), dtype=np.uint8).copy()),
-    }
-    if device.type == "cuda":  # noise, timesteps and the prior's keep-mask are drawn there
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _np_state() -> list:
-    name, keys, pos, has_gauss, cached = np.random.get_state()
-    return [name, keys.tolist(), int(pos), int(has_gauss), float(cached)]
-
-
-def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"], device)
-    name, keys, pos, has_gauss, cached = json.loads(bytes(state["numpy"].numpy()).decode())
-    np.random.set_state((name, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
-    py = json.loads(bytes(state["python"].numpy()).decode())
-    random.setstate((py[0], tuple(py[1]), py[2]))
 
 
 def _own_process_group(_worker_id: int) -> None:
@@ -157,12 +83,6 @@ def _run_artifacts(out: Path) -> list[Path]:
     return [p for p in out.iterdir() if p.name in _RUN_ARTIFACTS or p.name.startswith((".latest.", ".best."))]
 
 
-def _seed_all(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    random.seed(seed)
-
-
 class Trainer:
     def __init__(self, cfg: TrainConfig, resume: bool = False, overwrite: bool = False) -> None:
         self.cfg = cfg
@@ -179,7 +99,7 @@ class Trainer:
             torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
         if not resume:
             self._claim_out_dir(overwrite)
-        _seed_all(cfg.seed)
+        seed_all(cfg.seed)
 
         pcfg = cfg.policy
         grid = stage_grid(pcfg.encoder.stage, pcfg.encoder.image_hw[0])
@@ -206,7 +126,7 @@ class Trainer:
                 load_resnet18_file(trunk, cfg.pretrained)
         self.policy.to(self.device)
         if self.world > 1:  # same initial weights everywhere, but each rank its own noise
-            _seed_all(cfg.seed + self.rank)
+            seed_all(cfg.seed + self.rank)
         self.ema = EMA(copy.deepcopy(self.policy), cfg.ema.power, cfg.ema.max_decay) if cfg.ema.enabled else None
         self.model: torch.nn.Module = self.policy
         if self.world > 1:
@@ -214,7 +134,7 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(), lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay
         )
-        self.order = _EpochOrder(len(self.dataset), cfg.batch_size, cfg.seed, self.rank, self.world)
+        self.order = EpochOrder(len(self.dataset), cfg.batch_size, cfg.seed, self.rank, self.world)
         if self.order.batches_per_epoch() == 0:
             raise ValueError(
                 f"batch_size {cfg.batch_size} x {self.world} process(es) exceeds the {len(self.dataset)} training "
@@ -279,7 +199,7 @@ class Trainer:
         """Every rank must call this: each one's RNG state goes into the checkpoint."""
         if self._saved_step == self.step:
             return
-        rng = _rng_state(self.device)
+        rng = rng_state(self.device)
         if self.world > 1:
             ranks: list[Any] = [None] * self.world
             torch.distributed.all_gather_object(ranks, {k: v.cpu() for k, v in rng.items()})
@@ -341,7 +261,7 @@ class Trainer:
         self.best_success = None if best < 0 else best
         self._pending_eval = int(state.get("pending_eval", -1))
         rng = state["rng"]
-        _set_rng_state(rng[self.rank] if isinstance(rng, list) else rng, self.device)
+        set_rng_state(rng[self.rank] if isinstance(rng, list) else rng, self.device)
         self._log({"event": "resumed", "step": self.step})
 
     # -- logging -------------------------------------------------------------------
@@ -460,7 +380,7 @@ class Trainer:
             epoch, in_epoch = divmod(self.step, per_epoch)
             self.order.epoch, self.order.start = epoch, in_epoch
             loader = DataLoader(
-                _SeededWindows(self.dataset, cfg.seed),
+                SeededWindows(self.dataset, cfg.seed),
                 batch_size=cfg.batch_size,
                 sampler=self.order,
                 num_workers=cfg.num_workers,
@@ -545,7 +465,7 @@ class Trainer:
         e = self.cfg.eval
         # Sampling noise in the evaluation must not move the training RNG: `latest` was saved
         # before it, and a run resumed from there must continue exactly as this one does.
-        rng = _rng_state(self.device)
+        rng = rng_state(self.device)
         try:
             result = evaluate_policy(
                 self._eval_policy(), e.task, e.robot, e.episodes, seed_start=e.seed_start, workers=e.workers,
@@ -556,7 +476,7 @@ class Trainer:
             self._log({"event": "eval_failed", "step": self.step, "epoch": epochs_done, "error": repr(exc)})
             return
         finally:
-            _set_rng_state(rng, self.device)
+            set_rng_state(rng, self.device)
         summary = result.summary()
         self._log({"event": "eval", "step": self.step, "epoch": epochs_done, **summary})
         if self.best_success is None or summary["success_rate"] > self.best_success:
@@ -570,92 +490,7 @@ class Trainer:
         plot_metrics(self.out / "metrics.jsonl", self.out / "plots")
 
 
-def _build_cli_config(args: argparse.Namespace) -> TrainConfig:
-    """Preset -> --config file -> direct flags -> --set. With --resume and neither --preset
-    nor --config, the starting point is the checkpoint's own config instead of a preset."""
-    overrides = [parse_override(text) for text in args.set]
-    direct = {
-        "data": args.data, "out": args.out, "epochs": args.epochs, "batch_size": args.batch_size,
-        "device": args.device, "num_workers": args.workers, "seed": args.seed, "pretrained": args.pretrained,
-    }
-    overrides.insert(0, {k: v for k, v in direct.items() if v is not None})
-    if args.pooling:
-        overrides.insert(0, {"policy": {"encoder": {"pooling": {"method": args.pooling}}}})
-    if args.stage:
-        overrides.insert(0, {"policy": {"encoder": {"stage": args.stage}}})
-    if args.resume and args.preset is None and args.config is None:
-        if not args.out:
-            raise ValueError("--resume needs --out, the run directory to continue")
-        base = read_meta(Path(args.out) / "latest")["train_config"]
-    else:
-        file_preset = load_config_file(args.config).get("preset") if args.config else None
-        if args.preset and file_preset and args.preset != file_preset:
-            raise ValueError(f"--preset {args.preset} conflicts with 'preset: {file_preset}' in {args.config}")
-        base = preset_dict(args.preset or file_preset or "cpu", args.config)
-    kind = merge_overrides(base, overrides).get("policy", {}).get("head", {}).get("kind", "diffusion")
-    if args.head and args.head != kind:
-        # Switching the head kind needs a sampler of that kind; keeping the kind keeps the sampler.
-        sampler = "flow" if args.head == "flow" else "ddim"
-        overrides.insert(0, {"policy": {"head": {"kind": args.head, "sampler": sampler}}})
-    return config_from_dict(base, overrides)
+if __name__ == "__main__":  # python -m training.train / torchrun -m training.train: the CLI
+    from .train_cli import main
 
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="focuspool-train",
-        description="Train a FocusPool (or baseline) diffusion policy on a demonstration HDF5 file. "
-        "Settings come from a preset, then --config, then the flags below, then --set.",
-    )
-    parser.add_argument("--data", help="demonstration file (robomimic layout), e.g. data/lift_panda.hdf5")
-    parser.add_argument("--out", help="run directory; checkpoints go to OUT/latest and OUT/best")
-    parser.add_argument("--preset", choices=["paper", "cpu", "smoke", "custom"],
-                        help="recipe to start from: the paper's, one sized for 2 CPU cores (the default), "
-                             "or seconds-long for tests; 'custom' is the bare reference defaults")
-    parser.add_argument("--config", help="YAML or JSON file of TrainConfig fields, applied over the preset "
-                                         "(its own 'preset:' key picks the preset when --preset is not given)")
-    parser.add_argument("--pooling", choices=typing.get_args(PoolingMethod),
-                        help="pooling method (policy.encoder.pooling.method)")
-    parser.add_argument("--stage", choices=["l1", "l2", "l3", "l4"], help="ResNet-18 stage read by the pooling")
-    parser.add_argument("--head", choices=["diffusion", "flow"],
-                        help="action head: diffusion (DDPM training, DDPM/DDIM sampling) or flow matching")
-    parser.add_argument("--epochs", type=int, help="training epochs")
-    parser.add_argument("--batch-size", type=int, help="batch size per process")
-    parser.add_argument("--device", help="cpu, cuda or cuda:N (cuda trains in bfloat16 autocast)")
-    parser.add_argument("--workers", type=int, help="DataLoader worker processes")
-    parser.add_argument("--seed", type=int, help="random seed (data order, crops, noise)")
-    parser.add_argument("--pretrained", help="local torchvision resnet18 state-dict file for the backbones")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue from OUT/latest (model, EMA, optimiser, scheduler, step, RNG); without "
-                             "--preset/--config the run's saved config is used, and the flags given override it")
-    parser.add_argument("--overwrite", action="store_true", help="delete the run already in OUT and start over")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override any config field, e.g. --set optim.lr=3e-4 --set eval.episodes=10")
-    add_debug_flag(parser)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    return run_cli("focuspool-train", lambda: _train(args), args.debug)
-
-
-def _train(args: argparse.Namespace) -> int:
-    if args.resume and args.overwrite:
-        raise ValueError("--resume and --overwrite contradict each other")
-    cfg = _build_cli_config(args)
-    if not Path(cfg.data).is_file():
-        raise FileNotFoundError(f"data file not found: {cfg.data} (collect one with focuspool-collect)")
-    trainer = Trainer(cfg, resume=args.resume, overwrite=args.overwrite)
-    result = trainer.fit()
-    print(json.dumps(result))
-    if result.get("interrupted"):
-        print(
-            f"focuspool-train: stopped at step {result['step']}; continue with --resume --out {cfg.out}",
-            file=sys.stderr,
-        )
-        return 130
-    return 0
-
-
-if __name__ == "__main__":
     sys.exit(main())
