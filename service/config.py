@@ -32,8 +32,10 @@ class SettingsError(ValueError):
     """A setting is invalid; ``str(exc)`` names the field(s)."""
 
 
-class _FileSource(PydanticBaseSettingsSource):
-    """Values from the YAML/JSON config file, if one was given."""
+class FileSource(PydanticBaseSettingsSource):
+    """pydantic-settings source: values from a YAML/JSON config file, if one was given
+    (unknown top-level names are refused). The server's and training's configs both read
+    their ``--config`` files through it."""
 
     def __init__(self, settings_cls, path: Path | None):
         super().__init__(settings_cls)
@@ -67,6 +69,36 @@ class _FileSource(PydanticBaseSettingsSource):
 
     def __call__(self) -> dict[str, Any]:
         return dict(self.data)
+
+
+class DictSource(PydanticBaseSettingsSource):
+    """pydantic-settings source: values from a mapping (a named preset, a checkpoint's saved
+    config), below every other source."""
+
+    def __init__(self, settings_cls, data: dict[str, Any] | None):
+        super().__init__(settings_cls)
+        self.data = dict(data or {})
+
+    def get_field_value(self, field, field_name):  # pragma: no cover - __call__ is used
+        return self.data.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return dict(self.data)
+
+
+def settings_error(exc: ValidationError, secret: tuple[str, ...] = ()) -> SettingsError:
+    """One line naming every bad field and the value given (never for the fields in
+    ``secret``): the error both the server's and training's configurations raise."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err["loc"]) or "settings"
+        if loc == "settings":
+            parts.append(err["msg"])
+        elif loc in secret:
+            parts.append(f"{loc}: {err['msg']}")  # never echo a secret
+        else:
+            parts.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+    return SettingsError("invalid setting " + "; ".join(parts))
 
 
 def _split_list(v: Any) -> Any:
@@ -190,7 +222,7 @@ class ServeSettings(BaseSettings):
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
                                    file_secret_settings):
-        return (init_settings, env_settings, _FileSource(settings_cls, _CONFIG_FILE.get()))
+        return (init_settings, env_settings, FileSource(settings_cls, _CONFIG_FILE.get()))
 
     # ------------------------------------------------------------------------------
     @property
@@ -229,15 +261,6 @@ def load_settings(overrides: dict[str, Any] | None = None, config_file: str | os
     try:
         return ServeSettings(**(overrides or {}))
     except ValidationError as exc:
-        parts = []
-        for err in exc.errors():
-            loc = ".".join(str(x) for x in err["loc"]) or "settings"
-            if loc == "settings":
-                parts.append(err["msg"])
-            elif loc in ("token", "admin_token"):
-                parts.append(f"{loc}: {err['msg']}")  # never echo a secret
-            else:
-                parts.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
-        raise SettingsError("invalid setting " + "; ".join(parts)) from None
+        raise settings_error(exc, secret=("token", "admin_token")) from None
     finally:
         _CONFIG_FILE.reset(token)

@@ -191,6 +191,38 @@ def test_cli_config_resolution(tmp_path):
         _cli_config("--set", "epochs")
 
 
+def test_environment_variables_sit_between_the_config_file_and_the_flags(tmp_path, monkeypatch):
+    file = tmp_path / "c.yaml"
+    file.write_text("batch_size: 32\noptim:\n  lr: 5.0e-4\n")
+    monkeypatch.setenv("FOCUSPOOL_TRAIN_BATCH_SIZE", "16")  # beats the file
+    monkeypatch.setenv("FOCUSPOOL_TRAIN_OPTIM__WEIGHT_DECAY", "0.01")  # nested, beats the preset
+    monkeypatch.setenv("FOCUSPOOL_TRAIN_POLICY__HEAD__DOWN_DIMS", "[8, 16, 32]")
+    cfg = _cli_config("--preset", "smoke", "--config", str(file))
+    assert cfg.batch_size == 16 and cfg.optim.lr == 5e-4 and cfg.optim.weight_decay == 0.01
+    assert cfg.policy.head.down_dims == (8, 16, 32) and cfg.epochs == 1  # the smoke preset underneath
+    assert _cli_config("--preset", "smoke", "--batch-size", "4").batch_size == 4  # flags beat the environment
+    assert _cli_config("--preset", "smoke", "--set", "batch_size=2").batch_size == 2
+    monkeypatch.setenv("FOCUSPOOL_TRAIN_OPTIM__LR", "-1")
+    with pytest.raises(ValueError, match=r"optim\.lr: Input should be greater than 0 \(got '-1'\)"):
+        _cli_config("--preset", "smoke")
+    monkeypatch.delenv("FOCUSPOOL_TRAIN_OPTIM__LR")
+    # a config rebuilt from a checkpoint never reads the environment
+    from training.config import config_from_dict
+
+    assert config_from_dict(cfg.model_dump(mode="json")).batch_size == 16
+    monkeypatch.setenv("FOCUSPOOL_TRAIN_BATCH_SIZE", "64")
+    assert config_from_dict(cfg.model_dump(mode="json")).batch_size == 16
+
+
+def test_print_config_shows_the_complete_resolved_config(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "training.train", "--preset", "cpu", "--print-config",
+                          "--set", "epochs=7"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    cfg = json.loads(out.stdout)
+    assert cfg["preset"] == "cpu" and cfg["epochs"] == 7 and cfg["policy"]["head"]["down_dims"] == [32, 64, 128]
+    assert set(cfg) >= {"data", "out", "policy", "optim", "prior", "eval", "ema"}  # every field, not a diff
+
+
 def test_fresh_run_refuses_an_occupied_run_directory(demo_file, tmp_path):
     Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=2)).fit()
     with pytest.raises(FileExistsError, match="--overwrite"):

@@ -1,15 +1,28 @@
-"""Typed training configuration, presets, and file + command-line overrides."""
+"""Typed training configuration and how one is resolved.
+
+``resolve_config`` is the one way a run's :class:`TrainConfig` is built, through
+pydantic-settings sources as the server's settings are (``service.config``): from highest
+to lowest, the command line's overrides (direct flags, then ``--set``), environment
+variables ``FOCUSPOOL_TRAIN_<FIELD>`` (nested fields joined by ``__``, e.g.
+``FOCUSPOOL_TRAIN_OPTIM__LR=3e-4``), a ``--config`` YAML/JSON file, a named preset (or,
+on ``--resume``, the checkpoint's own config), and the reference defaults.
+"""
 
 from __future__ import annotations
 
+import contextvars
 import json
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.config import PolicyConfig
+from service.config import DictSource, FileSource, settings_error
+
+ENV_PREFIX = "FOCUSPOOL_TRAIN_"
 
 
 class _Strict(BaseModel):
@@ -149,15 +162,46 @@ def config_from_dict(base: dict[str, Any], overrides: list[dict[str, Any]] | Non
     return TrainConfig.model_validate(merge_overrides(base, overrides))
 
 
-def preset_dict(preset: str = "custom", file: str | Path | None = None) -> dict[str, Any]:
-    """A preset's fields with a config file's merged over them (not validated yet)."""
+def preset_dict(preset: str = "custom") -> dict[str, Any]:
+    """A named preset's fields (what it changes from the reference defaults), with its name."""
     if preset != "custom" and preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)} or 'custom'")
     data = _merge({}, PRESETS.get(preset, {}))
-    if file is not None:
-        data = _merge(data, load_config_file(file))
     data["preset"] = preset
     return data
+
+
+_SOURCES: contextvars.ContextVar[tuple[dict[str, Any], Path | None]] = contextvars.ContextVar(
+    "focuspool_train_sources", default=({}, None))
+
+
+class _TrainSettings(TrainConfig, BaseSettings):
+    """TrainConfig read through pydantic-settings' sources (see the module doc). Used only
+    inside :func:`resolve_config`: a config rebuilt from a checkpoint never reads the
+    environment."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="forbid",
+                                      case_sensitive=False)
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        base, file = _SOURCES.get()
+        return (init_settings, env_settings, FileSource(settings_cls, file), DictSource(settings_cls, base))
+
+
+def resolve_config(base: dict[str, Any], file: str | Path | None = None,
+                   overrides: list[dict[str, Any]] | None = None) -> TrainConfig:
+    """``overrides`` (merged in order) over ``FOCUSPOOL_TRAIN_*`` variables over ``file`` over
+    ``base`` (a preset's dict, or a saved config) over the defaults. Errors name the field."""
+    token = _SOURCES.set((base, Path(file) if file else None))
+    try:
+        resolved = _TrainSettings(**merge_overrides({}, overrides))
+    except ValidationError as exc:
+        raise settings_error(exc) from None
+    finally:
+        _SOURCES.reset(token)
+    return TrainConfig.model_validate(resolved.model_dump())
 
 
 def build_config(
@@ -165,4 +209,5 @@ def build_config(
     file: str | Path | None = None,
     overrides: list[dict[str, Any]] | None = None,
 ) -> TrainConfig:
-    return config_from_dict(preset_dict(preset, file), overrides)
+    """A named preset, a config file and overrides resolved (:func:`resolve_config`)."""
+    return resolve_config(preset_dict(preset), file, overrides)

@@ -13,7 +13,7 @@ from clients.cli_support import add_debug_flag, run_cli
 from model.config import PoolingMethod
 
 from .checkpoint import read_meta
-from .config import TrainConfig, config_from_dict, load_config_file, merge_overrides, parse_override, preset_dict
+from .config import TrainConfig, load_config_file, parse_override, preset_dict, resolve_config
 from .train import Trainer
 
 
@@ -33,25 +33,26 @@ def _build_cli_config(args: argparse.Namespace) -> TrainConfig:
     if args.resume and args.preset is None and args.config is None:
         if not args.out:
             raise ValueError("--resume needs --out, the run directory to continue")
-        base = read_meta(Path(args.out) / "latest")["train_config"]
+        base, file = read_meta(Path(args.out) / "latest")["train_config"], None
     else:
         file_preset = load_config_file(args.config).get("preset") if args.config else None
         if args.preset and file_preset and args.preset != file_preset:
             raise ValueError(f"--preset {args.preset} conflicts with 'preset: {file_preset}' in {args.config}")
-        base = preset_dict(args.preset or file_preset or "cpu", args.config)
-    kind = merge_overrides(base, overrides).get("policy", {}).get("head", {}).get("kind", "diffusion")
-    if args.head and args.head != kind:
+        base, file = preset_dict(args.preset or file_preset or "cpu"), args.config
+    cfg = resolve_config(base, file, overrides)
+    if args.head and args.head != cfg.policy.head.kind:
         # Switching the head kind needs a sampler of that kind; keeping the kind keeps the sampler.
         sampler = "flow" if args.head == "flow" else "ddim"
-        overrides.insert(0, {"policy": {"head": {"kind": args.head, "sampler": sampler}}})
-    return config_from_dict(base, overrides)
+        cfg = resolve_config(base, file, [{"policy": {"head": {"kind": args.head, "sampler": sampler}}}, *overrides])
+    return cfg
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="focuspool-train",
         description="Train a FocusPool (or baseline) diffusion policy on a demonstration HDF5 file. "
-        "Settings come from a preset, then --config, then the flags below, then --set.",
+        "Settings come from a preset, then --config, then FOCUSPOOL_TRAIN_<FIELD> environment variables "
+        "(nested fields joined by __, e.g. FOCUSPOOL_TRAIN_OPTIM__LR=3e-4), then the flags below, then --set.",
     )
     parser.add_argument("--data", help="demonstration file (robomimic layout), e.g. data/lift_panda.hdf5")
     parser.add_argument("--out", help="run directory; checkpoints go to OUT/latest and OUT/best")
@@ -77,6 +78,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true", help="delete the run already in OUT and start over")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override any config field, e.g. --set optim.lr=3e-4 --set eval.episodes=10")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the complete resolved configuration as JSON and exit (nothing is trained)")
     add_debug_flag(parser)
     return parser
 
@@ -90,6 +93,9 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite contradict each other")
     cfg = _build_cli_config(args)
+    if args.print_config:
+        print(json.dumps(cfg.model_dump(mode="json"), indent=2))
+        return 0
     if not Path(cfg.data).is_file():
         raise FileNotFoundError(f"data file not found: {cfg.data} (collect one with focuspool-collect)")
     trainer = Trainer(cfg, resume=args.resume, overwrite=args.overwrite)
