@@ -7,6 +7,8 @@ services:
   policy-server:
     environment:
       FOCUSPOOL_BUNDLE: /bundle
+      # a hot reload may read only this directory (otherwise its parent, /, would be allowed)
+      FOCUSPOOL_BUNDLE_ROOTS: /bundle
     volumes:
       - type: bind
         source: ${FOCUSPOOL_BUNDLE_DIR:?set FOCUSPOOL_BUNDLE_DIR to the bundle directory on the host}

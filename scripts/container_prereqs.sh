@@ -90,14 +90,22 @@ EOF
 reqs="$reqs
 setuptools>=68
 wheel"
-stamp=$(printf '%s\n' "$reqs" | sha256sum | cut -c1-16)
+# Wheels for the image's interpreter, whatever runs this script: CPython 3.11 on x86-64 glibc
+# (bookworm's python3 and python:3.11-slim's), binary wheels only.
+IMAGE_PY=${FOCUSPOOL_IMAGE_PYTHON:-3.11}
+stamp=$(printf '%s\n%s\n' "$reqs" "cp$IMAGE_PY-x86_64" | sha256sum | cut -c1-16)
 if [ "$(cat "$WHEELHOUSE/.stamp" 2>/dev/null)" != "$stamp" ]; then
-  say "building $WHEELHOUSE (the server's dependencies, about 130 MB)"
+  say "building $WHEELHOUSE for CPython $IMAGE_PY (the server's dependencies, about 70 MB)"
   tmp=$(mktemp -d "${WHEELHOUSE%/*}/.wheelhouse.XXXXXX")
   printf '%s\n' "$reqs" > "$tmp/requirements.txt"
-  timeout 900 "$PY" -m pip wheel --quiet -r "$tmp/requirements.txt" -w "$tmp" \
-    || { rm -rf "$tmp"; fail "pip wheel failed"; }
+  timeout 900 "$PY" -m pip download --quiet --only-binary=:all: --python-version "$IMAGE_PY" \
+      --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
+      --platform manylinux2014_x86_64 -r "$tmp/requirements.txt" -d "$tmp" \
+    || { rm -rf "$tmp"; fail "pip download of the wheels failed"; }
+  rm -f "$tmp/requirements.txt"
   echo "$stamp" > "$tmp/.stamp"
+  # keep the directory's committed README; replace the rest whole
+  [ -f "$WHEELHOUSE/README.md" ] && cp "$WHEELHOUSE/README.md" "$tmp/README.md"
   rm -rf "$WHEELHOUSE" && mv "$tmp" "$WHEELHOUSE"
 fi
 say "ready: engine $(docker version --format '{{.Server.Version}}' 2>/dev/null), base $BASE_IMAGE, wheelhouse $WHEELHOUSE ($(ls "$WHEELHOUSE"/*.whl | wc -l) wheels)"

@@ -85,9 +85,7 @@ def _serve(args: dict) -> int:
         server.run()
     except BundleError as exc:
         raise BundleError(f"bundle refused: {exc}") from exc
-    except RuntimeError as exc:  # Zenoh cannot open its endpoint, ...: the user's to fix, like a taken port
-        raise OSError(f"cannot start: {exc}") from exc
-    return 0
+    return 0  # a port or endpoint that is taken raises StartupError, an OSError: one line, exit 2
 
 
 if __name__ == "__main__":

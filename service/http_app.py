@@ -371,7 +371,7 @@ def add_probe_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         rt = core.runtime
         return {"status": "ready", "model": rt.name, "version": rt.version, "trained": rt.trained}
 
-    @app.get("/metrics", summary="Prometheus metrics (text format 0.0.4)", response_class=PlainTextResponse)
+    @app.get("/metrics", summary="Prometheus metrics (text exposition format)", response_class=PlainTextResponse)
     async def metrics(request: Request):
         if settings.metrics_require_token:
             auth.robot(request)

@@ -31,6 +31,11 @@ from .runtime import PolicyRuntime
 log = logging.getLogger(__name__)
 
 
+class StartupError(OSError):
+    """The server cannot start its transports (a port or endpoint taken, a bad Zenoh
+    config): the user's to fix, so the CLI reports it in one line (exit 2)."""
+
+
 # ---------------------------------------------------------------------------------------
 # server
 # ---------------------------------------------------------------------------------------
@@ -119,7 +124,7 @@ class PolicyServer:
             except Exception as exc:  # zenoh.ZError: endpoint taken, bad config file, ...
                 transport.stop()
                 self.core.stop()
-                raise RuntimeError(f"cannot start Zenoh (listen {self.settings.zenoh_listen}): {exc}") from None
+                raise StartupError(f"cannot start Zenoh (listen {self.settings.zenoh_listen}): {exc}") from None
             self.zenoh = transport
 
     def drain(self) -> bool:
@@ -161,7 +166,7 @@ class PolicyServer:
                 try:
                     self._uvicorn.run()
                 except SystemExit as exc:  # uvicorn exits like this when it cannot bind
-                    raise RuntimeError(f"the HTTP server could not start on {self.settings.http_host}:"
+                    raise StartupError(f"the HTTP server could not start on {self.settings.http_host}:"
                                        f"{self.settings.http_port} (exit {exc.code}; see the log above)") from None
             else:
                 while not stop.wait(0.5):
@@ -186,7 +191,7 @@ class PolicyServer:
             while not self._uvicorn.started:
                 if not self._http_thread.is_alive() or time.time() - t0 > timeout:
                     self.stop()
-                    raise RuntimeError("the HTTP server did not start")
+                    raise StartupError("the HTTP server did not start")
                 time.sleep(0.01)
 
     @property

@@ -134,7 +134,28 @@ def test_camera_matrices_are_derived_from_the_states_and_match_robosuites_projec
     # with derivation turned off the same file has no targets, and says why
     with h5py.File(path, "r") as f:
         off = read_episode(f, "demo_1", "delta", CAMS, derive_geometry=False)
-    assert not off.has_geometry("agentview") and off.geometry_source.startswith("none: ")
+    assert not off.has_geometry("agentview") and off.geometry_source == "none: derivation from MuJoCo states turned off"
+    assert "grip site from the MuJoCo states" in off.orientation_source  # the orientation is still converted
+
+
+def test_asset_paths_of_another_machine_are_pointed_at_this_robosuite(tmp_path):
+    import robosuite as rs
+
+    from training.data.replay import _local_robosuite_assets
+
+    here = os.path.join(os.path.dirname(rs.__file__), "models", "assets", "robots", "panda", "meshes")
+    mesh = sorted(f for f in os.listdir(here) if f.endswith(".stl") or f.endswith(".obj"))[0]
+    kept = tmp_path / "mine.stl"
+    kept.write_bytes(b"solid x")
+    xml = ("<mujoco><asset>"
+           f'<mesh name="a" file="/home/someone/robosuite/robosuite/models/assets/robots/panda/meshes/{mesh}"/>'
+           f'<mesh name="b" file="{kept}"/>'
+           '<mesh name="c" file="/home/someone/mimicgen/mimicgen/models/robosuite/assets/objects/mug.stl"/>'
+           "</asset></mujoco>")
+    out = _local_robosuite_assets(xml)
+    assert f'file="{os.path.join(here, mesh)}"' in out  # re-rooted at this install
+    assert f'file="{kept}"' in out  # a path that exists here is left alone
+    assert 'file="/home/someone/mimicgen/mimicgen/models/robosuite/assets/objects/mug.stl"' in out  # no match
 
 
 def test_robosuite_15_body_orientation_is_converted_to_the_grip_site(robomimic_file):

@@ -220,6 +220,13 @@ def test_compose_bundle_override_mounts_a_host_bundle_read_only():
     vol = svc["volumes"][0]
     assert vol["type"] == "bind" and vol["read_only"] is True
     assert vol["target"] == svc["environment"]["FOCUSPOOL_BUNDLE"] == "/bundle"
+    assert svc["environment"]["FOCUSPOOL_BUNDLE_ROOTS"] == "/bundle"  # a reload may not read elsewhere
+    # the wheelhouse directory is in git (its README), so COPY in the Dockerfile works from a fresh clone
+    if (ROOT / ".git").exists():
+        tracked = subprocess.run(["git", "ls-files", "docker/wheelhouse"], cwd=ROOT, capture_output=True, text=True)
+        assert "docker/wheelhouse/README.md" in tracked.stdout.split()
+    else:
+        assert (ROOT / "docker" / "wheelhouse" / "README.md").is_file()
     with pytest.raises(KeyError, match="FOCUSPOOL_BUNDLE_DIR"):
         compose_env({"source": vol["source"]}, {})
 

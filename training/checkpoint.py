@@ -34,8 +34,8 @@ STATE_FILE = "train_state.pt"
 META_FILE = "meta.json"
 
 
-class CheckpointError(RuntimeError):
-    pass
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, incomplete or corrupt (a user error: one line, exit 2)."""
 
 
 def _fsync(path: Path) -> None:

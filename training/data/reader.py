@@ -272,7 +272,8 @@ def read_episode(
         elif not derive_geometry and not need_site:
             replay_why = "derivation from MuJoCo states turned off"
         else:
-            hws = {c: hw for c in cameras if (hw := _image_hw(obs, c)) is not None} if need_geometry else {}
+            wanted = need_geometry and derive_geometry  # the orientation alone needs no camera
+            hws = {c: hw for c in cameras if (hw := _image_hw(obs, c)) is not None} if wanted else {}
             try:
                 replay = replay_states(xml, demo["states"][()], hws)
             except ReplayError as exc:
@@ -328,6 +329,8 @@ def read_episode(
         intrinsics, extrinsics = replay.intrinsics, replay.extrinsics
         geometry_source = "derived from MuJoCo states"
     else:  # robomimic / MimicGen files without states, recordings from an uncalibrated camera
+        if not derive_geometry:
+            replay_why = "derivation from MuJoCo states turned off"
         geometry_source = "none: " + (replay_why or "no camera group and no images to size the cameras by")
 
     return Episode(

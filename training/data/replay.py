@@ -33,9 +33,11 @@ class ReplayError(ValueError):
 
 
 def _local_robosuite_assets(xml: str) -> str:
-    """Point mesh and texture files at this machine's robosuite install: a model XML
-    saved elsewhere names the collecting machine's absolute paths. The part of the path
-    after its last ``robosuite`` component is kept."""
+    """Point mesh and texture files that do not exist here at this machine's robosuite
+    install: a model XML saved elsewhere names the collecting machine's absolute paths.
+    A missing path is re-rooted after one of its ``robosuite`` components, the last one
+    whose re-rooted file exists (MimicGen keeps assets under ``mimicgen/models/robosuite``,
+    whose tail then matches nothing and the path is left for MuJoCo to report)."""
     try:
         import robosuite
     except ImportError:  # without robosuite the paths are used as they are
@@ -49,10 +51,14 @@ def _local_robosuite_assets(xml: str) -> str:
         path = elem.get("file")
         if not path:
             continue
+        if os.path.exists(path):
+            continue
         parts = path.replace("\\", "/").split("/")
-        hits = [i for i, p in enumerate(parts) if p == "robosuite"]
-        if hits:
-            elem.set("file", "/".join([root_dir, *parts[hits[-1] + 1:]]))
+        for i in reversed([i for i, p in enumerate(parts) if p == "robosuite"]):
+            candidate = "/".join([root_dir, *parts[i + 1:]])
+            if os.path.exists(candidate):
+                elem.set("file", candidate)
+                break
     return ET.tostring(tree, encoding="unicode")
 
 
