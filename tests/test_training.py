@@ -206,6 +206,10 @@ def test_environment_variables_sit_between_the_config_file_and_the_flags(tmp_pat
     with pytest.raises(ValueError, match=r"optim\.lr: Input should be greater than 0 \(got '-1'\)"):
         _cli_config("--preset", "smoke")
     monkeypatch.delenv("FOCUSPOOL_TRAIN_OPTIM__LR")
+    monkeypatch.setenv("FOCUSPOOL_TRAIN_OPTIM__LEARNING_RATE", "1e-3")  # a typo is refused, not ignored
+    with pytest.raises(ValueError, match="FOCUSPOOL_TRAIN_OPTIM__LEARNING_RATE names no training setting"):
+        _cli_config("--preset", "smoke")
+    monkeypatch.delenv("FOCUSPOOL_TRAIN_OPTIM__LEARNING_RATE")
     # a config rebuilt from a checkpoint never reads the environment
     from training.config import config_from_dict
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextvars
 import json
+import os
 from pathlib import Path
 from typing import Any, Literal
 
@@ -20,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.config import PolicyConfig
-from service.config import DictSource, FileSource, settings_error
+from service.config import DictSource, FileSource, SettingsError, settings_error
 
 ENV_PREFIX = "FOCUSPOOL_TRAIN_"
 
@@ -190,10 +191,26 @@ class _TrainSettings(TrainConfig, BaseSettings):
         return (init_settings, env_settings, FileSource(settings_cls, file), DictSource(settings_cls, base))
 
 
+def _check_environment() -> None:
+    """A ``FOCUSPOOL_TRAIN_*`` variable that names no field is an error, not silently
+    ignored (a typo would otherwise change nothing without a word)."""
+    for name in sorted(os.environ):
+        if not name.upper().startswith(ENV_PREFIX):
+            continue
+        model: Any = TrainConfig
+        for part in name[len(ENV_PREFIX):].lower().split("__"):
+            fields = getattr(model, "model_fields", None)
+            if fields is None or part not in fields:
+                raise SettingsError(f"environment variable {name} names no training setting "
+                                    f"(FOCUSPOOL_TRAIN_<FIELD>, nested fields joined by __)")
+            model = fields[part].annotation
+
+
 def resolve_config(base: dict[str, Any], file: str | Path | None = None,
                    overrides: list[dict[str, Any]] | None = None) -> TrainConfig:
     """``overrides`` (merged in order) over ``FOCUSPOOL_TRAIN_*`` variables over ``file`` over
     ``base`` (a preset's dict, or a saved config) over the defaults. Errors name the field."""
+    _check_environment()
     token = _SOURCES.set((base, Path(file) if file else None))
     try:
         resolved = _TrainSettings(**merge_overrides({}, overrides))
