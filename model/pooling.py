@@ -14,6 +14,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .resnet import ResNet18Trunk
+
 
 class PoolOutput(NamedTuple):
     feature: torch.Tensor  # (B, out_dim)
@@ -265,8 +267,6 @@ class CropPool(nn.Module):
 
     def __init__(self, in_channels: int, out_dim: int = 128, zoom: float = 4.0, norm: str = "group") -> None:
         super().__init__()
-        from .resnet import ResNet18Trunk
-
         self.heat = nn.Conv2d(in_channels, 1, 1)
         self.trunk = ResNet18Trunk("l4", norm)
         self.out = nn.Linear(self.trunk.out_channels, out_dim)

@@ -130,11 +130,6 @@ def pose_to_action10(pos, rot_matrix, gripper: float) -> np.ndarray:
     return np.concatenate([np.asarray(pos, dtype=np.float64), rot6d, [float(gripper)]])
 
 
-#: The policy's state keys and sizes (kept here for callers of the simulator; the one
-#: home is ``clients.layout``).
-STATE_KEYS = layout.STATE_LAYOUT
-
-
 def policy_state_dict(obs: dict) -> dict[str, np.ndarray]:
     """The policy's state by key (``clients.layout.state_parts``) from a simulator
     observation: the grip-site pose and the summed finger opening."""

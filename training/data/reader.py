@@ -35,7 +35,6 @@ from .replay import ReplayError, replay_states
 
 DEFAULT_CAMERAS = layout.CAMERAS
 ACTION_MODES = ("absolute", "delta")
-STATE_DIM = layout.STATE_DIM
 ACTION_DIM = layout.ACTION_DIM
 DELTA_ACTION_DIM = 7
 # robosuite OSC_POSE defaults: input in [-1, 1] maps to +-0.05 m and +-0.5 rad.
