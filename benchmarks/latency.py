@@ -13,7 +13,8 @@ achieved, beside a single-core peak measured in the same run (a 1024^3 float32
 MatMul, and an int8 MatMulInteger, in onnxruntime with one thread), to show the
 distance to the machine's limit. ``--bundles`` adds rows for exported bundles (for
 example a DDIM-5 or int8-encoder variant, benchmarks/bundle_variants.py), timed the
-same way, each against the same torch baseline.
+same way, each against torch eager running an untrained twin of its architecture with
+its own sampler steps (a DDIM-5 bundle against torch DDIM-5).
 
     .venv/bin/python benchmarks/latency.py                  # cpu preset, 300 calls
     .venv/bin/python benchmarks/latency.py --presets cpu paper --paper-calls 30
@@ -120,18 +121,31 @@ def single_core_peak(seconds: float = 1.5) -> dict[str, float]:
     return out
 
 
-def bundle_macs(bundle: Path) -> tuple[float, str]:
-    """MACs per chunk of a bundle's architecture (one new frame + its sampling loop),
-    counted on an untrained torch twin built from its manifest's policy_config."""
+def bundle_twin(bundle: Path) -> tuple[FocusPoolPolicy, float, str]:
+    """An untrained torch twin of a bundle's architecture and sampler (its manifest's
+    policy_config and sampler steps), the MACs per chunk counted on it (one new frame
+    + its sampling loop), and the bundle's label. The twin is the bundle's torch
+    baseline: same network, same number of denoising steps."""
     import json
 
     m = json.loads((bundle / "manifest.json").read_text())
     cfg = PolicyConfig.model_validate(m["model"]["policy_config"])
     head = cfg.head.model_copy(update={"sampler": m["sampler"]["kind"], "inference_steps": m["sampler"]["steps"]})
     cfg = PolicyConfig.model_validate({**cfg.model_dump(), "head": head.model_dump()})
-    enc, smp = macs_per_chunk(FocusPoolPolicy(cfg).eval())
+    torch.manual_seed(0)
+    twin = FocusPoolPolicy(cfg).eval()
+    enc, smp = macs_per_chunk(twin)
     precision = (m.get("precision") or {}).get("encoder", "float32")
-    return enc + smp, f"{m['name']} ({m['sampler']['kind']}-{m['sampler']['steps']}, encoder {precision})"
+    return twin, enc + smp, f"{m['name']} ({m['sampler']['kind']}-{m['sampler']['steps']}, encoder {precision})"
+
+
+def best_torch(policy: FocusPoolPolicy, threads: list[int], calls: int, warmup: int) -> tuple[int, dict]:
+    """torch eager at each thread count; the fastest count (by p50) and all timings."""
+    by_threads = {}
+    for n in threads:
+        torch.set_num_threads(n)
+        by_threads[n] = bench_torch(policy, calls, warmup)
+    return min(by_threads, key=lambda n: np.percentile(by_threads[n], 50)), by_threads
 
 
 def bench_torch(policy: FocusPoolPolicy, calls: int, warmup: int) -> list[float]:
@@ -241,11 +255,7 @@ def main() -> int:
             runtime.warmup(3)
             parts: dict[str, list[float]] = {}
             t_ort = bench_runtime(runtime, calls, args.warmup, parts=parts)
-            torch_by_threads = {}
-            for n in args.torch_threads:
-                torch.set_num_threads(n)
-                torch_by_threads[n] = bench_torch(policy, calls, args.warmup)
-            best = min(torch_by_threads, key=lambda n: np.percentile(torch_by_threads[n], 50))
+            best, torch_by_threads = best_torch(policy, args.torch_threads, calls, args.warmup)
             t_torch = torch_by_threads[best]
             chunk_macs = enc_macs + smp_macs  # one new frame encoded + the sampling loop
             result = {
@@ -265,19 +275,25 @@ def main() -> int:
             runtime.close()
             rows.append(result)
             if preset == "cpu":
+                twins: dict[str, tuple[int, list[float]]] = {}  # architecture + steps -> torch timing
                 for b in args.bundles:
                     rt = PolicyRuntime(b, intra_op_threads=args.threads, allow_spinning=False)
                     rt.warmup(3)
                     bparts: dict[str, list[float]] = {}
                     t_b = bench_runtime(rt, calls, args.warmup, parts=bparts)
                     rt.close()
-                    macs, label = bundle_macs(b)
+                    twin, macs, label = bundle_twin(b)
+                    key = twin.cfg.model_dump_json()
+                    if key not in twins:
+                        n, by = best_torch(twin, args.torch_threads, calls, args.warmup)
+                        twins[key] = (n, by[n])
                     bundle_rows.append(
                         {
                             "label": label,
                             "ort": percentiles(t_b),
                             "macs": macs,
-                            "torch": result["torch"],
+                            "torch": percentiles(twins[key][1]),
+                            "torch_threads": twins[key][0],
                             "parts": {k: percentiles(v) for k, v in bparts.items()},
                         }
                     )
@@ -312,12 +328,14 @@ def main() -> int:
               f"{r['parts']['sample_ms'][1]:.1f} ms; numpy loop over a 1-step graph "
               f"{r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
     if bundle_rows:
-        print("\nexported bundles, timed the same way (runtime defaults), against the cpu preset's torch row:")
+        print("\nexported bundles, timed the same way (runtime defaults), each against torch eager running its "
+              "architecture with its sampler steps:")
         for r in bundle_rows:
             op50, op99 = r["ort"]
             gflops = 2 * r["macs"] / (op50 / 1e3) / 1e9
             print(f"  {r['label']}: p50 {op50:.1f} ms, p99 {op99:.1f} ms (encode {r['parts']['encode_ms'][0]:.1f}, "
-                  f"sample {r['parts']['sample_ms'][0]:.1f}), {r['torch'][0] / op50:.2f}x torch, "
+                  f"sample {r['parts']['sample_ms'][0]:.1f}), {r['torch'][0] / op50:.2f}x torch "
+                  f"({r['torch'][0]:.1f} ms at {r['torch_threads']} threads), "
                   f"{r['macs'] / 1e9:.3f} GMAC, {gflops:.1f} GFLOP/s")
     checked = [(r["preset"], r) for r in rows if r["preset"] == "cpu"] + [(b["label"], b) for b in bundle_rows]
     for label, r in checked:

@@ -23,6 +23,7 @@ from model.policy import FocusPoolPolicy
 from service.bundle import parse_manifest, verify_consistency
 
 from .checkpoint import load_policy
+from .graph_passes import drop_shape_reshapes
 
 FORMAT_VERSION = 1
 STATE_LAYOUT = layout.manifest_layout(layout.STATE_LAYOUT)
@@ -100,6 +101,7 @@ def export_bundle(
     provenance: dict[str, Any] | None = None,
     normalizer_stats: dict[str, Any] | None = None,
     int8_calibration: list[dict[str, np.ndarray]] | None = None,
+    int8_ops: tuple[str, ...] | None = None,
 ) -> Path:
     """Writes the bundle under a temporary name, checks onnxruntime against torch on a
     random frame, then renames it into place. With ``int8_calibration`` (encoder
@@ -117,7 +119,7 @@ def export_bundle(
     tmp.mkdir(parents=True)
     try:
         _write_bundle(policy, tmp, name=name, trained=trained, image_hw=image_hw, provenance=provenance,
-                      normalizer_stats=normalizer_stats, int8_calibration=int8_calibration)
+                      normalizer_stats=normalizer_stats, int8_calibration=int8_calibration, int8_ops=int8_ops)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a failed export leaves nothing behind
         raise
@@ -129,7 +131,8 @@ def export_bundle(
 
 def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: bool, image_hw: tuple[int, int],
                   provenance: dict[str, Any] | None, normalizer_stats: dict[str, Any] | None,
-                  int8_calibration: list[dict[str, np.ndarray]] | None) -> None:
+                  int8_calibration: list[dict[str, np.ndarray]] | None,
+                  int8_ops: tuple[str, ...] | None = None) -> None:
     """Everything of :func:`export_bundle` that writes into the temporary directory."""
     cfg = policy.cfg
     cams = cfg.encoder.cameras
@@ -154,13 +157,16 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
     feats = torch.randn(2, cfg.n_obs_steps, policy.encoder.feature_dim, generator=g)
     noise = torch.randn(2, cfg.horizon, cfg.action_dim, generator=g)
     _export(sampler, (feats, noise), tmp / "sampler.onnx", ["features", "noise"], ["action"])
+    for graph in ("encoder.onnx", "sampler.onnx"):  # exact; the parity check below runs the rewritten graphs
+        drop_shape_reshapes(tmp / graph)
 
     parity = _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise)
     precision: dict[str, Any] = {"encoder": "float32", "sampler": "float32"}
     if int8_calibration:
-        from .quantize import quantize_encoder
+        from .quantize import QUANTIZED_OPS, quantize_encoder
 
-        precision = quantize_encoder(tmp / "encoder.onnx", tmp / "encoder.int8.onnx", int8_calibration)
+        precision = quantize_encoder(tmp / "encoder.onnx", tmp / "encoder.int8.onnx", int8_calibration,
+                                     ops=int8_ops or QUANTIZED_OPS)
         (tmp / "encoder.onnx.data").unlink()
         (tmp / "encoder.int8.onnx").replace(tmp / "encoder.onnx")
         precision["features_vs_float32"] = _int8_difference(tmp / "encoder.onnx", encoder, enc_inputs,
@@ -325,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--int8-encoder", action="store_true",
                         help="quantize the encoder to int8 (static, QDQ), calibrated on frames of --data; check the "
                         "result closed-loop before serving it (benchmarks/bundle_variants.py)")
+    parser.add_argument("--int8-ops", nargs="+", choices=["Conv", "Gemm", "MatMul"], default=["Conv"],
+                        help="encoder ops that --int8-encoder quantizes (default: Conv; Conv Gemm also takes the "
+                        "refinement's FiLM layers, docs/results.md)")
     parser.add_argument("--calibration-frames", type=int, default=200, help="frames for --int8-encoder (200)")
     add_debug_flag(parser)
     args = parser.parse_args(argv)
@@ -374,6 +383,7 @@ def _export_cli(args: argparse.Namespace) -> int:
         },
         normalizer_stats=meta.get("normalizer_stats"),
         int8_calibration=calibration,
+        int8_ops=tuple(args.int8_ops),
     )
     print(f"wrote bundle {out}")
     return 0
