@@ -28,11 +28,31 @@ each tick executes the one meant for it:
   (``underrun="hold"``: the last action is sent again) or stops the loop
   (``"stop"``: :class:`ExecutorStopped`); both are counted. Holding is bounded:
   after ``max_hold_s`` without a fresh action the loop stops too;
+- **prefix conditioning** (``prefix="hard"`` or ``"soft"``, Real-Time Chunking):
+  each request carries the actions already queued for the observation's tick and
+  after (``clients.policy.Prefix``) and the number of them expected to execute
+  before the chunk arrives (the largest delay, in ticks, of the last few chunks),
+  and the policy generates a chunk that continues them. A policy whose spec has no
+  ``prefix_conditioning`` gets plain requests (``prefix_fallback`` is then True):
+  latency compensation alone;
+- **rows**: how many rows of each chunk, from its first executable one, are queued
+  (default the chunk's ``n_steps``; up to the rest of the horizon, which long
+  delays need);
 - **clocks**: ``clock="wall"`` paces ticks on the monotonic clock (a real robot;
   ticks missed because the loop ran late are skipped and counted as
   ``overrun_ticks``); ``clock="stepped"`` is simulation, where a tick is one
-  ``step`` call: the request is computed at once and its chunk delivered
-  ``delay_ticks`` ticks later (0: the simulation waits for inference).
+  ``step`` call: the request is computed at once and its chunk delivered later, as
+  a real robot would see it: ``delay_ticks`` ticks, or an injected ``delay_ms``
+  (plus normal jitter of ``delay_jitter_ms``, drawn from ``delay_seed``: repeatable)
+  rounded up to whole ticks, or, with ``delay_measured``, the request's real round
+  trip in ticks. With ``synchronous`` the simulation instead pauses while the
+  chunk is computed (delivered at once) and the pause is added to ``paused_s``, as
+  a robot that stops for each chunk would spend it.
+
+Smoothness, for comparing these modes: at every tick where the executed action
+comes from a newer chunk than the tick before, the jump in commanded position is
+recorded (``boundary_jump_m``), and every tick's jerk of the commanded position
+(third difference / dt^3, ``jerk``).
 
 The first chunk of an episode is waited for (nothing is applied before it; a
 failed first request is tried again one tick later with a fresh observation). A
@@ -55,12 +75,12 @@ import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Literal, Protocol
+from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
 
 from .errors import ServiceError
-from .policy import Chunk, Observation, Policy, PolicyUnavailable
+from .policy import Chunk, Observation, Policy, PolicyUnavailable, Prefix
 from .stats import percentiles
 
 #: error codes worth retrying: the next request may well succeed
@@ -92,6 +112,20 @@ class ExecutorConfig:
     clock: Literal["wall", "stepped"] = "wall"
     #: stepped clock only: ticks between a request and the arrival of its chunk
     delay_ticks: int = 0
+    #: stepped clock only: injected delay (ms; overrides delay_ticks), its normal jitter
+    #: (standard deviation, ms) and the seed the jitter is drawn from
+    delay_ms: float | None = None
+    delay_jitter_ms: float = 0.0
+    delay_seed: int = 0
+    #: stepped clock only: delay each chunk by its real round trip, in whole ticks
+    delay_measured: bool = False
+    #: stepped clock only: the simulation pauses for each chunk (the delay is counted in
+    #: paused_s, not in ticks)
+    synchronous: bool = False
+    #: rows of each chunk to queue, from its first executable row (None: its n_steps)
+    rows: int | None = None
+    #: prefix-conditioned requests: "off", "hard" or "soft" (clients.policy.Prefix)
+    prefix: Literal["off", "hard", "soft"] = "off"
     #: consecutive failed requests before PolicyUnavailable
     max_failures: int = 3
     #: longest the last target may be held without a fresh action (seconds; None: no limit)
@@ -108,6 +142,22 @@ class ExecutorConfig:
             raise ValueError(f"clock must be 'wall' or 'stepped', got {self.clock!r}")
         if self.delay_ticks < 0 or (self.delay_ticks and self.clock != "stepped"):
             raise ValueError("delay_ticks is a non-negative number of ticks, for the stepped clock only")
+        if self.delay_ms is not None and not (self.delay_ms >= 0 and math.isfinite(self.delay_ms)):
+            raise ValueError(f"delay_ms must be a non-negative number of milliseconds, got {self.delay_ms!r}")
+        if not (self.delay_jitter_ms >= 0 and math.isfinite(self.delay_jitter_ms)):
+            raise ValueError(f"delay_jitter_ms must be a non-negative number, got {self.delay_jitter_ms!r}")
+        injected = self.delay_ms is not None or self.delay_jitter_ms or self.delay_measured or self.synchronous
+        if injected and self.clock != "stepped":
+            raise ValueError("delay_ms, delay_jitter_ms, delay_measured and synchronous are for the stepped clock")
+        if self.delay_measured and self.delay_ms is not None:
+            raise ValueError("delay_measured and delay_ms exclude each other")
+        if self.rows is not None and self.rows < 1:
+            raise ValueError(f"rows must be at least 1, got {self.rows}")
+        if self.prefix not in ("off", "hard", "soft"):
+            raise ValueError(f"prefix must be 'off', 'hard' or 'soft', got {self.prefix!r}")
+        if self.prefix != "off" and self.blend is not None:
+            raise ValueError("prefix conditioning and blending exclude each other (a prefixed chunk already "
+                             "continues the queue)")
         if self.max_failures < 1:
             raise ValueError("max_failures must be at least 1")
         if self.blend is not None and not math.isfinite(self.blend):
@@ -139,6 +189,16 @@ class ExecutorStats:
     round_trip_ms: list[float] = field(default_factory=list)
     delay_ticks: list[int] = field(default_factory=list)
     delay_ms: list[float] = field(default_factory=list)
+    #: requests that carried a prefix
+    prefix_requests: int = 0
+    #: synchronous stepped clock: time the robot stood still waiting for chunks (s)
+    paused_s: float = 0.0
+    #: commanded-position jump (m) at each tick that switched to a newer chunk
+    boundary_jump_m: list[float] = field(default_factory=list)
+    #: commanded-position change (m) from each tick to the next, for scale
+    step_m: list[float] = field(default_factory=list)
+    #: |third difference of the commanded position| / dt^3 (m/s^3), every tick
+    jerk: list[float] = field(default_factory=list)
     last_error: str | None = None
 
     def summary(self, rate_hz: float | None = None) -> dict:
@@ -146,6 +206,9 @@ class ExecutorStats:
         out["round_trip_ms"] = percentiles(self.round_trip_ms)
         out["delay_ms"] = percentiles(self.delay_ms)
         out["delay_ticks_mean"] = float(np.mean(self.delay_ticks)) if self.delay_ticks else None
+        out["boundary_jump_m_mean"] = float(np.mean(self.boundary_jump_m)) if self.boundary_jump_m else None
+        out["jerk_mean"] = float(np.mean(self.jerk)) if self.jerk else None
+        out["step_m_mean"] = float(np.mean(self.step_m)) if self.step_m else None
         if rate_hz:
             minutes = self.ticks / rate_hz / 60.0
             out["underruns_per_min"] = self.underruns / minutes if minutes else None
@@ -155,7 +218,7 @@ class ExecutorStats:
         for k, v in asdict(other).items():
             if isinstance(v, list):
                 getattr(self, k).extend(v)
-            elif isinstance(v, int):
+            elif isinstance(v, (int, float)) and not isinstance(v, bool):
                 setattr(self, k, getattr(self, k) + v)
         self.last_error = other.last_error or self.last_error
 
@@ -174,13 +237,21 @@ class ChunkExecutor:
     """Runs a :class:`clients.policy.Policy` at a fixed rate (see the module docstring).
 
     ``noise_fn(tick)``, when given, supplies the sampler's initial noise for the
-    request made at that tick (reproducible comparisons)."""
+    request made at that tick (reproducible comparisons); ``delay_seed`` (default the
+    config's) seeds the injected delay jitter, e.g. per episode."""
 
     def __init__(self, policy: Policy, config: ExecutorConfig | None = None,
-                 noise_fn: Callable[[int], np.ndarray] | None = None):
+                 noise_fn: Callable[[int], np.ndarray] | None = None, delay_seed: Any = None):
         self.policy = policy
         self.config = config or ExecutorConfig()
         self.noise_fn = noise_fn
+        self._delay_seed = self.config.delay_seed if delay_seed is None else delay_seed
+        self._delay_rng = np.random.default_rng(self._delay_seed)
+        self._prefix_ok: bool | None = None  # whether the policy takes a prefix (asked once)
+        self._serial = 0  # arrival count: which chunk a queued action came from
+        self._last_serial = 0
+        self._positions: list[np.ndarray] = []  # last commanded positions, for the jerk
+        self._recent_delays: list[int] = []  # ticks of the last few chunks' delays
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="chunk-request") if self.config.clock == "wall" else None
         self.stats = ExecutorStats()
         self.last_chunk: Chunk | None = None
@@ -209,6 +280,15 @@ class ChunkExecutor:
         self.last_chunk = None
         self.stats = ExecutorStats()
         self.tick = 0
+        self._delay_rng = np.random.default_rng(self._delay_seed)
+        self._serial = self._last_serial = 0
+        self._positions = []
+        self._recent_delays = []
+
+    @property
+    def prefix_fallback(self) -> bool:
+        """True when prefix conditioning was asked for but the policy does not take one."""
+        return self.config.prefix != "off" and self._prefix_ok is False
 
     def close(self) -> None:
         """Wait for a request in flight (so the policy is free again), stop the worker."""
@@ -279,11 +359,26 @@ class ChunkExecutor:
             if limit is not None and self._held > limit:
                 raise ExecutorStopped(f"held the last target for {self._held} ticks without a fresh action "
                                       f"(max_hold_s {self.config.max_hold_s}); last error: {self.stats.last_error}")
+            self._record_motion(self._last_action, self._last_serial)
             return self._last_action.copy()
         self._held = 0
         action = (slot[0] / slot[1]).astype(np.float32)
         self._last_action = action
+        self._record_motion(action, slot[3])
         return action.copy()
+
+    def _record_motion(self, action: np.ndarray, serial: int) -> None:
+        """Smoothness figures of the commanded position (the action's first 3 numbers)."""
+        pos = np.asarray(action[:3], np.float64)
+        if self._last_serial and serial != self._last_serial and self._positions:
+            self.stats.boundary_jump_m.append(float(np.linalg.norm(pos - self._positions[-1])))
+        self._last_serial = serial
+        if self._positions:
+            self.stats.step_m.append(float(np.linalg.norm(pos - self._positions[-1])))
+        self._positions = [*self._positions[-3:], pos]
+        if len(self._positions) == 4:
+            p0, p1, p2, p3 = self._positions
+            self.stats.jerk.append(float(np.linalg.norm(p3 - 3 * p2 + 3 * p1 - p0)) * self.config.rate_hz ** 3)
 
     # -- internals ------------------------------------------------------------------------
     def _startup(self, obs: Observation) -> bool:
@@ -302,24 +397,79 @@ class ChunkExecutor:
         self._t0 = time.monotonic() - self.tick * self.config.dt
         return True
 
-    def _call(self, obs: Observation, tick: int) -> tuple[Chunk, float]:
+    def _call(self, obs: Observation, tick: int, prefix: Prefix | None = None) -> tuple[Chunk, float]:
         """The policy's chunk and the perf_counter time it came back."""
         self.stats.requests += 1
         noise = self.noise_fn(tick) if self.noise_fn is not None else None
-        chunk = self.policy.act(obs, noise=noise) if noise is not None else self.policy.act(obs)
+        kwargs: dict[str, Any] = {}
+        if noise is not None:
+            kwargs["noise"] = noise
+        if prefix is not None:
+            kwargs["prefix"] = prefix
+            self.stats.prefix_requests += 1
+        chunk = self.policy.act(obs, **kwargs)
         return chunk, time.perf_counter()
 
     def _submit(self, obs: Observation, tick: int) -> None:
+        prefix = self._make_prefix(tick)
         sent = time.perf_counter()
         if self._pool is not None:
-            self._pending = _Pending(tick, sent, future=self._pool.submit(self._call, obs, tick))
+            self._pending = _Pending(tick, sent, future=self._pool.submit(self._call, obs, tick, prefix))
             return
-        pending = _Pending(tick, sent, due=tick + self.config.delay_ticks)
+        pending = _Pending(tick, sent)
         try:
-            pending.result = self._call(obs, tick)
+            pending.result = self._call(obs, tick, prefix)
         except Exception as exc:
             pending.error = exc
+        pending.due = tick + self._stepped_delay(pending)
         self._pending = pending
+
+    def _stepped_delay(self, pending: _Pending) -> int:
+        """Ticks until a stepped-clock request's chunk joins the queue (see the module
+        docstring); a synchronous one pauses the simulation instead."""
+        c = self.config
+        measured_ms = ((pending.result[1] if pending.result else time.perf_counter()) - pending.sent) * 1e3
+        if c.delay_ms is not None:
+            delay_ms = c.delay_ms
+            if c.delay_jitter_ms:
+                delay_ms = max(0.0, delay_ms + c.delay_jitter_ms * float(self._delay_rng.standard_normal()))
+        elif c.delay_measured or c.synchronous:
+            delay_ms = measured_ms
+        else:
+            return c.delay_ticks
+        if c.synchronous:
+            self.stats.paused_s += delay_ms / 1e3
+            return 0
+        return self._ticks(delay_ms)
+
+    def _ticks(self, ms: float) -> int:
+        return max(0, math.ceil(ms * self.config.rate_hz / 1e3 - 1e-9))
+
+    def _make_prefix(self, tick: int) -> Prefix | None:
+        """The queued actions from ``tick`` on, as a prefix, when prefix conditioning is
+        on and the policy takes one."""
+        if self.config.prefix == "off" or self.last_chunk is None:
+            return None
+        if self._prefix_ok is None:
+            self._prefix_ok = bool(getattr(self.policy.spec, "prefix_conditioning", None))
+        if not self._prefix_ok:
+            return None
+        room = self.last_chunk.actions.shape[0] - self.last_chunk.start
+        rows = []
+        while len(rows) < room and (tick + len(rows)) in self._queue:
+            slot = self._queue[tick + len(rows)]
+            rows.append(slot[0] / slot[1])
+        if not rows:
+            return None
+        return Prefix(np.asarray(rows, np.float32), min(self._expected_delay(), len(rows)), self.config.prefix)
+
+    def _expected_delay(self) -> int:
+        """Ticks a new request is expected to take: the largest of the last few chunks'
+        delays, and at least the configured one."""
+        c = self.config
+        floor = c.delay_ticks if c.delay_ms is None else self._ticks(c.delay_ms)
+        recent = self._recent_delays or [self._ticks(self.stats.delay_ms[-1]) if self.stats.delay_ms else 0]
+        return max(floor, max(recent))
 
     def _collect(self, now: int) -> None:
         p = self._pending
@@ -364,8 +514,12 @@ class ChunkExecutor:
         # delay: observation sent -> chunk back (wall time); in ticks: until it joined the queue
         self.stats.delay_ticks.append(now - obs_tick)
         self.stats.delay_ms.append((back - sent) * 1e3)
+        if self._started:
+            self._recent_delays = [*self._recent_delays[-4:], now - obs_tick]
         self.last_chunk = chunk
-        rows = np.asarray(chunk.executable, dtype=np.float64)
+        n = chunk.n_steps if self.config.rows is None else self.config.rows
+        rows = np.asarray(chunk.actions[chunk.start:chunk.start + n], dtype=np.float64)
+        self._serial += 1
         m = self.config.blend
         if m is None:
             self._queue.clear()
@@ -376,12 +530,13 @@ class ChunkExecutor:
                 continue
             slot = self._queue.get(t)
             if slot is None:
-                self._queue[t] = [row.copy(), 1.0, 1]
+                self._queue[t] = [row.copy(), 1.0, 1, self._serial]
             else:
                 w = math.exp(-m * slot[2])
                 slot[0] = slot[0] + w * row
                 slot[1] += w
                 slot[2] += 1
+                slot[3] = self._serial
                 self.stats.blended_steps += 1
 
     def _wait_for_tick(self) -> None:

@@ -63,6 +63,20 @@ class Chunk:
         return self.actions[self.start:self.start + self.n_steps]
 
 
+@dataclass
+class Prefix:
+    """Prefix-conditioned sampling (Real-Time Chunking): the actions the robot has
+    already committed to, for the observation's tick and the ticks after it
+    (``actions`` (rows, action_dim), the chunk layout), and how many of them will
+    execute before the new chunk can take over (``steps``, the expected delay in
+    ticks). ``schedule``: ``hard`` imposes only those rows, ``soft`` the later ones
+    too, with weights decaying to 0 (``clients.protocol.prefix_weights``)."""
+
+    actions: np.ndarray
+    steps: int
+    schedule: str = "soft"
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     """What a caller needs to know to feed a policy and to draw its attention: the
@@ -79,6 +93,8 @@ class PolicySpec:
     trained: bool | None = None
     version: str | None = None
     action_dim: int = 10
+    #: how the model takes a :class:`Prefix` (the manifest's ``sampler.prefix``), or None
+    prefix_conditioning: str | None = None
 
     @classmethod
     def from_model_info(cls, info: Mapping[str, Any]) -> "PolicySpec":
@@ -97,6 +113,7 @@ class PolicySpec:
             trained=info.get("trained", model.get("trained")),
             version=model.get("version"),
             action_dim=int(model.get("action_dim", (manifest.get("action") or {}).get("dim", 10))),
+            prefix_conditioning=model.get("prefix_conditioning") or (manifest.get("sampler") or {}).get("prefix"),
         )
 
 
@@ -107,9 +124,11 @@ class Policy(Protocol):
     def reset(self) -> None:
         """Start a new episode: the next ``act`` begins a fresh observation history."""
 
-    def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
+    def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
         """One observation in, one chunk out. ``noise`` (horizon, action_dim), when
-        given, is the sampler's initial sample (for like-for-like comparisons)."""
+        given, is the sampler's initial sample (for like-for-like comparisons);
+        ``prefix``, for a model whose spec has ``prefix_conditioning``, the committed
+        actions the chunk must continue."""
 
     @property
     def spec(self) -> PolicySpec:

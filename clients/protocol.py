@@ -55,6 +55,38 @@ def crop_origin(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[in
     return (int(image_hw[0]) - int(crop_hw[0])) // 2, (int(image_hw[1]) - int(crop_hw[1])) // 2
 
 
+def prefix_weights(rows: int, steps: int, schedule: str) -> np.ndarray:
+    """Per-row guidance weights of a ``rows``-long prefix whose first ``steps`` rows
+    execute before the new chunk takes over: 1 for those (they will happen whatever
+    the new chunk says); after them, ``hard`` imposes nothing (0) and ``soft`` decays
+    as Real-Time Chunking's mask does (Black et al. 2025, eq. 5),
+    ``c (e^c - 1) / (e - 1)`` with ``c = (rows - i) / (rows - steps + 1)``, reaching 0
+    at the prefix's end."""
+    if schedule not in PREFIX_SCHEDULES:
+        raise ValueError(f"prefix schedule must be one of {PREFIX_SCHEDULES}, got {schedule!r}")
+    if not 0 <= steps <= rows:
+        raise ValueError(f"prefix steps {steps} not in [0, {rows}]")
+    w = np.zeros(rows, np.float32)
+    w[:steps] = 1.0
+    if schedule == "soft":
+        i = np.arange(steps, rows)
+        c = (rows - i) / (rows - steps + 1)
+        w[steps:] = c * np.expm1(c) / math.expm1(1.0)
+    return w
+
+
+def place_prefix(actions: np.ndarray, steps: int, schedule: str, horizon: int,
+                 start: int) -> tuple[np.ndarray, np.ndarray]:
+    """A prefix at its chunk rows (row ``start`` is the observation's tick): the
+    (horizon, action_dim) target and the (horizon,) weights the sampler takes."""
+    actions = np.asarray(actions, np.float32)
+    target = np.zeros((horizon, actions.shape[1]), np.float32)
+    weight = np.zeros(horizon, np.float32)
+    target[start:start + len(actions)] = actions
+    weight[start:start + len(actions)] = prefix_weights(len(actions), int(steps), schedule)
+    return target, weight
+
+
 def media_type(content_type: str | None) -> str | None:
     """'msgpack', 'json' or None for a Content-Type / Accept header value (for an
     Accept list, the first of its types that is one of ours)."""
@@ -269,6 +301,18 @@ class ActRequest:
     noise: np.ndarray | None = None
     attention: bool = True
     sim7: bool = True
+    #: prefix-conditioned sampling (docs/protocol.md, "Prefix"): the actions already
+    #: committed for this observation's tick and the ticks after it, (n, action_dim)
+    prefix: np.ndarray | None = None
+    #: how many of the prefix rows execute before the new chunk can take over
+    prefix_steps: int | None = None
+    #: how the remaining prefix rows guide the sampler: PREFIX_SCHEDULES
+    prefix_schedule: str | None = None
+
+
+#: ``hard``: only the first ``prefix_steps`` rows are imposed; ``soft``: the rows after
+#: them are imposed with weights decaying to 0 at the prefix's end (Real-Time Chunking)
+PREFIX_SCHEDULES = ("hard", "soft")
 
 
 def encode_request(req: ActRequest, fmt: str = "msgpack") -> bytes:
@@ -294,6 +338,11 @@ def encode_request(req: ActRequest, fmt: str = "msgpack") -> bytes:
         body["reset"] = True
     if req.noise is not None:
         body["noise"] = encode_tensor(np.asarray(req.noise, np.float32), fmt)
+    if req.prefix is not None:
+        body["prefix"] = encode_tensor(np.asarray(req.prefix, np.float32), fmt)
+        body["prefix_steps"] = int(req.prefix_steps if req.prefix_steps is not None else len(req.prefix))
+        if req.prefix_schedule is not None:
+            body["prefix_schedule"] = str(req.prefix_schedule)
     if not req.attention:
         body["attention"] = False
     if not req.sim7:
@@ -338,7 +387,8 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     if not isinstance(obj, dict):
         raise BadRequest("body must be a map")
     _check_version(obj)
-    known = {"v", "session_id", "timestamp", "frame_id", "reset", "images", "state", "noise", "attention", "sim7"}
+    known = {"v", "session_id", "timestamp", "frame_id", "reset", "images", "state", "noise", "attention", "sim7",
+             "prefix", "prefix_steps", "prefix_schedule"}
     unknown = sorted(set(obj) - known)
     if unknown:
         raise InvalidField(f"unknown field(s) {unknown}", unknown[0])
@@ -385,9 +435,31 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     noise = obj.get("noise")
     if noise is not None:
         noise = decode_tensor(noise, fmt, "noise")
+    prefix, steps, schedule = _decode_prefix(obj, fmt)
     return ActRequest(session_id=sid, images=decoded, state=st, timestamp=float(ts), frame_id=fid,
                       reset=bool(obj.get("reset", False)), noise=noise,
-                      attention=bool(obj.get("attention", True)), sim7=bool(obj.get("sim7", True)))
+                      attention=bool(obj.get("attention", True)), sim7=bool(obj.get("sim7", True)),
+                      prefix=prefix, prefix_steps=steps, prefix_schedule=schedule)
+
+
+def _decode_prefix(obj: Mapping, fmt: str) -> tuple[np.ndarray | None, int | None, str | None]:
+    """The optional prefix fields, type-checked; their sizes against the model are the
+    runtime's."""
+    if "prefix" not in obj:
+        for fld in ("prefix_steps", "prefix_schedule"):
+            if fld in obj:
+                raise InvalidField(f"{fld} needs a prefix", fld)
+        return None, None, None
+    prefix = decode_tensor(obj["prefix"], fmt, "prefix")
+    if prefix.ndim != 2 or not len(prefix):
+        raise InvalidField("prefix must be a non-empty (rows, action_dim) tensor", "prefix")
+    steps = obj.get("prefix_steps", len(prefix))
+    if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= len(prefix):
+        raise InvalidField(f"prefix_steps must be an integer in [0, {len(prefix)}] (the prefix's rows)", "prefix_steps")
+    schedule = obj.get("prefix_schedule", "soft")
+    if schedule not in PREFIX_SCHEDULES:
+        raise InvalidField(f"prefix_schedule must be one of {list(PREFIX_SCHEDULES)}", "prefix_schedule")
+    return prefix, int(steps), str(schedule)
 
 
 def _number_list(value: Any, fld: str) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import ServiceError, Timeout
 from .http_client import HttpPolicyClient
-from .policy import Chunk, Observation, PolicySpec
+from .policy import Chunk, Observation, PolicySpec, Prefix
 from .protocol import SESSION_ID_RE, ActRequest, ActResponse
 
 ZENOH_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "ws/", "unixsock-stream/")
@@ -57,16 +57,20 @@ class _RemotePolicy:
         # history with that frame, in the same round trip.
         self._reset_next = True
 
-    def _request(self, obs: Observation, noise: np.ndarray | None, session_id: str | None) -> ActRequest:
+    def _request(self, obs: Observation, noise: np.ndarray | None, session_id: str | None,
+                 prefix: Prefix | None = None) -> ActRequest:
         fid = obs.frame_id
         if fid is None:
             fid = self._next_frame
         self._next_frame = int(fid) + 1
         return ActRequest(session_id=session_id, images=obs.images, state=obs.state, timestamp=float(obs.timestamp),
-                          frame_id=int(fid), reset=self._reset_next, noise=noise, attention=self.attention)
+                          frame_id=int(fid), reset=self._reset_next, noise=noise, attention=self.attention,
+                          prefix=None if prefix is None else prefix.actions,
+                          prefix_steps=None if prefix is None else int(prefix.steps),
+                          prefix_schedule=None if prefix is None else prefix.schedule)
 
-    def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
-        req = self._request(observation, noise, self.session_id)
+    def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
+        req = self._request(observation, noise, self.session_id, prefix)
         t0 = time.perf_counter()
         resp = self.client.act(req)
         rtt = (time.perf_counter() - t0) * 1e3
@@ -138,8 +142,8 @@ class ZenohStreamPolicy(_RemotePolicy):
             client.close()
             raise
 
-    def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
-        req = self._request(observation, noise, None)
+    def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
+        req = self._request(observation, noise, None, prefix)
         while True:  # drop anything left over from an earlier observation
             try:
                 self._inbox.get_nowait()

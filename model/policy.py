@@ -10,7 +10,7 @@ from torch import nn
 from .config import PolicyConfig
 from .encoder import ObservationEncoder
 from .normalizer import Normalizer
-from .samplers import DiffusionSampler, FlowMatchingSampler
+from .samplers import DiffusionSampler, FlowMatchingSampler, Guide
 from .unet import ConditionalUnet1D
 
 PRIOR_EPS = 1e-8
@@ -89,9 +89,12 @@ class FocusPoolPolicy(nn.Module):
         noise: torch.Tensor,
         step_noise: torch.Tensor | None = None,
         step_terms: list[list[torch.Tensor]] | None = None,
+        guide: Guide | None = None,
     ) -> torch.Tensor:
         """Runs the inference sampler. The observation's FiLM terms are computed once per
-        chunk and each timestep's once per schedule, not at every denoising step."""
+        chunk and each timestep's once per schedule, not at every denoising step.
+        ``guide`` (normalized target, weight): prefix-conditioned sampling
+        (``model.samplers``)."""
         glob = self.denoiser.global_terms(cond)
         terms = iter(step_terms if step_terms is not None else self.step_terms())
 
@@ -100,8 +103,19 @@ class FocusPoolPolicy(nn.Module):
 
         h = self.cfg.head
         if isinstance(self.sampler, FlowMatchingSampler):
-            return self.sampler.sample(net, cond, noise, h.inference_steps)
-        return self.sampler.sample(net, cond, noise, h.sampler, h.inference_steps, step_noise)
+            return self.sampler.sample(net, cond, noise, h.inference_steps, guide=guide)
+        return self.sampler.sample(net, cond, noise, h.sampler, h.inference_steps, step_noise, guide=guide)
+
+    @property
+    def prefix_kind(self) -> str | None:
+        """How the inference sampler takes a prefix (the bundle manifest's
+        ``sampler.prefix``); None for DDPM, which has no guided form here."""
+        return {"ddim": "ddim_inpaint", "flow": "flow_guidance"}.get(self.cfg.head.sampler)
+
+    def prefix_guide(self, prefix: torch.Tensor, weight: torch.Tensor) -> Guide:
+        """Raw committed actions (B, horizon, A) placed at their chunk rows and their
+        per-row weights (B, horizon) -> the sampler's guide, in its normalized space."""
+        return self.action_normalizer.normalize(prefix), weight.unsqueeze(-1)
 
     def forward(self, batch: Mapping[str, Any], prior_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """Same as :meth:`compute_loss`; DistributedDataParallel needs the loss behind forward."""
@@ -149,7 +163,8 @@ class FocusPoolPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_action(
-        self, obs: Mapping[str, Any], noise: torch.Tensor | None = None, step_noise: torch.Tensor | None = None
+        self, obs: Mapping[str, Any], noise: torch.Tensor | None = None, step_noise: torch.Tensor | None = None,
+        prefix: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Returns the raw action sequence (B, horizon, action_dim) and attention maps
         {cam: (B, To, h, w)}. The steps to execute are ``[To - 1, To - 1 + n_action_steps)``."""
@@ -157,5 +172,6 @@ class FocusPoolPolicy(nn.Module):
         if noise is None:
             shape = (cond.shape[0], self.cfg.horizon, self.cfg.action_dim)
             noise = torch.randn(shape, device=cond.device, dtype=cond.dtype)
-        action = self.action_normalizer.unnormalize(self.sample_normalized(cond, noise, step_noise))
+        guide = None if prefix is None else self.prefix_guide(*prefix)
+        action = self.action_normalizer.unnormalize(self.sample_normalized(cond, noise, step_noise, guide=guide))
         return action, attention

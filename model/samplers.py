@@ -16,6 +16,13 @@ from torch.nn import functional as F
 
 Denoiser = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
+#: prefix-conditioned sampling: (target (B, T, A) in the sampler's normalized space,
+#: weight (B, T, 1) in [0, 1]); weight 0 leaves a row to the model, 1 imposes it
+Guide = tuple[torch.Tensor, torch.Tensor]
+
+#: RTC's cap on the flow guidance weight (Black et al. 2025 use beta = 5)
+FLOW_GUIDANCE_MAX = 5.0
+
 
 def squaredcos_cap_v2_betas(num_timesteps: int, max_beta: float = 0.999) -> torch.Tensor:
     """The cosine schedule: betas from alpha_bar(t) = cos^2(((t / T) + 0.008) / 1.008 * pi / 2)."""
@@ -74,10 +81,18 @@ class DiffusionSampler:
         method: Literal["ddim", "ddpm"] = "ddim",
         steps: int = 10,
         step_noise: torch.Tensor | None = None,
+        guide: Guide | None = None,
     ) -> torch.Tensor:
         """Denoise ``noise`` (B, T, A). DDPM always runs every training timestep and
         draws fresh noise per step unless ``step_noise`` (num_train_timesteps, B, T, A)
-        is given; DDIM (eta = 0) is deterministic given ``noise``."""
+        is given; DDIM (eta = 0) is deterministic given ``noise``.
+
+        ``guide`` (DDIM only) inpaints: at every step the clean estimate x0 is pulled
+        towards the target by each row's weight, ``x0 + w (target - x0)``, before the
+        step to the next noise level is taken from it, so the rows the model fills in
+        are denoised knowing the imposed ones. Weight 1 is hard inpainting (the row
+        comes out as the target), fractions are soft; weight 0 computes exactly the
+        unguided step."""
         abars = self.alphas_cumprod.tolist()
         x = noise
         if method == "ddim":
@@ -85,6 +100,8 @@ class DiffusionSampler:
             for i, t in enumerate(ts):
                 eps = net(x, torch.full((1,), float(t), device=x.device), cond)
                 x0 = self._predict_x0(x, eps, abars[t])
+                if guide is not None:
+                    x0 = x0 + guide[1] * (guide[0] - x0)
                 if i + 1 == len(ts):
                     return x0
                 abar_prev = abars[ts[i + 1]]
@@ -94,6 +111,8 @@ class DiffusionSampler:
             return x
         if method != "ddpm":
             raise ValueError(f"unknown diffusion sampler {method!r}")
+        if guide is not None:
+            raise ValueError("prefix guidance is implemented for DDIM, not DDPM")
         betas = self.betas.tolist()
         for t in reversed(range(self.num_train_timesteps)):
             eps = net(x, torch.full((1,), float(t), device=x.device), cond)
@@ -127,10 +146,27 @@ class FlowMatchingSampler:
     def net_timesteps(self, steps: int) -> list[float]:
         return [i / steps * self.time_scale for i in range(steps)]
 
-    def sample(self, net: Denoiser, cond: torch.Tensor, noise: torch.Tensor, steps: int = 10) -> torch.Tensor:
+    def sample(self, net: Denoiser, cond: torch.Tensor, noise: torch.Tensor, steps: int = 10,
+               guide: Guide | None = None) -> torch.Tensor:
+        """Euler integration from noise (s = 0) to data (s = 1).
+
+        ``guide`` is Real-Time Chunking's soft-masked guidance (Black et al. 2025, eq.
+        2-4) with one difference: RTC multiplies the error ``target - x1_hat`` by the
+        Jacobian of the data estimate ``x1_hat = x + (1 - s) v`` with respect to x,
+        which needs autograd; the exported graph has none, so the Jacobian is taken
+        as the identity (the velocity's own dependence on x is dropped). The velocity
+        becomes ``v + min(beta, (1 - s) / (s r^2)) w (target - x1_hat)`` with
+        ``r^2 = (1 - s)^2 / (s^2 + (1 - s)^2)`` and beta = ``FLOW_GUIDANCE_MAX``;
+        weight 0 computes exactly the unguided step."""
         x = noise
         dt = 1.0 / steps
         for i in range(steps):
-            s = torch.full((1,), i / steps * self.time_scale, device=x.device)
-            x = x + dt * net(x, s, cond)
+            tau = i / steps
+            s = torch.full((1,), tau * self.time_scale, device=x.device)
+            v = net(x, s, cond)
+            if guide is not None:
+                r2 = (1 - tau) ** 2 / (tau ** 2 + (1 - tau) ** 2)
+                k = FLOW_GUIDANCE_MAX if tau == 0 else min(FLOW_GUIDANCE_MAX, (1 - tau) / (tau * r2))
+                v = v + k * guide[1] * (guide[0] - (x + (1 - tau) * v))
+            x = x + dt * v
         return x

@@ -86,6 +86,9 @@ class ActionSpec(_Model):
 class SamplerSpec(_Model):
     kind: str
     steps: int | None = None
+    #: prefix-conditioned sampling (docs/bundle.md): how the sampler graph's ``prefix``
+    #: and ``prefix_weight`` inputs guide it; None: the graph has no such inputs
+    prefix: Literal["ddim_inpaint", "flow_guidance"] | None = None
 
 
 class ModelSpec(_Model):
@@ -162,6 +165,11 @@ class Manifest(_Model):
     @property
     def state_dim(self) -> int:
         return sum(s.dim for s in self.state)
+
+    @property
+    def supports_prefix(self) -> bool:
+        """The sampler graph takes a committed action prefix (prefix-conditioned sampling)."""
+        return self.sampler is not None and self.sampler.prefix is not None
 
     @property
     def camera_names(self) -> list[str]:
@@ -263,13 +271,13 @@ def expected_interfaces(manifest: Manifest) -> dict[str, dict[str, dict[str, lis
     f = manifest.model.feature_dim
     enc_in = {f"image_{c.name}": [-1, 3, c.crop_hw[0], c.crop_hw[1]] for c in manifest.cameras}
     enc_in["state"] = [-1, manifest.state_dim]
+    smp_in = {"features": [-1, manifest.n_obs_steps, f], "noise": [-1, manifest.horizon, manifest.action.dim]}
+    if manifest.supports_prefix:
+        smp_in["prefix"] = [-1, manifest.horizon, manifest.action.dim]
+        smp_in["prefix_weight"] = [-1, manifest.horizon]
     return {
         "encoder": {"inputs": enc_in, "outputs": {"features": [-1, f]}},
-        "sampler": {
-            "inputs": {"features": [-1, manifest.n_obs_steps, f],
-                       "noise": [-1, manifest.horizon, manifest.action.dim]},
-            "outputs": {"action": [-1, manifest.horizon, manifest.action.dim]},
-        },
+        "sampler": {"inputs": smp_in, "outputs": {"action": [-1, manifest.horizon, manifest.action.dim]}},
     }
 
 

@@ -175,7 +175,8 @@ class InferenceCore:
         if rt is None or self._thread is None or self._stopping:
             raise NotReady("no model is loaded yet" if rt is None else "server is not running")
         self.check_fresh(request, job.received_wall)
-        job.obs = rt.prepare(sid, request.images, request.state, request.noise, request.frame_id, request.reset)
+        job.obs = rt.prepare(sid, request.images, request.state, request.noise, request.frame_id, request.reset,
+                             request.prefix, request.prefix_steps, request.prefix_schedule)
         job.runtime = rt
         superseded: list[Job] = []
         try:
@@ -262,7 +263,8 @@ class InferenceCore:
                 self.check_fresh(job.request, now_wall, queued=True)
                 if job.runtime is not rt:  # a reload happened since submit: validate for the new model
                     r = job.request
-                    job.obs = rt.prepare(job.session_id, r.images, r.state, r.noise, r.frame_id, r.reset)
+                    job.obs = rt.prepare(job.session_id, r.images, r.state, r.noise, r.frame_id, r.reset, r.prefix,
+                                         r.prefix_steps, r.prefix_schedule)
                     job.runtime = rt
             except ServiceError as exc:
                 self._finish(job, None, exc)

@@ -87,6 +87,13 @@ class ActRequestJSON(_Strict):
     noise: TensorJSON | None = Field(None, description="float32 (horizon, action_dim) initial sample")
     attention: bool = Field(True, description="Return attention maps")
     sim7: bool = Field(True, description="Return the 7-d simulator form of the chunk")
+    prefix: TensorJSON | None = Field(None, description="float32 (rows, action_dim): actions already committed for "
+                                                        "the observation's tick and after (prefix-conditioned "
+                                                        "sampling; model info says whether the model takes it)")
+    prefix_steps: int | None = Field(None, ge=0, description="How many prefix rows execute before the new chunk "
+                                                             "takes over (default: all)")
+    prefix_schedule: Literal["hard", "soft"] | None = Field(None, description="hard: only those rows guide; soft "
+                                                                             "(default): the rest too, decaying")
 
 
 class TimingJSON(BaseModel):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from clients import layout
-from clients.policy import Chunk, Observation, PolicySpec
+from clients.policy import Chunk, Observation, PolicySpec, Prefix
 
 from .runtime import PolicyRuntime
 
@@ -36,15 +36,19 @@ class LocalBundlePolicy:
             image_hw={c.name: tuple(c.image_hw) for c in m.cameras},
             crop_hw={c.name: tuple(c.crop_hw) for c in m.cameras},
             state=tuple((s.key, s.dim) for s in m.state), horizon=m.horizon, n_action_steps=m.n_action_steps,
-            trained=m.trained, version=self.runtime.version, action_dim=m.action.dim)
+            trained=m.trained, version=self.runtime.version, action_dim=m.action.dim,
+            prefix_conditioning=m.sampler.prefix if m.supports_prefix else None)
 
     def reset(self) -> None:
         self._reset_next = True
 
-    def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
+    def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
         t0 = time.perf_counter()
         res = self.runtime.act(self.session_id, observation.images, observation.state, noise=noise,
-                               frame_id=observation.frame_id, reset=self._reset_next)
+                               frame_id=observation.frame_id, reset=self._reset_next,
+                               prefix=None if prefix is None else prefix.actions,
+                               prefix_steps=None if prefix is None else prefix.steps,
+                               prefix_schedule=None if prefix is None else prefix.schedule)
         self._reset_next = False
         m = self.runtime.manifest
         timing = dict(res.timing)

@@ -46,7 +46,7 @@ import numpy as np
 
 from clients import layout
 from clients.errors import InvalidField
-from clients.protocol import crop_origin
+from clients.protocol import PREFIX_SCHEDULES, crop_origin, place_prefix
 from clients.rotation import action10_to_sim7
 
 from .bundle import Bundle, Manifest, load_bundle
@@ -130,6 +130,9 @@ class Observation:
     reset: bool = False
     preprocess_ms: float = 0.0
     runtime_id: int = 0
+    #: prefix-conditioned sampling: the committed actions placed at their chunk rows
+    #: (horizon, action_dim) and each row's guidance weight (horizon,); None: plain
+    prefix: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -279,6 +282,7 @@ class PolicyRuntime:
             "action_dim": self.action_dim,
             "attention": bool(self._attention_outputs),
             "sim7": self._sim7,
+            "prefix_conditioning": self.manifest.sampler.prefix if self.manifest.supports_prefix else None,
             "threads": dict(self.thread_config),
             "sessions": len(self._histories),
         }
@@ -344,7 +348,8 @@ class PolicyRuntime:
         return arr
 
     def prepare(self, session_id: str, images: Mapping[str, Any], state: Any, noise: Any = None,
-                frame_id: int | None = None, reset: bool = False) -> Observation:
+                frame_id: int | None = None, reset: bool = False, prefix: Any = None,
+                prefix_steps: int | None = None, prefix_schedule: str | None = None) -> Observation:
         """Validate and preprocess one request. Raises ``InvalidField`` naming the field."""
         t0 = time.perf_counter()
         if not isinstance(session_id, str) or not session_id:
@@ -370,14 +375,36 @@ class PolicyRuntime:
                 raise InvalidField(f"noise must be standard-normal draws: every |value| <= {NOISE_LIMIT:g}", "noise")
         if frame_id is not None and (isinstance(frame_id, bool) or not isinstance(frame_id, (int, np.integer))):
             raise InvalidField("frame_id must be an integer", "frame_id")
+        guide = None if prefix is None else self._prefix(prefix, prefix_steps, prefix_schedule or "soft")
         return Observation(session_id, crops, vec, None if frame_id is None else int(frame_id), nz, bool(reset),
-                           (time.perf_counter() - t0) * 1e3, id(self))
+                           (time.perf_counter() - t0) * 1e3, id(self), guide)
+
+    def _prefix(self, prefix: Any, steps: int | None, schedule: str) -> tuple[np.ndarray, np.ndarray]:
+        """The committed rows at their places in the chunk (row ``action_start`` is the
+        observation's tick) and their guidance weights (``clients.protocol.prefix_weights``)."""
+        if not self.manifest.supports_prefix:
+            raise InvalidField(f"model {self.name!r} does not take a prefix (its bundle has no prefix-conditioned "
+                               "sampler; re-export it with focuspool-export --prefix)", "prefix")
+        rows = self._numeric(prefix, "prefix")
+        start = layout.action_start(self.n_obs_steps)
+        room = self.horizon - start
+        if rows.ndim != 2 or rows.shape[1] != self.action_dim or not 1 <= rows.shape[0] <= room:
+            raise InvalidField(f"prefix must be (rows, {self.action_dim}) with 1 to {room} rows (the chunk's rows "
+                               f"from the observation's tick on), got shape {list(rows.shape)}", "prefix")
+        steps = rows.shape[0] if steps is None else steps
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 0 <= steps <= rows.shape[0]:
+            raise InvalidField(f"prefix_steps must be an integer in [0, {rows.shape[0]}]", "prefix_steps")
+        if schedule not in PREFIX_SCHEDULES:
+            raise InvalidField(f"prefix_schedule must be one of {list(PREFIX_SCHEDULES)}", "prefix_schedule")
+        return place_prefix(rows, int(steps), schedule, self.horizon, start)
 
     # -- inference ------------------------------------------------------------------------
     def act(self, session_id: str, images: Mapping[str, Any], state: Any, noise: Any = None,
-            frame_id: int | None = None, reset: bool = False) -> ActResult:
+            frame_id: int | None = None, reset: bool = False, prefix: Any = None, prefix_steps: int | None = None,
+            prefix_schedule: str | None = None) -> ActResult:
         """Validate, preprocess and run one request of one session."""
-        return self.act_batch([self.prepare(session_id, images, state, noise, frame_id, reset)])[0]
+        return self.act_batch([self.prepare(session_id, images, state, noise, frame_id, reset, prefix, prefix_steps,
+                                            prefix_schedule)])[0]
 
     def act_batch(self, observations: Sequence[Observation]) -> list[ActResult]:
         """Run several sessions' requests with one encoder call (for the new frames) and
@@ -457,9 +484,16 @@ class PolicyRuntime:
             else self._rng.standard_normal((self.horizon, self.action_dim), dtype=np.float32)
             for o in obs
         ])
+        feed = {"features": features, "noise": noise}
+        if self.manifest.supports_prefix:  # zero weights: exactly the plain sampler (docs/bundle.md)
+            feed["prefix"] = np.zeros((len(obs), self.horizon, self.action_dim), np.float32)
+            feed["prefix_weight"] = np.zeros((len(obs), self.horizon), np.float32)
+            for k, o in enumerate(obs):
+                if o.prefix is not None:
+                    feed["prefix"][k], feed["prefix_weight"][k] = o.prefix
         t0 = time.perf_counter()
         with self._run_lock:
-            (actions,) = self.bundle.sampler.run(["action"], {"features": features, "noise": noise})
+            (actions,) = self.bundle.sampler.run(["action"], feed)
         smp_ms = (time.perf_counter() - t0) * 1e3
         self.stats.sampler_calls += 1
         self.stats.sampler_items += len(obs)

@@ -45,19 +45,26 @@ class EncoderGraph(nn.Module):
 
 
 class SamplerGraph(nn.Module):
-    """(features of To frames, initial noise) -> raw action sequence; the loop is unrolled."""
+    """(features of To frames, initial noise[, prefix, prefix weight]) -> raw action
+    sequence; the loop is unrolled. With ``prefix`` the graph takes committed actions
+    (raw units, at their chunk rows) and per-row weights, and inpaints them
+    (``model.samplers``); all-zero weights compute exactly the plain sampler."""
 
-    def __init__(self, policy: FocusPoolPolicy) -> None:
+    def __init__(self, policy: FocusPoolPolicy, prefix: bool = True) -> None:
         super().__init__()
         self.policy = policy
+        self.prefix = prefix
         # Computed here, outside tracing, so the graph holds them as constants.
         with torch.no_grad():
             self.step_terms = [[t.detach().clone() for t in step] for step in policy.step_terms()]
 
-    def forward(self, features: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, noise: torch.Tensor, prefix: torch.Tensor | None = None,
+                prefix_weight: torch.Tensor | None = None) -> torch.Tensor:
         cond = self.policy.condition_from_features(features)
-        sample = self.policy.sample_normalized(cond, noise, step_terms=self.step_terms)
+        guide = self.policy.prefix_guide(prefix, prefix_weight) if self.prefix else None
+        sample = self.policy.sample_normalized(cond, noise, step_terms=self.step_terms, guide=guide)
         return self.policy.action_normalizer.unnormalize(sample)
+
 
 
 def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str]) -> None:
@@ -102,6 +109,7 @@ def export_bundle(
     normalizer_stats: dict[str, Any] | None = None,
     int8_calibration: list[dict[str, np.ndarray]] | None = None,
     int8_ops: tuple[str, ...] | None = None,
+    prefix: bool = True,
 ) -> Path:
     """Writes the bundle under a temporary name, checks onnxruntime against torch on a
     random frame, then renames it into place. With ``int8_calibration`` (encoder
@@ -119,7 +127,8 @@ def export_bundle(
     tmp.mkdir(parents=True)
     try:
         _write_bundle(policy, tmp, name=name, trained=trained, image_hw=image_hw, provenance=provenance,
-                      normalizer_stats=normalizer_stats, int8_calibration=int8_calibration, int8_ops=int8_ops)
+                      normalizer_stats=normalizer_stats, int8_calibration=int8_calibration, int8_ops=int8_ops,
+                      prefix=prefix)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a failed export leaves nothing behind
         raise
@@ -132,7 +141,7 @@ def export_bundle(
 def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: bool, image_hw: tuple[int, int],
                   provenance: dict[str, Any] | None, normalizer_stats: dict[str, Any] | None,
                   int8_calibration: list[dict[str, np.ndarray]] | None,
-                  int8_ops: tuple[str, ...] | None = None) -> None:
+                  int8_ops: tuple[str, ...] | None = None, prefix: bool = True) -> None:
     """Everything of :func:`export_bundle` that writes into the temporary directory."""
     cfg = policy.cfg
     cams = cfg.encoder.cameras
@@ -153,14 +162,21 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
     enc_outputs = ["features"] + [f"attention_{c}" for c in attn_cams]
     _export(encoder, frame, tmp / "encoder.onnx", enc_inputs, enc_outputs)
 
-    sampler = SamplerGraph(policy)
+    sampler = SamplerGraph(policy, prefix)
     feats = torch.randn(2, cfg.n_obs_steps, policy.encoder.feature_dim, generator=g)
     noise = torch.randn(2, cfg.horizon, cfg.action_dim, generator=g)
-    _export(sampler, (feats, noise), tmp / "sampler.onnx", ["features", "noise"], ["action"])
+    smp_args: tuple = (feats, noise)
+    smp_inputs = ["features", "noise"]
+    if prefix:  # a guided example, so that the parity check below covers the guidance
+        rows = policy.action_normalizer.unnormalize(torch.rand(2, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1)
+        weight = torch.rand(2, cfg.horizon, generator=g)
+        weight[:, :2], weight[:, -4:] = 1.0, 0.0
+        smp_args, smp_inputs = (feats, noise, rows, weight), [*smp_inputs, "prefix", "prefix_weight"]
+    _export(sampler, smp_args, tmp / "sampler.onnx", smp_inputs, ["action"])
     for graph in ("encoder.onnx", "sampler.onnx"):  # exact; the parity check below runs the rewritten graphs
         drop_shape_reshapes(tmp / graph)
 
-    parity = _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise)
+    parity = _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, dict(zip(smp_inputs, smp_args)))
     precision: dict[str, Any] = {"encoder": "float32", "sampler": "float32"}
     if int8_calibration:
         from .quantize import QUANTIZED_OPS, quantize_encoder
@@ -189,7 +205,8 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
         "horizon": cfg.horizon,
         "n_action_steps": cfg.n_action_steps,
         "action": {"dim": cfg.action_dim, "layout": ACTION_LAYOUT, "frame": "world", "gripper": "-1 open, +1 closed"},
-        "sampler": {"kind": cfg.head.sampler, "steps": cfg.head.inference_steps},
+        "sampler": {"kind": cfg.head.sampler, "steps": cfg.head.inference_steps,
+                    **({"prefix": policy.prefix_kind} if prefix else {})},
         "precision": precision,
         "model": {
             "pooling": cfg.encoder.pooling.method,
@@ -220,7 +237,7 @@ def _normalizer_stats(policy: FocusPoolPolicy, given: dict[str, Any] | None) -> 
     return {"state": from_buffers(policy.state_normalizer), "action": from_buffers(policy.action_normalizer)}
 
 
-def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, noise) -> float:
+def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, smp_feed: dict[str, torch.Tensor]) -> float:
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -229,9 +246,9 @@ def _check_parity(tmp, encoder, sampler, frame, enc_inputs, enc_outputs, feats, 
     smp = ort.InferenceSession(str(tmp / "sampler.onnx"), opts, providers=["CPUExecutionProvider"])
     with torch.no_grad():
         want_enc = encoder(*frame)
-        want_act = sampler(feats, noise)
+        want_act = sampler(*smp_feed.values())
     got_enc = enc.run(enc_outputs, {n: t.numpy() for n, t in zip(enc_inputs, frame)})
-    got_act = smp.run(["action"], {"features": feats.numpy(), "noise": noise.numpy()})[0]
+    got_act = smp.run(["action"], {n: t.numpy() for n, t in smp_feed.items()})[0]
     diffs = [float(np.abs(g - w.numpy()).max()) for g, w in zip(got_enc, want_enc)]
     diffs.append(float(np.abs(got_act - want_act.numpy()).max()))
     worst = max(diffs)

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from clients import layout
-from clients.policy import Chunk, Observation, PolicySpec
+from clients.policy import Chunk, Observation, PolicySpec, Prefix
+from clients.protocol import place_prefix
 from model.policy import FocusPoolPolicy
 from service.runtime import crop_chw
 
@@ -45,7 +46,8 @@ class TorchPolicy:
         cams = tuple(self.cfg.encoder.cameras)
         return PolicySpec(name=self.name, cameras=cams, image_hw=dict(self._image_hw),
                           crop_hw={c: crop for c in cams}, state=self.state_keys, horizon=self.cfg.horizon,
-                          n_action_steps=self.cfg.n_action_steps, action_dim=self.cfg.action_dim)
+                          n_action_steps=self.cfg.n_action_steps, action_dim=self.cfg.action_dim,
+                          prefix_conditioning=self.policy.prefix_kind)
 
     def reset(self) -> None:
         self.history.clear()
@@ -71,7 +73,7 @@ class TorchPolicy:
             images[cam] = torch.from_numpy(crop_chw(img, (ch, cw)))
         return {"images": images, "state": self._state(obs.state)}
 
-    def act(self, observation: Observation, noise: np.ndarray | None = None) -> Chunk:
+    def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
         t0 = time.perf_counter()
         frame = self._frame(observation)
         layout.observe(self.history, frame, self.cfg.n_obs_steps)
@@ -83,7 +85,12 @@ class TorchPolicy:
             "state": torch.stack([f["state"] for f in self.history])[None].to(device),
         }
         nz = None if noise is None else torch.as_tensor(np.asarray(noise, np.float32))[None].to(device)
-        action, attention = self.policy.predict_action(batch, noise=nz)
+        guide = None
+        if prefix is not None:
+            target, weight = place_prefix(prefix.actions, prefix.steps, prefix.schedule, self.cfg.horizon,
+                                          layout.action_start(self.cfg.n_obs_steps))
+            guide = (torch.from_numpy(target)[None].to(device), torch.from_numpy(weight)[None].to(device))
+        action, attention = self.policy.predict_action(batch, noise=nz, prefix=guide)
         ms = (time.perf_counter() - t0) * 1e3
         return Chunk(
             actions=action[0].float().cpu().numpy(),

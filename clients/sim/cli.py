@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import socket
@@ -62,6 +63,22 @@ def _parser() -> argparse.ArgumentParser:
                    help="request the next chunk when at most this many actions remain (default 0 stepped, 3 wall)")
     p.add_argument("--blend", type=float, help="blend overlapping chunks with temporal-ensembling decay M "
                    "(default: a new chunk replaces the queue)")
+    p.add_argument("--delay-ms", type=float, help="stepped clock: run as a real robot would, the simulation "
+                   "advancing while each chunk is in flight, for an injected delay of MS (in whole ticks); with "
+                   "--synchronous the simulation pauses for it instead")
+    p.add_argument("--delay-jitter-ms", type=float, default=0.0,
+                   help="normal jitter (standard deviation) of the injected delay, seeded per episode (default 0)")
+    p.add_argument("--delay-seed", type=int, default=0, help="seed of the delay jitter (default 0)")
+    p.add_argument("--delay-measured", action="store_true",
+                   help="stepped clock: delay each chunk by its real round trip (rounded up to ticks)")
+    p.add_argument("--synchronous", action="store_true",
+                   help="stepped clock: the simulation pauses while a chunk is computed; the pauses count in the "
+                   "episode time")
+    p.add_argument("--prefix", choices=["off", "hard", "soft"], default="off",
+                   help="prefix-conditioned sampling (Real-Time Chunking): send the queued actions with each "
+                   "request so the new chunk continues them (falls back to plain requests for a model without it)")
+    p.add_argument("--rows", type=int, help="rows of each chunk to queue (default: the model's n_action_steps; "
+                   "long delays need more, up to the rest of the horizon)")
     p.add_argument("--underrun", choices=["hold", "stop"], default="hold",
                    help="with no action for a tick: hold the last target (default) or stop the episode")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for one chunk (default 5)")
@@ -93,15 +110,21 @@ def _main(args: argparse.Namespace) -> int:
                 raise ValueError("--stream needs a Zenoh locator (tcp/HOST:PORT), not an http:// URL")
         else:
             zenoh_endpoints(args.server)
-        from .env import canonical_robot, canonical_task
+        from .env import CONTROL_FREQ, canonical_robot, canonical_task
         from .episodes import sim_executor_config
 
         task, robot = canonical_task(args.task), canonical_robot(args.robot)
         wall = args.clock == "wall"
+        rate = args.rate or (10.0 if wall else float(CONTROL_FREQ))
+        low_water = args.low_water
+        if low_water is None:  # request early enough that the chunk comes before the queue runs dry
+            delayed = args.delay_ms is not None and not args.synchronous
+            low_water = 3 if wall else (math.ceil(args.delay_ms * rate / 1e3 - 1e-9) if delayed else 0)
         config = sim_executor_config(
-            clock=args.clock, rate_hz=args.rate or (10.0 if wall else None),
-            low_water=args.low_water if args.low_water is not None else (3 if wall else 0),
-            blend=args.blend, underrun=args.underrun)
+            clock=args.clock, rate_hz=rate, low_water=low_water,
+            blend=args.blend, underrun=args.underrun, delay_ms=args.delay_ms,
+            delay_jitter_ms=args.delay_jitter_ms, delay_seed=args.delay_seed, delay_measured=args.delay_measured,
+            synchronous=args.synchronous, prefix=args.prefix, rows=args.rows)
     except ValueError as exc:
         print(f"focuspool-sim: error: {exc}", file=sys.stderr)
         return 2
@@ -133,6 +156,8 @@ def _main(args: argparse.Namespace) -> int:
         "transport": "http" if is_http_address(args.server) else ("zenoh_stream" if args.stream else "zenoh_query"),
         "model": {"name": spec.name, "version": spec.version, "trained": spec.trained},
         "clock": config.clock, "rate_hz": config.rate_hz, "low_water": config.low_water, "blend": config.blend,
+        "delay_ms": config.delay_ms, "delay_jitter_ms": config.delay_jitter_ms, "prefix": config.prefix,
+        "synchronous": config.synchronous, "rows": config.rows,
         "underrun": config.underrun, "seed_start": args.seed_start, "noise_stream": args.noise_stream,
         **result.summary(),
     }
@@ -168,6 +193,9 @@ def report(s: dict) -> str:
         f"{ex['blended_steps']} blended",
         f"  underruns {ex['underruns']} ({(ex.get('underruns_per_min') or 0):.1f}/min at {s['rate_hz']:g} Hz), "
         f"failed requests {ex['failures']}, overrun ticks {ex['overrun_ticks']}",
+        f"  mean episode time {s.get('mean_time_s', 0):.2f} s (paused {ex.get('paused_s', 0):.1f} s in all); "
+        f"jump at chunk boundaries {1e3 * (ex.get('boundary_jump_m_mean') or 0):.1f} mm mean, jerk "
+        f"{ex.get('jerk_mean') or 0:.1f} m/s^3 mean; {ex.get('prefix_requests', 0)} requests with a prefix",
     ]
     if s.get("stopped_episodes"):
         lines.append(f"  {s['stopped_episodes']} episode(s) stopped by the executor (counted as failures)")

@@ -83,10 +83,17 @@ class EpisodeResult:
     #: target held too long): counted as a failure
     stopped: str | None = None
     executor: ExecutorStats = field(default_factory=ExecutorStats, repr=False)
+    rate_hz: float = 20.0
+
+    @property
+    def time_s(self) -> float:
+        """The episode's duration as the robot lives it: its ticks, plus the pauses of a
+        synchronous executor."""
+        return self.steps / self.rate_hz + self.executor.paused_s
 
     def row(self) -> dict:
-        return {"seed": self.seed, "success": self.success, "steps": self.steps, "video": self.video,
-                "error": self.error, "stopped": self.stopped, "chunks": self.executor.chunks,
+        return {"seed": self.seed, "success": self.success, "steps": self.steps, "time_s": round(self.time_s, 3),
+                "video": self.video, "error": self.error, "stopped": self.stopped, "chunks": self.executor.chunks,
                 "underruns": self.executor.underruns}
 
 
@@ -109,7 +116,8 @@ def run_episode(policy: Policy, env: SimEnv, seed: int, *, config: ExecutorConfi
         except Exception:  # a policy without a spec still records plain frames
             crop_hw = {}
     error = stopped = None
-    with ChunkExecutor(policy, config, noise_fn=noise_fn) as ex:
+    # the injected delays of an episode depend on (delay_seed, episode seed) only
+    with ChunkExecutor(policy, config, noise_fn=noise_fn, delay_seed=[int(config.delay_seed), int(seed)]) as ex:
         ex.reset()
         try:
             while robot.steps < limit and not robot.success and not robot.done:
@@ -123,7 +131,7 @@ def run_episode(policy: Policy, env: SimEnv, seed: int, *, config: ExecutorConfi
             stopped = str(exc)
         stats = ex.stats
     written = str(write_video(frames, video_path)) if video_path and frames else None
-    return EpisodeResult(seed, robot.success, robot.steps, written, error, stopped, stats)
+    return EpisodeResult(seed, robot.success, robot.steps, written, error, stopped, stats, config.rate_hz)
 
 
 @dataclass
@@ -152,6 +160,7 @@ class EpisodesResult:
             "ci95": [low, high],
             "mean_steps": float(np.mean(lengths)) if n else 0.0,
             "mean_steps_success": float(np.mean([e.steps for e in done if e.success])) if k else None,
+            "mean_time_s": float(np.mean([e.time_s for e in done])) if n else 0.0,
             "steps": percentiles(lengths, (0, 50, 100)),
             "failed_episodes": len(self.episodes) - n,
             "stopped_episodes": sum(e.stopped is not None for e in done),
