@@ -12,9 +12,11 @@ seeds. The modes, at each delay:
 
 * ``sync``: the simulation pauses while the chunk is computed (nothing executes
   during the delay; the pauses count in the episode time), 8 rows per chunk;
-* ``naive``: asynchronous; a chunk is requested when ``d`` actions remain queued
-  (d = the delay in ticks) and replaces the queue when it arrives; rows of the chunk
-  that are already in the past are dropped;
+* ``naive``: asynchronous; a chunk is requested when ``d + overlap`` actions remain
+  queued (d = the delay in ticks, ``--overlap`` 3), so it arrives with ``overlap``
+  actions of the previous chunk still queued, and replaces them; rows of the chunk
+  that are already in the past are dropped. (With no overlap, a chunk would arrive
+  as the queue runs dry, and ensembling would have nothing to average);
 * ``ensemble``: the same, with overlapping predictions averaged (ACT's temporal
   ensembling, ``--blend`` M);
 * ``prefix``: the same, each request carrying the queued actions as a prefix and the
@@ -53,11 +55,11 @@ def _factory(bundle: str, tag: str):
     return LocalBundlePolicy(bundle, session_id=f"realtime-{tag}")
 
 
-def mode_config(mode: str, delay_ms: float, blend: float, horizon_rows: int) -> ExecutorConfig:
+def mode_config(mode: str, delay_ms: float, blend: float, horizon_rows: int, overlap: int) -> ExecutorConfig:
     d = math.ceil(delay_ms * CONTROL_FREQ / 1e3 - 1e-9)
     if mode == "sync":
         return sim_executor_config(delay_ms=delay_ms, synchronous=True)
-    common = dict(delay_ms=delay_ms, low_water=d, rows=horizon_rows)
+    common = dict(delay_ms=delay_ms, low_water=d + overlap, rows=horizon_rows)
     if mode == "naive":
         return sim_executor_config(**common)
     if mode == "ensemble":
@@ -77,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed-start", type=int, default=800_000, help="held-out seeds (default 800000)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--overlap", type=int, default=3,
+                    help="asynchronous modes: actions of the previous chunk still queued when the next arrives")
     ap.add_argument("--blend", type=float, default=0.1, help="temporal-ensembling decay M of the ensemble mode")
     ap.add_argument("--noise-stream", type=int, default=1,
                     help="every chunk's initial noise from this stream (a function of seed and tick), so the modes "
@@ -99,16 +103,19 @@ def main(argv: list[str] | None = None) -> int:
     for delay in args.delays:
         for mode in args.modes:
             key = f"{mode}@{delay:g}"
-            if key in cells and cells[key]["episodes"] == args.episodes and cells[key]["bundle"] == args.bundle:
+            settings = {"bundle": args.bundle, "overlap": args.overlap, "blend": args.blend,
+                        "noise_stream": args.noise_stream}
+            if key in cells and cells[key]["episodes"] == args.episodes and cells[key]["settings"] == settings:
                 continue  # resumable: a finished cell is kept
             t0 = time.time()
             res = run_episodes(partial(_factory, args.bundle), args.task, args.robot, seeds, workers=args.workers,
-                               config=mode_config(mode, delay, args.blend, horizon_rows), progress=True,
+                               config=mode_config(mode, delay, args.blend, horizon_rows, args.overlap),
+                               progress=True,
                                noise=args.noise_stream)
             s = res.summary()
             ex = s["executor"]
             cells[key] = {
-                "mode": mode, "delay_ms": delay, "bundle": args.bundle, "episodes": s["episodes"],
+                "mode": mode, "delay_ms": delay, "settings": settings, "episodes": s["episodes"],
                 "successes": s["successes"], "ci95": s["ci95"], "mean_time_s": s["mean_time_s"],
                 "boundary_jump_mm": 1e3 * (ex["boundary_jump_m_mean"] or 0.0), "jerk": ex["jerk_mean"],
                 "step_mm": 1e3 * (ex["step_m_mean"] or 0.0),

@@ -484,13 +484,7 @@ class PolicyRuntime:
             else self._rng.standard_normal((self.horizon, self.action_dim), dtype=np.float32)
             for o in obs
         ])
-        feed = {"features": features, "noise": noise}
-        if self.manifest.supports_prefix:  # zero weights: exactly the plain sampler (docs/bundle.md)
-            feed["prefix"] = np.zeros((len(obs), self.horizon, self.action_dim), np.float32)
-            feed["prefix_weight"] = np.zeros((len(obs), self.horizon), np.float32)
-            for k, o in enumerate(obs):
-                if o.prefix is not None:
-                    feed["prefix"][k], feed["prefix_weight"][k] = o.prefix
+        feed = self._sampler_feed(features, noise, [o.prefix for o in obs])
         t0 = time.perf_counter()
         with self._run_lock:
             (actions,) = self.bundle.sampler.run(["action"], feed)
@@ -555,14 +549,27 @@ class PolicyRuntime:
         for b in sizes:
             feed = {f"image_{c}": rng.random((b, 3, ch, cw), dtype=np.float32) for c, _, (ch, cw) in self._cams}
             feed["state"] = np.zeros((b, self.state_dim), np.float32)
-            sfeed = {"features": np.zeros((b, self.n_obs_steps, f), np.float32),
-                     "noise": rng.standard_normal((b, self.horizon, self.action_dim), dtype=np.float32)}
+            sfeed = self._sampler_feed(np.zeros((b, self.n_obs_steps, f), np.float32),
+                                       rng.standard_normal((b, self.horizon, self.action_dim), dtype=np.float32))
             for _ in range(max(1, runs)):
                 with self._run_lock:
                     self.bundle.encoder.run(self._enc_outputs, feed)
                     self.bundle.sampler.run(["action"], sfeed)
         self.warmed = True
         return time.perf_counter() - t0
+
+    def _sampler_feed(self, features: np.ndarray, noise: np.ndarray,
+                      prefixes: Sequence[tuple[np.ndarray, np.ndarray] | None] = ()) -> dict[str, np.ndarray]:
+        """The sampler's inputs; a prefix-conditioned graph gets zero weights for every
+        item without a prefix, which computes exactly the plain sampler (docs/bundle.md)."""
+        feed = {"features": features, "noise": noise}
+        if self.manifest.supports_prefix:
+            feed["prefix"] = np.zeros((len(noise), self.horizon, self.action_dim), np.float32)
+            feed["prefix_weight"] = np.zeros((len(noise), self.horizon), np.float32)
+            for k, p in enumerate(prefixes):
+                if p is not None:
+                    feed["prefix"][k], feed["prefix_weight"][k] = p
+        return feed
 
     def close(self) -> None:
         with self._lock:

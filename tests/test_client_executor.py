@@ -253,3 +253,77 @@ def test_config_is_checked():
                 {"clock": "wall", "delay_ticks": 2}, {"max_failures": 0}, {"max_hold_s": 0}):
         with pytest.raises(ValueError):
             ExecutorConfig(**bad)
+
+
+class PrefixPolicy(ScriptedPolicy):
+    """A scripted policy that says it takes a prefix and records what it was sent."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.prefixes: list = []
+
+    @property
+    def spec(self):
+        return PolicySpec("scripted", (), {}, {}, (("state", 10),), 16, self.n_steps,
+                          prefix_conditioning="ddim_inpaint")
+
+    def act(self, observation, noise=None, prefix=None):
+        self.prefixes.append(prefix)
+        return super().act(observation, noise)
+
+
+def test_the_executor_sends_the_queued_actions_and_the_expected_delay_as_a_prefix():
+    policy = PrefixPolicy()
+    ex, applied = run(policy, 16, low_water=3, delay_ticks=2, prefix="soft")
+    # chunk 0 (tick 0) covers ticks 0-7; with 3 left (ticks 5, 6, 7) the request goes at tick 5
+    assert policy.requests[:2] == [0, 5]
+    assert policy.prefixes[0] is None  # the first chunk has nothing to continue
+    sent = policy.prefixes[1]
+    assert sent.schedule == "soft" and sent.steps == 2  # the configured delay: nothing measured yet
+    np.testing.assert_array_equal(sent.actions[:, 0], [5, 6, 7])  # the actions queued for ticks 5, 6, 7
+    np.testing.assert_array_equal(sent.actions[:, 1], [0, 0, 0])  # ... from chunk 0
+    assert applied[:, 0].tolist() == list(range(16))
+    assert ex.stats.prefix_requests == sum(p is not None for p in policy.prefixes) >= 2
+    assert not ex.prefix_fallback
+
+
+def test_a_policy_without_prefix_conditioning_gets_plain_requests():
+    policy = ScriptedPolicy()  # its act() takes no prefix: a prefix would raise TypeError
+    ex, applied = run(policy, 16, low_water=3, delay_ticks=2, prefix="hard")
+    assert len(policy.requests) >= 3 and ex.stats.prefix_requests == 0
+    assert ex.prefix_fallback
+    assert applied[:, 0].tolist() == list(range(16))  # plain latency compensation still runs
+
+
+def test_injected_delay_jitter_repeats_for_a_seed():
+    def delays(seed):
+        ex, _ = run(ScriptedPolicy(), 60, low_water=4, delay_ms=100.0, delay_jitter_ms=60.0, delay_seed=seed)
+        return ex.stats.delay_ticks
+
+    a, b, c = delays(5), delays(5), delays(6)
+    assert a == b
+    assert a != c
+    assert len(set(a[1:])) > 1  # jitter actually varies the delay (the first chunk is waited for)
+
+
+def test_synchronous_execution_pauses_instead_of_spending_ticks():
+    ex, applied = run(ScriptedPolicy(), 24, delay_ms=150.0, synchronous=True)
+    assert ex.stats.delay_ticks == [0, 0, 0]  # every chunk joins at its own tick
+    assert applied[:, 0].tolist() == list(range(24))
+    assert ex.stats.paused_s == pytest.approx(0.15 * 2)  # the two chunks after the first (waited for anyway)
+
+
+def test_boundary_jumps_and_jerk_are_measured_where_chunks_switch():
+    ex, applied = run(ScriptedPolicy(), 20)  # chunks switch at ticks 8 and 16
+    # position x = tick, y = request index: a switch moves y by 1 on top of x's 1
+    assert ex.stats.boundary_jump_m == pytest.approx([np.sqrt(1 + 1 + 100), np.sqrt(1 + 1 + 100)])
+    assert len(ex.stats.jerk) == 20 - 3 and max(ex.stats.jerk) > 0
+
+
+def test_delay_options_are_checked():
+    with pytest.raises(ValueError, match="stepped clock"):
+        ExecutorConfig(clock="wall", delay_ms=100)
+    with pytest.raises(ValueError, match="exclude"):
+        ExecutorConfig(clock="stepped", prefix="soft", blend=0.1)
+    with pytest.raises(ValueError, match="prefix"):
+        ExecutorConfig(clock="stepped", prefix="sometimes")

@@ -351,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--int8-ops", nargs="+", choices=["Conv", "Gemm", "MatMul"], default=["Conv"],
                         help="encoder ops that --int8-encoder quantizes (default: Conv; Conv Gemm also takes the "
                         "refinement's FiLM layers, docs/results.md)")
+    parser.add_argument("--no-prefix", action="store_true",
+                        help="leave out the sampler's prefix inputs (prefix-conditioned sampling, docs/bundle.md)")
     parser.add_argument("--calibration-frames", type=int, default=200, help="frames for --int8-encoder (200)")
     add_debug_flag(parser)
     args = parser.parse_args(argv)
@@ -401,6 +403,7 @@ def _export_cli(args: argparse.Namespace) -> int:
         normalizer_stats=meta.get("normalizer_stats"),
         int8_calibration=calibration,
         int8_ops=tuple(args.int8_ops),
+        prefix=not args.no_prefix,
     )
     print(f"wrote bundle {out}")
     return 0
