@@ -4,6 +4,8 @@
 #   FOCUSPOOL_TOKEN        required: the token every robot sends (HTTP bearer / Zenoh attachment)
 #   FOCUSPOOL_ADMIN_TOKEN  optional: turns on POST /v1/admin/reload (must differ from the robot token);
 #                          unset, the admin API is off and only SIGHUP reloads
+#   FOCUSPOOL_UI           optional: true serves the operator page at /ui (its data needs the token);
+#                          off here unless enabled
 # Your own bundle instead of the default: add the override file, which mounts it read-only:
 #   FOCUSPOOL_BUNDLE_DIR=/abs/path/to/bundle docker compose -f compose.yaml -f compose.bundle.yaml up policy-server
 # Hot reload after replacing the bundle on the host:
@@ -39,6 +41,7 @@ services:
       FOCUSPOOL_BATCH_WINDOW_MS: "2"
       FOCUSPOOL_MAX_BATCH: "8"
       FOCUSPOOL_INTRA_OP_THREADS: ${FOCUSPOOL_INTRA_OP_THREADS:-2}
+      FOCUSPOOL_UI: ${FOCUSPOOL_UI:-false}
     ports:
       - "127.0.0.1:${FOCUSPOOL_HTTP_HOST_PORT:-8000}:8000/tcp"   # HTTP, this host only (others: the proxy)
       - "${FOCUSPOOL_ZENOH_HOST_PORT:-7447}:7447/tcp"            # Zenoh (robots connect to tcp/<host>:7447)

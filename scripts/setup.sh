@@ -25,4 +25,17 @@ elif ! command -v nginx >/dev/null 2>&1; then
     echo "note: nginx is not installed (apt-get install nginx-light); tests/test_service_proxy.py needs it" >&2
   fi
 fi
+# Debian's chromium and its driver, which tests/test_operator_page.py drives headless
+if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    # never fatal: without them only the browser test is skipped, with the reason
+    timeout 600 env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null 2>&1 \
+      || { timeout 300 apt-get update -qq >/dev/null 2>&1 \
+           && timeout 600 env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver \
+              >/dev/null 2>&1; } \
+      || echo "note: could not install chromium; tests/test_operator_page.py's browser test will be skipped" >&2
+  else
+    echo "note: chromium and chromium-driver are not installed; the operator page's browser test needs them" >&2
+  fi
+fi
 echo "focuspool installed in .venv (extras: ${EXTRAS})"

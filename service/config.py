@@ -174,6 +174,13 @@ class ServeSettings(BaseSettings):
     server_id: str = Field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}"[:64],
                            pattern=r"^[A-Za-z0-9_.:-]{1,64}$", description="Liveliness token id")
 
+    # the operator page
+    ui: bool = Field(True, description="Serve the operator page at /ui (live frames, attention, chunks, "
+                                       "latency; its data needs the token)")
+    ui_rate_hz: float = Field(2.0, gt=0, le=20, description="Updates per second of the operator page's event "
+                                                            "stream")
+    ui_sessions: int = Field(8, ge=1, le=64, description="Sessions the operator page shows (the most recent)")
+
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level")
 
     @field_validator("zenoh_listen", "zenoh_connect", mode="before")

@@ -18,7 +18,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -71,8 +71,11 @@ class InferenceCore:
         max_age_s: float = 1.0,
         activity_window_s: float = 1.0,
         metrics: ServiceMetrics | None = None,
+        live_view: Any = None,
     ):
         self._runtime = runtime
+        #: service.live_view.LiveView of the operator page, or None (page off)
+        self.live_view = live_view
         self._factory = runtime_factory
         self.window_s = batch_window_ms / 1e3
         self.max_batch = max_batch
@@ -174,9 +177,14 @@ class InferenceCore:
             raise NotReady("server is shutting down")
         if rt is None or self._thread is None or self._stopping:
             raise NotReady("no model is loaded yet" if rt is None else "server is not running")
-        self.check_fresh(request, job.received_wall)
-        job.obs = rt.prepare(sid, request.images, request.state, request.noise, request.frame_id, request.reset,
-                             request.prefix, request.prefix_steps, request.prefix_schedule)
+        try:
+            self.check_fresh(request, job.received_wall)
+            job.obs = rt.prepare(sid, request.images, request.state, request.noise, request.frame_id, request.reset,
+                                 request.prefix, request.prefix_steps, request.prefix_schedule)
+        except ServiceError as exc:
+            if self.live_view is not None:
+                self.live_view.record_error(sid, exc.code, str(exc))
+            raise
         job.runtime = rt
         superseded: list[Job] = []
         try:
@@ -307,6 +315,14 @@ class InferenceCore:
             return
         self.metrics.requests.labels(job.transport, "ok" if error is None else error.code).inc()
         self.metrics.request_latency.labels(job.transport).observe(time.perf_counter() - job.received)
+        if self.live_view is not None:  # references only: the page encodes off this path
+            if error is None and result is not None:
+                self.live_view.record(job.session_id, job.request.images, result,
+                                      {**result.timing, "queue_ms": (job.dequeued - job.enqueued) * 1e3,
+                                       "batch_size": result.batch_size},
+                                      0 if job.request.prefix is None else len(job.request.prefix))
+            elif error is not None:
+                self.live_view.record_error(job.session_id, error.code, str(error))
         try:
             job.done(job, result, error)
         except Exception:

@@ -42,6 +42,7 @@ from . import PROTOCOL_VERSION, __version__
 from .config import ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from .ui_routes import add_ui_routes
 
 if TYPE_CHECKING:
     from .server import PolicyServer
@@ -424,6 +425,7 @@ def create_app(server: PolicyServer) -> FastAPI:
     add_act_route(app, server, auth)
     add_model_routes(app, server, auth)
     add_probe_routes(app, server, auth)
+    add_ui_routes(app, server, auth)
     install_openapi(app)
     return app
 

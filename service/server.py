@@ -25,6 +25,7 @@ from .bundle import BundleError
 from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError
 from .http_app import create_app
+from .live_view import LiveView
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime
 
@@ -45,10 +46,11 @@ class PolicyServer:
     def __init__(self, settings: ServeSettings):
         self.settings = settings
         self.metrics = ServiceMetrics()
+        self.live_view = LiveView(settings.ui_sessions) if settings.ui else None
         self.core = InferenceCore(
             None, self._make_runtime,
             batch_window_ms=settings.batch_window_ms, max_batch=settings.max_batch, max_queue=settings.max_queue,
-            max_age_s=settings.max_age_s, metrics=self.metrics,
+            max_age_s=settings.max_age_s, metrics=self.metrics, live_view=self.live_view,
         )
         self.zenoh = None
         self.app = create_app(self)

@@ -163,6 +163,7 @@ def _reloads(url: str) -> float:
 
 def test_serves_the_image_default_bundle_over_http_and_zenoh_with_the_token(deployment):
     assert httpx.get(deployment.url + "/readyz", timeout=5).status_code == 200
+    assert httpx.get(deployment.url + "/ui", timeout=5).status_code == 404  # the operator page is off here
     rng = np.random.default_rng(0)
     http = HttpPolicyClient(deployment.url, token=TOKEN)
     try:

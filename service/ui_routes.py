@@ -1,0 +1,68 @@
+"""The operator page: ``GET /ui`` (static files shipped in ``service/ui``) and its
+server-sent event stream ``GET /ui/events`` (docs/serving.md, "The operator page").
+
+The page itself is a static shell with no data in it; every byte of data comes from
+the event stream, which needs the robot token when one is set (``Authorization:
+Bearer``, which the page sends from the token given in its URL fragment,
+``/ui#token=...``: a fragment never leaves the browser, so the token is in no URL
+the server or a proxy logs). With ``ui`` off (the compose file's default) neither
+route exists.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from fastapi import FastAPI, Request
+from fastapi.responses import FileResponse, StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from clients.errors import NotFound
+
+if TYPE_CHECKING:
+    from .http_app import Auth
+    from .server import PolicyServer
+
+UI_DIR = Path(__file__).resolve().parent / "ui"
+_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
+
+
+def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
+    view, core, settings = server.live_view, server.core, server.settings
+    if view is None:
+        return
+
+    @app.get("/ui", summary="The operator page (static; its data comes from /ui/events)", include_in_schema=False)
+    async def page():
+        return FileResponse(UI_DIR / "index.html", media_type="text/html",
+                            headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"})
+
+    @app.get("/ui/events", summary="Server-sent events of the operator page (needs the robot token)")
+    async def events(request: Request):
+        auth.robot(request)
+        period = 1.0 / settings.ui_rate_hz
+
+        async def stream():
+            view.viewers += 1
+            try:
+                while not await request.is_disconnected():
+                    # the snapshot encodes frames and reads the metrics: in a worker thread,
+                    # never on the event loop and never on the inference worker
+                    snap = await run_in_threadpool(view.snapshot, core.runtime, server.metrics, core.queue_depth())
+                    yield f"data: {json.dumps(snap, separators=(',', ':'), allow_nan=False)}\n\n"
+                    await asyncio.sleep(period)
+            finally:
+                view.viewers -= 1
+
+        return StreamingResponse(stream(), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+    # after /ui/events, so that the event stream is not taken for a file
+    @app.get("/ui/{name}", include_in_schema=False)
+    async def asset(name: str):
+        if name not in _FILES:  # a fixed list: no path from the request reaches the filesystem
+            raise NotFound(f"no such file /ui/{name}")
+        return FileResponse(UI_DIR / name, media_type=_FILES[name], headers={"Cache-Control": "no-store"})
