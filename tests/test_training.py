@@ -335,3 +335,18 @@ def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unch
         b = _params(other.policy)
         for k in a:
             assert torch.allclose(a[k], b[k], atol=1e-6), k
+
+
+def test_a_checkpoint_from_before_a_setting_existed_resumes_and_a_real_difference_is_named():
+    from model.config import PolicyConfig
+    from training.train import policy_config_differences
+
+    current = PolicyConfig()
+    saved = current.model_dump(mode="json")
+    del saved["encoder"]["pooling"]["crop_zoom"]  # written by a version without this setting
+    assert policy_config_differences(saved, current) == []
+    saved["encoder"]["stage"] = "l3"
+    saved["encoder"]["pooling"]["crop_zoom"] = 2.0
+    changed = policy_config_differences(saved, current)
+    assert len(changed) == 2 and changed[0].startswith("encoder.pooling.crop_zoom")
+    assert changed[1].startswith("encoder.stage ('l3'")

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
+from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
@@ -82,6 +83,28 @@ def _run_artifacts(out: Path) -> list[Path]:
         return []
     return [p for p in out.iterdir() if p.name in _RUN_ARTIFACTS or p.name.startswith((".latest.", ".best."))]
 
+
+
+def policy_config_differences(saved: dict, current: PolicyConfig) -> list[str]:
+    """The dotted names of the settings in which a checkpoint's policy config and this
+    run's differ. The saved config is read through today's model first, so a setting
+    added since it was written counts as its default (a checkpoint of an older version
+    resumes), while any setting it does name must match."""
+    try:
+        filled = PolicyConfig.model_validate(saved).model_dump(mode="json")
+    except Exception as exc:  # a config this version cannot read at all
+        return [f"(unreadable: {exc})"]
+    out: list[str] = []
+
+    def walk(a: Any, b: Any, path: str) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b)):
+                walk(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+        elif a != b:
+            out.append(f"{path} ({a!r} vs {b!r})")
+
+    walk(filled, current.model_dump(mode="json"), "")
+    return out
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, resume: bool = False, overwrite: bool = False) -> None:
@@ -228,8 +251,10 @@ class Trainer:
         meta = read_meta(latest)
         state = load_train_state(latest)
         saved = meta["train_config"]
-        if saved["policy"] != self.cfg.policy.model_dump(mode="json"):
-            raise ValueError(f"cannot resume {latest}: its policy config differs from this run's")
+        changed = policy_config_differences(saved["policy"], self.cfg.policy)
+        if changed:
+            raise ValueError(f"cannot resume {latest}: its policy config differs from this run's in "
+                             f"{', '.join(changed)}")
         for key in _RESUME_FIXED:
             if saved[key] != getattr(self.cfg, key):
                 raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has "
