@@ -27,7 +27,17 @@ if TYPE_CHECKING:
     from .server import PolicyServer
 
 UI_DIR = Path(__file__).resolve().parent / "ui"
+
+
+class EventStream(StreamingResponse):
+    """Server-sent events (so that the OpenAPI document names the content type)."""
+
+    media_type = "text/event-stream"
+
 _FILES = {"app.js": "text/javascript", "style.css": "text/css"}
+#: one server-sent event: its data field holds the JSON snapshot (service/live_view.py)
+_EVENT_SCHEMA = {"type": "object", "required": ["data"],
+                 "properties": {"data": {"type": "string"}, "event": {"type": "string"}}}
 
 
 def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
@@ -40,7 +50,11 @@ def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         return FileResponse(UI_DIR / "index.html", media_type="text/html",
                             headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"})
 
-    @app.get("/ui/events", summary="Server-sent events of the operator page (needs the robot token)")
+    @app.get("/ui/events", summary="Server-sent events of the operator page (needs the robot token)",
+             response_class=EventStream,
+             responses={200: {"description": "`data: {json}` events, one every 1 / ui_rate_hz s",
+                              "content": {"text/event-stream": {"schema": _EVENT_SCHEMA}}},
+                        401: {"description": "no or a wrong token"}})
     async def events(request: Request):
         auth.robot(request)
         period = 1.0 / settings.ui_rate_hz
@@ -57,8 +71,7 @@ def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
             finally:
                 view.viewers -= 1
 
-        return StreamingResponse(stream(), media_type="text/event-stream",
-                                 headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+        return EventStream(stream(), headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
     # after /ui/events, so that the event stream is not taken for a file
     @app.get("/ui/{name}", include_in_schema=False)

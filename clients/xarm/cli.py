@@ -95,6 +95,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--session", default="xarm", help="session id on the server (default xarm)")
     run.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for one chunk (default 2)")
     run.add_argument("--low-water", type=int, default=3, help="request a chunk at this many queued actions (3)")
+    run.add_argument("--prefix", choices=["off", "hard", "soft"], default="off",
+                     help="prefix-conditioned sampling: each request carries the queued actions and the expected "
+                     "delay, so the chunk continues the motion under way (needs a model that takes a prefix; "
+                     "plain requests otherwise)")
+    run.add_argument("--rows", type=int, help="rows of each chunk to queue (default: the model's n_action_steps)")
     run.add_argument("--duration", type=float, default=30.0, help="seconds per episode (default 30)")
     run.add_argument("--out", help="write the run summary as JSON here")
 
@@ -208,7 +213,8 @@ def _run(args, limits: SafetyLimits) -> int:
         policy.close()
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 3
-    config = ExecutorConfig(rate_hz=args.rate, low_water=args.low_water, clock="wall")
+    config = ExecutorConfig(rate_hz=args.rate, low_water=args.low_water, clock="wall", prefix=args.prefix,
+                            rows=args.rows)
     summaries, code = [], 0
     try:
         if not args.dry_run:
