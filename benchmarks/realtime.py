@@ -103,8 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     for delay in args.delays:
         for mode in args.modes:
             key = f"{mode}@{delay:g}"
-            settings = {"bundle": args.bundle, "overlap": args.overlap, "blend": args.blend,
-                        "noise_stream": args.noise_stream}
+            settings = {"bundle": args.bundle, "task": args.task, "robot": args.robot, "seed_start": args.seed_start,
+                        "overlap": args.overlap, "blend": args.blend, "noise_stream": args.noise_stream}
             if key in cells and cells[key]["episodes"] == args.episodes and cells[key]["settings"] == settings:
                 continue  # resumable: a finished cell is kept
             t0 = time.time()

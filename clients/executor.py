@@ -79,7 +79,7 @@ from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
 
-from .errors import ServiceError
+from .errors import InvalidField, ServiceError
 from .policy import Chunk, Observation, Policy, PolicyUnavailable, Prefix
 from .stats import percentiles
 
@@ -158,6 +158,13 @@ class ExecutorConfig:
         if self.prefix != "off" and self.blend is not None:
             raise ValueError("prefix conditioning and blending exclude each other (a prefixed chunk already "
                              "continues the queue)")
+        if self.prefix != "off" and self.low_water < 1:
+            raise ValueError("prefix conditioning needs low_water >= 1: a request made when the queue is empty "
+                             "has no committed actions to continue")
+        if self.delay_jitter_ms and self.delay_ms is None:
+            raise ValueError("delay_jitter_ms is the jitter of delay_ms; set delay_ms too")
+        if self.delay_seed < 0:
+            raise ValueError(f"delay_seed must be >= 0, got {self.delay_seed}")
         if self.max_failures < 1:
             raise ValueError("max_failures must be at least 1")
         if self.blend is not None and not math.isfinite(self.blend):
@@ -465,11 +472,19 @@ class ChunkExecutor:
 
     def _expected_delay(self) -> int:
         """Ticks a new request is expected to take: the largest of the last few chunks'
-        delays, and at least the configured one."""
+        delays, and at least the configured one. Before any chunk has arrived late, the
+        stepped clock knows only its configured delay (the startup chunk's compute time
+        is not a delay there), and a synchronous one none; the wall clock takes the
+        startup round trip."""
         c = self.config
+        if c.synchronous:
+            return 0
         floor = c.delay_ticks if c.delay_ms is None else self._ticks(c.delay_ms)
-        recent = self._recent_delays or [self._ticks(self.stats.delay_ms[-1]) if self.stats.delay_ms else 0]
-        return max(floor, max(recent))
+        if self._recent_delays:
+            return max(floor, max(self._recent_delays))
+        if c.clock == "wall" or c.delay_measured:
+            return max(floor, self._ticks(self.stats.delay_ms[-1]) if self.stats.delay_ms else 0)
+        return floor
 
     def _collect(self, now: int) -> None:
         p = self._pending
@@ -500,6 +515,12 @@ class ChunkExecutor:
             raise exc
         self.stats.failures += 1
         self.stats.last_error = f"{type(exc).__name__}: {exc}"
+        if (isinstance(exc, InvalidField) and str(exc.field or "").startswith("prefix") and self._prefix_ok
+                and self.config.prefix != "off"):
+            # the server no longer takes a prefix (a hot reload to a bundle without it, or
+            # other chunk geometry): go on with plain requests rather than stop the robot
+            self._prefix_ok = False
+            return
         if isinstance(exc, ServiceError) and exc.code not in TRANSIENT_CODES:
             raise PolicyUnavailable(f"the policy server refused the request ({exc.code}): {exc}") from exc
         self._consecutive_failures += 1

@@ -445,18 +445,20 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
 def _decode_prefix(obj: Mapping, fmt: str) -> tuple[np.ndarray | None, int | None, str | None]:
     """The optional prefix fields, type-checked; their sizes against the model are the
     runtime's."""
-    if "prefix" not in obj:
+    if obj.get("prefix") is None:  # absent or null, like noise
         for fld in ("prefix_steps", "prefix_schedule"):
-            if fld in obj:
+            if obj.get(fld) is not None:
                 raise InvalidField(f"{fld} needs a prefix", fld)
         return None, None, None
     prefix = decode_tensor(obj["prefix"], fmt, "prefix")
     if prefix.ndim != 2 or not len(prefix):
         raise InvalidField("prefix must be a non-empty (rows, action_dim) tensor", "prefix")
-    steps = obj.get("prefix_steps", len(prefix))
+    steps = obj.get("prefix_steps")
+    steps = len(prefix) if steps is None else steps
     if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= len(prefix):
         raise InvalidField(f"prefix_steps must be an integer in [0, {len(prefix)}] (the prefix's rows)", "prefix_steps")
-    schedule = obj.get("prefix_schedule", "soft")
+    schedule = obj.get("prefix_schedule")
+    schedule = "soft" if schedule is None else schedule
     if schedule not in PREFIX_SCHEDULES:
         raise InvalidField(f"prefix_schedule must be one of {list(PREFIX_SCHEDULES)}", "prefix_schedule")
     return prefix, int(steps), str(schedule)

@@ -384,7 +384,7 @@ class PolicyRuntime:
         observation's tick) and their guidance weights (``clients.protocol.prefix_weights``)."""
         if not self.manifest.supports_prefix:
             raise InvalidField(f"model {self.name!r} does not take a prefix (its bundle has no prefix-conditioned "
-                               "sampler; re-export it with focuspool-export --prefix)", "prefix")
+                               "sampler; export it again without --no-prefix)", "prefix")
         rows = self._numeric(prefix, "prefix")
         start = layout.action_start(self.n_obs_steps)
         room = self.horizon - start

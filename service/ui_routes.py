@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,6 +27,8 @@ from clients.errors import NotFound
 if TYPE_CHECKING:
     from .http_app import Auth
     from .server import PolicyServer
+
+log = logging.getLogger(__name__)
 
 UI_DIR = Path(__file__).resolve().parent / "ui"
 
@@ -50,6 +54,24 @@ def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         return FileResponse(UI_DIR / "index.html", media_type="text/html",
                             headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"})
 
+    cache: dict = {"at": 0.0, "data": None}
+    cache_lock = asyncio.Lock()
+
+    async def update() -> str | None:
+        """One snapshot per period, shared by every viewer (so viewers do not multiply the
+        JPEG encoding); None when it failed (logged, and the stream goes on)."""
+        async with cache_lock:
+            now = time.monotonic()
+            if cache["data"] is None or now - cache["at"] >= 0.5 / settings.ui_rate_hz:
+                try:
+                    snap = await run_in_threadpool(view.snapshot, core.runtime, server.metrics, core.queue_depth())
+                    cache["data"] = json.dumps(snap, separators=(",", ":"), allow_nan=False)
+                except Exception:
+                    log.exception("operator page: snapshot failed")
+                    return None
+                cache["at"] = now
+            return cache["data"]
+
     @app.get("/ui/events", summary="Server-sent events of the operator page (needs the robot token)",
              response_class=EventStream,
              responses={200: {"description": "`data: {json}` events, one every 1 / ui_rate_hz s",
@@ -65,8 +87,9 @@ def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
                 while not await request.is_disconnected():
                     # the snapshot encodes frames and reads the metrics: in a worker thread,
                     # never on the event loop and never on the inference worker
-                    snap = await run_in_threadpool(view.snapshot, core.runtime, server.metrics, core.queue_depth())
-                    yield f"data: {json.dumps(snap, separators=(',', ':'), allow_nan=False)}\n\n"
+                    data = await update()
+                    if data is not None:
+                        yield f"data: {data}\n\n"
                     await asyncio.sleep(period)
             finally:
                 view.viewers -= 1

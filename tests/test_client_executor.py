@@ -279,7 +279,7 @@ def test_the_executor_sends_the_queued_actions_and_the_expected_delay_as_a_prefi
     assert policy.requests[:2] == [0, 5]
     assert policy.prefixes[0] is None  # the first chunk has nothing to continue
     sent = policy.prefixes[1]
-    assert sent.schedule == "soft" and sent.steps == 2  # the configured delay: nothing measured yet
+    assert sent.schedule == "soft" and sent.steps == 2  # the configured delay (no chunk has come late yet)
     np.testing.assert_array_equal(sent.actions[:, 0], [5, 6, 7])  # the actions queued for ticks 5, 6, 7
     np.testing.assert_array_equal(sent.actions[:, 1], [0, 0, 0])  # ... from chunk 0
     assert applied[:, 0].tolist() == list(range(16))
@@ -327,3 +327,37 @@ def test_delay_options_are_checked():
         ExecutorConfig(clock="stepped", prefix="soft", blend=0.1)
     with pytest.raises(ValueError, match="prefix"):
         ExecutorConfig(clock="stepped", prefix="sometimes")
+
+
+def test_a_slow_first_chunk_does_not_count_as_a_delay_on_the_stepped_clock():
+    policy = PrefixPolicy(sleep_s=0.12)  # 2.4 ticks of compute at 20 Hz: not a delay in stepped time
+    run(policy, 8, low_water=3, delay_ticks=0, prefix="hard")
+    sent = [p for p in policy.prefixes if p is not None]
+    assert sent and all(p.steps == 0 for p in sent)
+    sync = PrefixPolicy()
+    run(sync, 16, low_water=3, delay_ms=150.0, synchronous=True, prefix="hard")
+    assert all(p.steps == 0 for p in sync.prefixes if p is not None)  # a paused robot executes nothing meanwhile
+
+
+def test_a_server_that_stops_taking_prefixes_gets_plain_requests_instead_of_a_stop():
+    from clients.errors import InvalidField
+
+    class Reloaded(PrefixPolicy):  # e.g. hot-reloaded to a bundle exported with --no-prefix
+        def act(self, observation, noise=None, prefix=None):
+            if prefix is not None:
+                self.prefixes.append(prefix)
+                raise InvalidField("model 'x' does not take a prefix", "prefix")
+            return ScriptedPolicy.act(self, observation, noise)
+
+    policy = Reloaded()
+    ex, applied = run(policy, 24, low_water=3, delay_ticks=1, prefix="soft")
+    assert len(policy.prefixes) == 1 and ex.prefix_fallback
+    assert ex.stats.failures == 1 and ex.stats.chunks >= 3
+    assert applied[:, 0].tolist() == list(range(24))
+
+
+def test_prefix_needs_a_queue_and_jitter_needs_a_delay():
+    with pytest.raises(ValueError, match="low_water"):
+        ExecutorConfig(clock="stepped", prefix="soft")
+    with pytest.raises(ValueError, match="delay_ms too"):
+        ExecutorConfig(clock="stepped", delay_jitter_ms=10.0)

@@ -35,7 +35,8 @@ def test_the_page_is_static_and_its_data_needs_the_token(server):
     assert page.status_code == 200 and "operator view" in page.text
     assert "focuspoolLast" not in page.text  # no data in the shell itself
     assert httpx.get(server.url + "/ui/app.js").status_code == 200
-    assert httpx.get(server.url + "/ui/../config.py").status_code == 404
+    for name in ("config.py", "..%2Fconfig.py", "index.html"):  # a fixed list of files, nothing else
+        assert httpx.get(server.url + "/ui/" + name).status_code == 404, name
     assert httpx.get(server.url + "/ui/events").status_code == 401
     bad = httpx.get(server.url + "/ui/events", headers={"Authorization": "Bearer nope"})
     assert bad.status_code == 401

@@ -49,9 +49,15 @@ def drop_shape_reshapes(path: str | Path) -> int:
     infos = {v.name: v for v in list(inferred.graph.value_info) + list(inferred.graph.input)
              + list(inferred.graph.output)}
     graph = model.graph
-    shape_of = {n.output[0]: n for n in graph.node
-                if n.op_type == "Shape" and not any(a.name in ("start", "end") and onnx.helper.get_attribute_value(a)
-                                                    for a in n.attribute)}
+    if any(a.type in (onnx.AttributeProto.GRAPH, onnx.AttributeProto.GRAPHS) for n in graph.node
+           for a in n.attribute):
+        return 0  # uses inside If/Loop bodies are not tracked here: leave such graphs alone
+
+    def whole_shape(node) -> bool:  # Shape without slicing: start absent or 0, end absent
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+        return attrs.get("start", 0) == 0 and "end" not in attrs
+
+    shape_of = {n.output[0]: n for n in graph.node if n.op_type == "Shape" and whole_shape(n)}
     rewritten = 0
     for node in graph.node:
         if node.op_type != "Reshape" or node.input[1] not in shape_of:
@@ -62,6 +68,8 @@ def drop_shape_reshapes(path: str | Path) -> int:
         src_tail = _static_tail(infos[source]) if source in infos else None
         x_tail = _static_tail(infos[node.input[0]]) if node.input[0] in infos else None
         if src_tail is None or x_tail is None or int(np.prod(src_tail)) != int(np.prod(x_tail)):
+            continue
+        if 0 in src_tail:  # a 0 would mean "copy" in the target, and empty items say nothing of dim 0
             continue
         const_name = f"{node.output[0]}__static_shape"
         graph.initializer.append(numpy_helper.from_array(np.array([0, *src_tail], np.int64), const_name))

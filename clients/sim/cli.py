@@ -120,6 +120,8 @@ def _main(args: argparse.Namespace) -> int:
         if low_water is None:  # request early enough that the chunk comes before the queue runs dry
             delayed = args.delay_ms is not None and not args.synchronous
             low_water = 3 if wall else (math.ceil(args.delay_ms * rate / 1e3 - 1e-9) if delayed else 0)
+            if args.prefix != "off" and not wall:
+                low_water += 3  # a prefix needs committed actions still queued when the request goes
         config = sim_executor_config(
             clock=args.clock, rate_hz=rate, low_water=low_water,
             blend=args.blend, underrun=args.underrun, delay_ms=args.delay_ms,

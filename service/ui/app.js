@@ -3,11 +3,16 @@
 // them. No framework, no build step, nothing fetched from elsewhere.
 "use strict";
 
-const state = { token: null, frames: {} };
+const state = { token: null, sessions: new Map(), made: 0 }; // session id -> its element
 
 function tokenFromFragment() {
   const m = /(?:^|[#&])token=([^&]*)/.exec(location.hash);
-  return m ? decodeURIComponent(m[1]) : null;
+  if (!m) return null;
+  try {
+    return decodeURIComponent(m[1]);
+  } catch (err) {
+    return m[1]; // a malformed escape: take it as typed
+  }
 }
 
 function setStatus(text, ok) {
@@ -38,19 +43,24 @@ async function connect() {
   const reader = resp.body.getReader();
   const decoder = new TextDecoder();
   let buffer = "";
-  for (;;) {
-    const { value, done } = await reader.read();
-    if (done) break;
-    buffer += decoder.decode(value, { stream: true });
-    let cut;
-    while ((cut = buffer.indexOf("\n\n")) >= 0) {
-      const block = buffer.slice(0, cut);
-      buffer = buffer.slice(cut + 2);
-      const data = block.split("\n").filter((l) => l.startsWith("data: ")).map((l) => l.slice(6)).join("\n");
-      if (data) render(JSON.parse(data));
+  try {
+    for (;;) {
+      const { value, done } = await reader.read();
+      if (done) break;
+      buffer += decoder.decode(value, { stream: true });
+      let cut;
+      while ((cut = buffer.indexOf("\n\n")) >= 0) {
+        const block = buffer.slice(0, cut);
+        buffer = buffer.slice(cut + 2);
+        const data = block.split("\n").filter((l) => l.startsWith("data: ")).map((l) => l.slice(6)).join("\n");
+        if (data) render(JSON.parse(data));
+      }
     }
+    setStatus("stream ended; reconnecting", false);
+  } catch (err) {
+    setStatus("stream broken (" + err + "); reconnecting", false);
+    try { reader.cancel(); } catch (e) { /* already closed */ }
   }
-  setStatus("stream ended; reconnecting", false);
   setTimeout(connect, 1000);
 }
 
@@ -130,14 +140,14 @@ function renderSessions(list) {
   if (!list.length) return;
   const seen = new Set();
   for (const s of list) {
-    const id = "session-" + s.id.replace(/[^A-Za-z0-9_-]/g, "_");
-    seen.add(id);
-    let el = document.getElementById(id);
+    seen.add(s.id);
+    let el = state.sessions.get(s.id); // by the id itself: ids that differ only in . : _ stay apart
     if (!el) {
       el = document.createElement("div");
       el.className = "session";
-      el.id = id;
       el.dataset.session = s.id;
+      el.dataset.key = String(state.made++); // never reused, so element ids stay unique
+      state.sessions.set(s.id, el);
       el.innerHTML = "<h3></h3><div class='row cams'></div><div class='row'><figure><canvas class='chunk' width='420' height='170'></canvas><figcaption>planned chunk: x, y, z from the observation's row (mm) and gripper (dashed, -1 open to +1 closed); executable rows shaded, rows given as a prefix marked</figcaption></figure><div class='info'></div></div>";
       box.appendChild(el);
     }
@@ -150,10 +160,16 @@ function renderSessions(list) {
       "inference": fmt(t.inference_ms), "batch": t.batch_size,
     }) + err;
     const cams = el.querySelector(".cams");
-    for (const [cam, c] of Object.entries(s.cameras || {})) drawCamera(cams, id + "-" + cam, cam, c);
+    Object.entries(s.cameras || {}).forEach(([cam, c], k) => drawCamera(cams, `s${el.dataset.key}-cam${k}`, cam, c));
     if (s.chunk) drawChunk(el.querySelector("canvas.chunk"), s.chunk);
   }
-  for (const child of [...box.children]) if (!seen.has(child.id)) child.remove();
+  for (const [sid, el] of [...state.sessions]) {
+    if (!seen.has(sid)) {
+      el.remove();
+      state.sessions.delete(sid);
+    }
+  }
+  for (const child of [...box.children]) if (!child.dataset.session) child.remove(); // the placeholder
 }
 
 function fmt(ms) {
