@@ -5,8 +5,9 @@
 A ``focuspool-serve`` subprocess on loopback (its own GIL) with the page on at its
 default 2 updates a second; one robot sends sequential Zenoh queries, 20 ms apart
 (two 84x84 views, a new frame each time). Blocks of ``--n`` requests alternate
-between no viewer and one viewer (an event-stream client in this process reading
-``/ui/events``, as the page does), so drift of the machine falls on both alike.
+between no viewer and one viewer (an event-stream client reading ``/ui/events`` as
+the page does, in a process of its own as a browser would be: in the robot's process
+its thread would hold the robot's GIL), so drift of the machine falls on both alike.
 Prints the round-trip p50/p99 of each condition and the difference of the p50s.
 
 Target (issue 18): one viewer adds at most 0.5 ms to the p50.
@@ -15,10 +16,10 @@ Target (issue 18): one viewer adds at most 0.5 ms to the p50.
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -33,32 +34,40 @@ TOKEN = "ui-cost-benchmark"
 TARGET_MS = 0.5
 
 
+def _read_events(url: str, events, stop) -> None:
+    with httpx.stream("GET", url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as resp:
+        resp.raise_for_status()
+        for line in resp.iter_lines():
+            if line.startswith("data: "):
+                events.value += 1
+            if stop.is_set():
+                return
+
+
 class Viewer:
-    """One page's worth of event stream, read on a thread until stopped."""
+    """One page's worth of event stream, read by another process until stopped."""
 
     def __init__(self, url: str):
-        self.url, self.events, self._stop = url, 0, threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        ctx = mp.get_context("spawn")
+        self._events, self._stop = ctx.Value("i", 0), ctx.Event()
+        self._proc = ctx.Process(target=_read_events, args=(url, self._events, self._stop), daemon=True)
 
-    def _run(self) -> None:
-        with httpx.stream("GET", self.url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as resp:
-            resp.raise_for_status()
-            for line in resp.iter_lines():
-                if line.startswith("data: "):
-                    self.events += 1
-                if self._stop.is_set():
-                    return
+    @property
+    def events(self) -> int:
+        return self._events.value
 
     def __enter__(self) -> "Viewer":
-        self._thread.start()
-        deadline = time.time() + 10
+        self._proc.start()
+        deadline = time.time() + 20
         while self.events == 0 and time.time() < deadline:
             time.sleep(0.05)
         return self
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
-        self._thread.join(5)
+        self._proc.join(5)
+        if self._proc.is_alive():
+            self._proc.terminate()
 
 
 def block(policy, n: int, rng: np.random.Generator, frame0: int) -> list[float]:
