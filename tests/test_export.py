@@ -81,7 +81,8 @@ def test_runtime_matches_torch_predict_action(tmp_path, pooling, stage, head):
     bundle = export_bundle(policy, tmp_path / "bundle", name="parity", trained=False)
     manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["model"]["pooling"] == pooling and manifest["model"]["stage"] == stage
-    assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 4}
+    assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 4,
+                                   "prefix": "flow_guidance" if head == "flow" else "ddim_inpaint"}
     assert set(manifest["files"]) >= {"encoder.onnx", "sampler.onnx"}
 
     runtime = PolicyRuntime(bundle)
@@ -110,7 +111,7 @@ def test_export_cli_from_checkpoint(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["trained"] is True and manifest["provenance"]["step"] == 12
     assert manifest["provenance"]["dataset_sha256"] == "ab" * 32
-    assert manifest["sampler"] == {"kind": "ddim", "steps": 2}
+    assert manifest["sampler"] == {"kind": "ddim", "steps": 2, "prefix": "ddim_inpaint"}
     assert manifest["provenance"]["export_parity_max_abs"] < 1e-4
     bad = subprocess.run([*export, "--out", str(tmp_path / "b2"), "--sampler", "flow"],
                          cwd=REPO, capture_output=True, text=True, timeout=600)
