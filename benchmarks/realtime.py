@@ -35,14 +35,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
 from functools import partial
 from pathlib import Path
 
-from clients.executor import ExecutorConfig
+from clients.executor import ExecutorConfig, delay_ticks
 from clients.sim.env import CONTROL_FREQ
 from clients.sim.episodes import run_episodes, sim_executor_config
 
@@ -56,7 +55,7 @@ def _factory(bundle: str, tag: str):
 
 
 def mode_config(mode: str, delay_ms: float, blend: float, horizon_rows: int, overlap: int) -> ExecutorConfig:
-    d = math.ceil(delay_ms * CONTROL_FREQ / 1e3 - 1e-9)
+    d = delay_ticks(delay_ms, CONTROL_FREQ)
     if mode == "sync":
         return sim_executor_config(delay_ms=delay_ms, synchronous=True)
     common = dict(delay_ms=delay_ms, low_water=d + overlap, rows=horizon_rows)

@@ -87,6 +87,12 @@ from .stats import percentiles
 TRANSIENT_CODES = frozenset({"timeout", "overloaded", "not_ready", "stale", "internal", "superseded"})
 
 
+def delay_ticks(ms: float, rate_hz: float) -> int:
+    """The whole control ticks a delay of ``ms`` milliseconds spans at ``rate_hz``
+    (rounded up: a chunk that comes 1 ms after a tick joins the next one)."""
+    return max(0, math.ceil(ms * rate_hz / 1e3 - 1e-9))
+
+
 class Robot(Protocol):
     """What the executor drives: a robot that gives observations and takes actions."""
 
@@ -450,7 +456,7 @@ class ChunkExecutor:
         return self._ticks(delay_ms)
 
     def _ticks(self, ms: float) -> int:
-        return max(0, math.ceil(ms * self.config.rate_hz / 1e3 - 1e-9))
+        return delay_ticks(ms, self.config.rate_hz)
 
     def _make_prefix(self, tick: int) -> Prefix | None:
         """The queued actions from ``tick`` on, as a prefix, when prefix conditioning is

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import socket
@@ -110,6 +109,7 @@ def _main(args: argparse.Namespace) -> int:
                 raise ValueError("--stream needs a Zenoh locator (tcp/HOST:PORT), not an http:// URL")
         else:
             zenoh_endpoints(args.server)
+        from ..executor import delay_ticks
         from .env import CONTROL_FREQ, canonical_robot, canonical_task
         from .episodes import sim_executor_config
 
@@ -119,7 +119,7 @@ def _main(args: argparse.Namespace) -> int:
         low_water = args.low_water
         if low_water is None:  # request early enough that the chunk comes before the queue runs dry
             delayed = args.delay_ms is not None and not args.synchronous
-            low_water = 3 if wall else (math.ceil(args.delay_ms * rate / 1e3 - 1e-9) if delayed else 0)
+            low_water = 3 if wall else (delay_ticks(args.delay_ms, rate) if delayed else 0)
             if args.prefix != "off" and not wall:
                 low_water += 3  # a prefix needs committed actions still queued when the request goes
         config = sim_executor_config(
