@@ -79,7 +79,12 @@ def tb(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def srv(tb):
-    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False) as s:
+    # max_age_s is widened because these tests are about the proxy's timeouts, not about
+    # freshness. Once, on a loaded 2-core CI machine, one of these requests got a 422; the
+    # body is valid and the same every time, so the only 422 it can get is "stale" (over
+    # the default second between encoding and the server's check), which says nothing
+    # about the proxy. Freshness has its own tests in test_service_core.py.
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False, max_age_s=30.0) as s:
         yield s
 
 
@@ -88,6 +93,15 @@ def proxy(srv, tmp_path):
     p = Proxy(tmp_path, srv.http_port)
     yield p
     p.close()
+
+
+def post_ok(c: httpx.Client, tb) -> float:
+    """One well-behaved request through the proxy; its round trip in seconds."""
+    t = time.perf_counter()
+    r = c.post("/v1/act", content=good_body(tb), headers=MSG)
+    took = time.perf_counter() - t
+    assert r.status_code == 200, (r.status_code, r.text[:500], round(took, 3))
+    return took
 
 
 def good_body(tb):
@@ -114,11 +128,7 @@ def _closed_after(sock: socket.socket, limit: float) -> float | None:
 def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(proxy, tb):
     header_s, body_s = conf_seconds("client_header_timeout"), conf_seconds("client_body_timeout")
     with httpx.Client(base_url=proxy.url, timeout=10) as c:
-        baseline = []
-        for _ in range(10):
-            t = time.perf_counter()
-            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
-            baseline.append(time.perf_counter() - t)
+        baseline = [post_ok(c, tb) for _ in range(10)]
         openings = {
             "half request line": b"POST /v1/act HT",
             "headers, no body": (f"POST /v1/act HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
@@ -139,9 +149,7 @@ def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(pro
             t.start()
         during, t_end = [], time.monotonic() + max(header_s, body_s)
         while time.monotonic() < t_end:
-            t = time.perf_counter()
-            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
-            during.append(time.perf_counter() - t)
+            during.append(post_ok(c, tb))
         for t in threads:
             t.join()
     for name, took in results.items():
@@ -149,7 +157,7 @@ def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(pro
         assert took is not None and limit - 0.5 <= took <= limit + 1.5, (name, took)
     # the well-behaved client was served all along, at its usual speed
     assert len(during) >= 10
-    assert np.median(during) <= 3 * np.median(baseline) + 0.02, (np.median(during), np.median(baseline))
+    assert np.median(during) <= 3 * np.median(baseline) + 0.02, (np.median(during), np.median(baseline), max(during))
 
 
 def test_connections_beyond_the_bound_are_refused_and_service_resumes(srv, tb, tmp_path):
@@ -176,7 +184,7 @@ def test_connections_beyond_the_bound_are_refused_and_service_resumes(srv, tb, t
     time.sleep(0.5)
     try:
         with httpx.Client(base_url=proxy.url, timeout=10) as c:
-            assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+            post_ok(c, tb)
     finally:
         proxy.close()
 
