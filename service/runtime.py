@@ -375,7 +375,8 @@ class PolicyRuntime:
                 raise InvalidField(f"noise must be standard-normal draws: every |value| <= {NOISE_LIMIT:g}", "noise")
         if frame_id is not None and (isinstance(frame_id, bool) or not isinstance(frame_id, (int, np.integer))):
             raise InvalidField("frame_id must be an integer", "frame_id")
-        guide = None if prefix is None else self._prefix(prefix, prefix_steps, prefix_schedule or "soft")
+        guide = None if prefix is None else self._prefix(
+            prefix, prefix_steps, "soft" if prefix_schedule is None else prefix_schedule)
         return Observation(session_id, crops, vec, None if frame_id is None else int(frame_id), nz, bool(reset),
                            (time.perf_counter() - t0) * 1e3, id(self), guide)
 

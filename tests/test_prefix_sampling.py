@@ -131,6 +131,7 @@ def test_the_runtime_refuses_bad_prefixes_naming_the_field(bundles):
         (dict(prefix=np.full((3, 10), np.nan, np.float32)), "prefix"),
         (dict(prefix=np.zeros((3, 10), np.float32), prefix_steps=4), "prefix_steps"),
         (dict(prefix=np.zeros((3, 10), np.float32), prefix_schedule="smooth"), "prefix_schedule"),
+        (dict(prefix=np.zeros((3, 10), np.float32), prefix_schedule=""), "prefix_schedule"),  # not "soft"
     ]
     for kwargs, field in cases:
         with pytest.raises(InvalidField) as err:
