@@ -5,7 +5,7 @@
     python benchmarks/serve_load.py --bundle DIR    # a real bundle instead of the test bundle
 
 Every robot is its own process (robots are separate machines; no shared GIL) and
-sends two 84x84 views + state at ``--rate`` Hz, waiting for each chunk (timeout 1 s):
+sends two 84x84 views + state at ``--rate`` Hz, waiting for each chunk (``--reply-timeout``, 1 s):
 
 - ``--robots`` robots over Zenoh (alternately query/reply and streaming obs -> action)
   and ``--robots`` robots over HTTP (msgpack, keep-alive);
@@ -15,7 +15,7 @@ sends two 84x84 views + state at ``--rate`` Hz, waiting for each chunk (timeout 
   trying and must resume.
 
 The clock starts once every robot has its first reply. The server-restart window
-runs from one reply timeout (1 s) before the kill to ``--restart-grace`` seconds
+runs from one reply timeout before the kill to ``--restart-grace`` seconds
 after the new server is ready.
 
 Checks (exit status 0 when all hold): outside the server-restart window every
@@ -45,7 +45,6 @@ import numpy as np  # noqa: E402
 from service.testing import free_port  # noqa: E402
 
 TOKEN = "serve-load-token"
-REPLY_TIMEOUT_S = 1.0
 ROOT = HERE.parent
 
 
@@ -149,9 +148,10 @@ def robot_main(a) -> int:
         out.write(json.dumps(row) + "\n")
 
     if a.transport == "http":
-        client = HttpPolicyClient(a.http_url, token=TOKEN, timeout=REPLY_TIMEOUT_S)
+        client = HttpPolicyClient(a.http_url, token=TOKEN, timeout=a.reply_timeout)
     else:
-        client = ZenohPolicyClient([a.zenoh_endpoint], namespace="default", token=TOKEN, timeout=REPLY_TIMEOUT_S)
+        client = ZenohPolicyClient([a.zenoh_endpoint], namespace="default", token=TOKEN,
+                                   timeout=a.reply_timeout)
     chunks: queue.Queue = queue.Queue()
     if a.mode == "stream":
         client.on_action(a.robot_id, lambda resp, err: chunks.put((resp, err)))
@@ -171,7 +171,7 @@ def robot_main(a) -> int:
         try:
             if a.mode == "stream":
                 client.publish(a.robot_id, req)
-                resp = wait_chunk(chunks, i, t0 + REPLY_TIMEOUT_S)
+                resp = wait_chunk(chunks, i, t0 + a.reply_timeout)
             else:
                 resp = client.act(req)
             record(i, t_send, (time.perf_counter() - t0) * 1e3, "ok",
@@ -220,7 +220,7 @@ def die_mid_request(a, client, images, state) -> None:
             "Content-Type": P.MSGPACK, "Authorization": f"Bearer {TOKEN}"})
     else:
         client.session.get(P.act_key("default"), lambda reply: None, payload=P.encode_request(req),
-                           attachment=P.auth_attachment(TOKEN), timeout=REPLY_TIMEOUT_S)
+                           attachment=P.auth_attachment(TOKEN), timeout=a.reply_timeout)
     os.kill(os.getpid(), signal.SIGKILL)
 
 
@@ -229,10 +229,11 @@ def die_mid_request(a, client, images, state) -> None:
 # ---------------------------------------------------------------------------------------
 
 
-def spawn_robot(server, robot_id, transport, mode, rate, stop_file, out, die_after=None) -> subprocess.Popen:
+def spawn_robot(server, robot_id, transport, mode, rate, stop_file, out, reply_timeout,
+                die_after=None) -> subprocess.Popen:
     cmd = [sys.executable, __file__, "--_robot", robot_id, "--_transport", transport, "--_mode", mode,
            "--_http-url", server.http_url, "--_zenoh-endpoint", server.zenoh_endpoint, "--rate", str(rate),
-           "--_stop-file", str(stop_file), "--_out", str(out)]
+           "--_stop-file", str(stop_file), "--_out", str(out), "--reply-timeout", str(reply_timeout)]
     if die_after is not None:
         cmd += ["--_die-after", str(die_after)]
     return subprocess.Popen(cmd, cwd=HERE.parent)
@@ -241,7 +242,7 @@ def spawn_robot(server, robot_id, transport, mode, rate, stop_file, out, die_aft
 def analyse(rows, events, args) -> tuple[dict, bool]:
     kill_t, ready_t = events["server_killed"], events["server_ready_again"]
     # a request sent up to one reply timeout before the kill can be in flight when the server dies
-    window = (kill_t - REPLY_TIMEOUT_S, ready_t + args.restart_grace)
+    window = (kill_t - args.reply_timeout, ready_t + args.restart_grace)
     report: dict = {"events": events, "restart_window_s": [round(window[0] - events["t0"], 2),
                                                            round(window[1] - events["t0"], 2)]}
     ok = True
@@ -285,6 +286,8 @@ def main(argv=None) -> int:
     ap.add_argument("--server-args", default="", help="extra focuspool-serve flags, e.g. '--max-batch 4'")
     ap.add_argument("--restart-grace", type=float, default=3.0,
                     help="seconds after the restarted server is ready that still count as the restart window")
+    ap.add_argument("--reply-timeout", type=float, default=1.0,
+                    help="seconds a robot waits for its chunk before counting the request unanswered")
     ap.add_argument("--json", type=Path, help="write the report here")
     ap.add_argument("--keep-logs", action="store_true", help="keep the per-request logs even when all checks pass")
     # child-process arguments
@@ -313,7 +316,8 @@ def main(argv=None) -> int:
             mode = "http" if tr == "http" else ({"query": "query", "stream": "stream"}.get(args.zenoh_mode)
                                                 or ("query" if k % 2 == 0 else "stream"))
             logs.append(work / f"{tr}{k}.jsonl")
-            procs.append(spawn_robot(server, f"{tr}-{mode}-{k}", tr, mode, args.rate, stop_file, logs[-1]))
+            procs.append(spawn_robot(server, f"{tr}-{mode}-{k}", tr, mode, args.rate, stop_file, logs[-1],
+                                     args.reply_timeout))
     # the clock starts once every robot has had its first reply (process start-up can take
     # seconds on a loaded machine)
     deadline = time.time() + 120
@@ -338,13 +342,13 @@ def main(argv=None) -> int:
     for tr in transports:
         mode = "http" if tr == "http" else "query"
         p = spawn_robot(server, f"victim-{tr}", tr, mode, args.rate, stop_file, work / f"victim-{tr}-1.jsonl",
-                        die_after=5)
+                        args.reply_timeout, die_after=5)
         victims.append((tr, mode, p))
     for tr, mode, p in victims:
         p.wait(30)
         events[f"victim_{tr}_exit"] = p.returncode  # -9: killed while its request was in flight
         procs.append(spawn_robot(server, f"victim-{tr}", tr, mode, args.rate, stop_file,
-                                 work / f"victim-{tr}-2.jsonl"))
+                                 work / f"victim-{tr}-2.jsonl", args.reply_timeout))
     events["victims_back"] = time.time()
 
     # server restart at 60 %
@@ -359,6 +363,9 @@ def main(argv=None) -> int:
     events["downtime_s"] = round(events["server_ready_again"] - events["server_killed"], 2)
 
     at(1.0)
+    # A late restart (a loaded machine) must still leave every robot time to reconnect and
+    # be served after the restart window, or "resumed" would be judged on no data.
+    time.sleep(max(0.0, events["server_ready_again"] + args.restart_grace + 2.0 - time.time()))
     stop_file.touch()
     for p in procs:
         p.wait(60)

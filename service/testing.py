@@ -80,7 +80,7 @@ def served_ok(http_port) -> int:
     """Act requests the server has answered with a chunk (from /metrics)."""
     import httpx
 
-    text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=2).text
+    text = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=10).text
     return int(sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
                    if line.startswith("focuspool_requests_total{") and 'outcome="ok"' in line))
 

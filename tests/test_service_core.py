@@ -55,7 +55,10 @@ def test_overload_supersede_and_batching(tb):
     try:
         with core._batch_lock:  # the worker cannot run a batch meanwhile
             core.submit(req(tb, "warm", rng), "test", got("warm"))
-            time.sleep(0.2)  # the worker took "warm" and now waits for the lock
+            deadline = time.monotonic() + 10
+            while core._running != 1:  # the worker took "warm" and now waits for the lock
+                assert time.monotonic() < deadline, "the worker never took the first job"
+                time.sleep(0.01)
             core.submit(req(tb, "robot", rng, frame_id=1), "stream", got("robot-1"), replace_key="robot")
             core.submit(req(tb, "robot", rng, frame_id=2), "stream", got("robot-2"), replace_key="robot")
             assert got.done["robot-1"][1].code == "superseded"  # replaced while waiting

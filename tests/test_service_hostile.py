@@ -321,7 +321,9 @@ def test_a_timed_out_http_request_is_counted_once_and_does_not_advance_the_histo
 def test_shutdown_turns_readyz_503_refuses_new_requests_and_finishes_those_in_flight(tb):
     import threading
 
-    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False, shutdown_timeout_s=20) as s, \
+    # max_age_s widened: the request held in flight is checked for freshness again when it
+    # runs, after the drain below has been started and probed (about 0.5 s, more under load)
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False, shutdown_timeout_s=20, max_age_s=30) as s, \
             httpx.Client(base_url=s.url, timeout=20) as c:
         core = s.server.core
         core._batch_lock.acquire()  # the request in flight stays in flight until released
@@ -349,7 +351,7 @@ def test_shutdown_turns_readyz_503_refuses_new_requests_and_finishes_those_in_fl
             core._batch_lock.release()
         t.join(20)
         d.join(20)
-        assert result["r"].status_code == 200 and drained["ok"] is True
+        assert result["r"].status_code == 200 and drained["ok"] is True, (result["r"].text[:300], drained)
 
 
 def _png_bomb(h=10000, w=10000) -> bytes:

@@ -253,8 +253,11 @@ def test_probes_metrics_and_docs(tb, client, rng):
 
 
 def test_concurrent_requests_are_micro_batched(tb, tmp_path, rng):
-    # A wide window and a barrier so the test does not depend on how busy the machine is.
-    with RunningServer(tb.path, zenoh_enabled=False, batch_window_ms=250, max_batch=8) as s:
+    # A wide window and a barrier so the test does not depend on how busy the machine is;
+    # max_age_s is widened because thread and client start-up between building the bodies
+    # and the server's second freshness check (when the batch runs) can pass a second on a
+    # loaded CI machine, and freshness is not what this test is about.
+    with RunningServer(tb.path, zenoh_enabled=False, batch_window_ms=250, max_batch=8, max_age_s=30) as s:
         with httpx.Client(base_url=s.url, timeout=10) as c:
             for i in range(8):  # make all 8 sessions "active"
                 assert c.post("/v1/act", content=body(tb, rng, f"robot{i}")[0], headers=MSG).status_code == 200
@@ -271,8 +274,8 @@ def test_concurrent_requests_are_micro_batched(tb, tmp_path, rng):
             t.start()
         for t in threads:
             t.join()
+        assert all(r.status_code == 200 for r in results), [(r.status_code, r.text[:200]) for r in results]
         sizes = [P.decode_response(r.content).timing["batch_size"] for r in results]
-        assert all(r.status_code == 200 for r in results)
         assert max(sizes) > 1, sizes
         rt = s.server.core.runtime
         assert rt.stats.encoder_calls < rt.stats.encoder_frames
@@ -301,12 +304,16 @@ def test_hot_reload_good_and_broken(tb, tmp_path, rng):
         assert metric_value(metrics, "focuspool_reloads_total", outcome="failed") == 1
         assert "sampler.onnx" not in metrics
         assert metric_value(metrics, "focuspool_last_reload_error_info", kind="BundleError") == 1
+        data, _ = body(tb, rng, "reloaded")  # fresh timestamps: the reloads above take time
         assert c.post("/v1/act", content=data, headers=MSG).status_code == 200  # old model still serves
         r = c.post("/v1/admin/reload", json={"bundle": str(other.path)})
         assert r.status_code == 200 and r.json()["ok"] is True, r.text
         info = c.get("/v1/model").json()
         assert info["model"]["name"] == "second_model" and info["model"]["version"] != v1
-        resp = P.decode_response(c.post("/v1/act", content=data, headers=MSG).content)
+        data, _ = body(tb, rng, "reloaded")
+        r = c.post("/v1/act", content=data, headers=MSG)
+        assert r.status_code == 200, r.text
+        resp = P.decode_response(r.content)
         assert resp.model["name"] == "second_model" and resp.history_started  # new model, fresh history
         assert metric_value(c.get("/metrics").text, "focuspool_last_reload_success") == 1
         # reload from the same directory (re-read from disk) with an empty body

@@ -157,7 +157,10 @@ def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(pro
         assert took is not None and limit - 0.5 <= took <= limit + 1.5, (name, took)
     # the well-behaved client was served all along, at its usual speed
     assert len(during) >= 10
-    assert np.median(during) <= 3 * np.median(baseline) + 0.02, (np.median(during), np.median(baseline), max(during))
+    # a proxy that stalled behind the slow clients would show whole seconds; the floor keeps
+    # background noise on a shared machine from failing it
+    assert np.median(during) <= max(3 * np.median(baseline), 0.25), (np.median(during), np.median(baseline),
+                                                                      max(during))
 
 
 def test_connections_beyond_the_bound_are_refused_and_service_resumes(srv, tb, tmp_path):

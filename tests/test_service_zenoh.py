@@ -85,11 +85,26 @@ def test_client_helper_query(tb, srv, session, rng):
     assert c.model()["trained"] is False
 
 
+def wait_until_server_sees(srv, *keys: str) -> None:
+    """Until the server's own session has a subscriber matching each key (a fixed sleep
+    can be too short on a loaded machine, and a put before that is dropped)."""
+    zs = srv.server.zenoh.session
+    for key in keys:
+        pub = zs.declare_publisher(key)
+        try:
+            deadline = time.monotonic() + 10
+            while not pub.matching_status.matching:
+                assert time.monotonic() < deadline, f"no subscriber on {key} reached the server"
+                time.sleep(0.02)
+        finally:
+            pub.undeclare()
+
+
 def test_stream_publishes_chunks_per_robot(tb, srv, session, rng):
     c = ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
     got = queue.Queue()
     c.on_action("arm7", lambda resp, err: got.put((resp, err)))
-    time.sleep(0.3)  # subscriber declaration reaches the server
+    wait_until_server_sees(srv, P.action_key(NS, "arm7"), P.error_key(NS, "arm7"))
     rt = srv.server.core.runtime
     before = rt.stats.encoder_frames
     for i in range(5):
@@ -109,7 +124,7 @@ def test_stream_errors_go_to_the_error_key(tb, srv, session, rng):
     c = ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
     got = queue.Queue()
     c.on_action("arm8", lambda resp, err: got.put((resp, err)))
-    time.sleep(0.3)
+    wait_until_server_sees(srv, P.action_key(NS, "arm8"), P.error_key(NS, "arm8"))
     bad = request(tb, rng, None)
     bad.images["agentview"] = np.zeros((10, 10, 3), np.uint8)
     c.publish("arm8", bad)

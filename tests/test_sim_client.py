@@ -30,7 +30,10 @@ TOKEN = "sim-token"
 
 @pytest.fixture(scope="module")
 def server():
-    with RunningServer(DEFAULT_BUNDLE_DIR, token=TOKEN) as srv:
+    # max_age_s widened: the server shares this process with the simulator, and stream mode
+    # resends an observation (same timestamp) until its chunk comes; a slow chunk on a loaded
+    # machine would otherwise turn into a stale refusal that says nothing about the client
+    with RunningServer(DEFAULT_BUNDLE_DIR, token=TOKEN, max_age_s=10) as srv:
         yield srv
 
 
@@ -117,7 +120,7 @@ def test_server_killed_mid_episode_is_reported_and_the_client_stops(transport, t
     killer = threading.Thread(target=kill_after_first_chunks, daemon=True)
     try:
         killer.start()
-        args = ["--server", address, "--episodes", "3", "--timeout", "1"]
+        args = ["--server", address, "--episodes", "3", "--timeout", "2"]
         rc, s, _ = _sim(args + (["--stream"] if transport == "zenoh_stream" else []), tmp_path)
     finally:
         if proc.poll() is None:
