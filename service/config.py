@@ -10,6 +10,7 @@ A bad value stops the server at start with a message naming the field.
 from __future__ import annotations
 
 import contextvars
+import ipaddress
 import json
 import os
 import socket
@@ -158,6 +159,10 @@ class ServeSettings(BaseSettings):
     http_enabled: bool = Field(True, description="Serve HTTP")
     http_host: str = Field("127.0.0.1", description="HTTP bind address")
     http_port: int = Field(8000, ge=0, le=65535, description="HTTP port")
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        [], description="Host headers HTTP answers besides loopback names (names, addresses or *.suffix "
+                        "patterns; * for any). Empty: loopback names only when http_host is a loopback "
+                        "address (against DNS rebinding), any name otherwise")
 
     # Zenoh
     zenoh_enabled: bool = Field(True, description="Serve Zenoh")
@@ -200,6 +205,25 @@ class ServeSettings(BaseSettings):
     @classmethod
     def _roots(cls, v: Any) -> Any:
         return _split_list(v)
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _hosts_list(cls, v: Any) -> Any:
+        return _split_list(v)
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _hosts(cls, v: list[str]) -> list[str]:
+        for h in v:
+            bare = h[2:] if h.startswith("*.") else h
+            try:
+                ipaddress.ip_address(h)
+                continue  # an address literal (IPv6 without brackets)
+            except ValueError:
+                pass
+            if h != "*" and (not bare or any(c in bare for c in "/:*[] ") or not bare.isascii()):
+                raise ValueError(f"{h!r} is not a host name (like robots.lab, *.lab or 10.0.0.5; * for any)")
+        return v
 
     @field_validator("token", "admin_token")
     @classmethod

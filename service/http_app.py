@@ -41,6 +41,7 @@ from clients.errors import (
 from . import PROTOCOL_VERSION, __version__
 from .config import ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
+from .host_guard import HostGuard, HostPolicy
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from .ui_routes import add_ui_routes
 
@@ -427,6 +428,8 @@ def create_app(server: PolicyServer) -> FastAPI:
     add_probe_routes(app, server, auth)
     add_ui_routes(app, server, auth)
     install_openapi(app)
+    s = server.settings
+    app.add_middleware(HostGuard, policy=HostPolicy.from_settings(s.allowed_hosts, s.http_host))
     return app
 
 

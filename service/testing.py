@@ -23,23 +23,39 @@ class RunningServer:
     """A real PolicyServer (uvicorn on 127.0.0.1 + a Zenoh peer on loopback tcp) in this process."""
 
     def __init__(self, bundle_path, **overrides):
+        self._fixed_http_port = overrides.pop("http_port", None)
+        self._bundle, self._overrides = bundle_path, overrides
+        self._build()
+
+    def _build(self) -> None:
         from service.config import load_settings
         from service.server import PolicyServer
 
-        self.http_port = overrides.pop("http_port", None) or free_port()
+        self.http_port = self._fixed_http_port or free_port()
         self.zenoh_port = free_port()
         self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
-        settings = dict(bundle=str(bundle_path), http_host="127.0.0.1", http_port=self.http_port,
+        settings = dict(bundle=str(self._bundle), http_host="127.0.0.1", http_port=self.http_port,
                         zenoh_listen=[self.zenoh_endpoint], zenoh_multicast_scouting=False,
                         log_level="warning", warmup_runs=1, namespace="test")
-        settings.update(overrides)
+        settings.update(self._overrides)
         self.settings = load_settings(settings, config_file=None)
         self.server = PolicyServer(self.settings)
         self.url = f"http://127.0.0.1:{self.http_port}"
 
     def __enter__(self):
-        self.server.start_background()
-        return self
+        from service.server import StartupError
+
+        for attempt in range(3):
+            try:
+                self.server.start_background()
+                return self
+            except StartupError:
+                # A port free_port() found free can be taken before the server binds it (an
+                # outgoing connection's ephemeral port, on a busy machine): try fresh ones.
+                if attempt == 2 or self._fixed_http_port:
+                    raise
+                self._build()
+        raise AssertionError("unreachable")
 
     def __exit__(self, *exc):
         self.server.stop()
