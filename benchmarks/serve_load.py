@@ -15,8 +15,8 @@ sends two 84x84 views + state at ``--rate`` Hz, waiting for each chunk (``--repl
   trying and must resume.
 
 The clock starts once every robot has its first reply. The server-restart window
-runs from one reply timeout before the kill to ``--restart-grace`` seconds
-after the new server is ready.
+holds the requests in flight at the kill and those sent from the kill to
+``--restart-grace`` seconds after the new server is ready.
 
 Checks (exit status 0 when all hold): outside the server-restart window every
 request of every regular robot is answered with a chunk (none lost, none
@@ -155,7 +155,15 @@ def robot_main(a) -> int:
     chunks: queue.Queue = queue.Queue()
     if a.mode == "stream":
         client.on_action(a.robot_id, lambda resp, err: chunks.put((resp, err)))
-        time.sleep(0.3)
+        # until the server's observation subscriber is seen (a fixed wait can be too short on a
+        # loaded machine, and a first observation published before it is lost), then a little
+        # more for this robot's own chunk subscriber to reach the server
+        probe = client.session.declare_publisher(P.obs_key("default", a.robot_id))
+        deadline = time.time() + 10
+        while not probe.matching_status.matching and time.time() < deadline:
+            time.sleep(0.02)
+        probe.undeclare()
+        time.sleep(0.2)
 
     period = 1.0 / a.rate
     t_next = time.time()
@@ -241,8 +249,12 @@ def spawn_robot(server, robot_id, transport, mode, rate, stop_file, out, reply_t
 
 def analyse(rows, events, args) -> tuple[dict, bool]:
     kill_t, ready_t = events["server_killed"], events["server_ready_again"]
-    # a request sent up to one reply timeout before the kill can be in flight when the server dies
-    window = (kill_t - args.reply_timeout, ready_t + args.restart_grace)
+    window = (kill_t, ready_t + args.restart_grace)
+
+    def in_window(r) -> bool:
+        # sent while the server was down or coming back, or in flight when it was killed
+        return window[0] <= r["t"] <= window[1] or (r["t"] < kill_t <= r["t"] + r["lat_ms"] / 1e3)
+
     report: dict = {"events": events, "restart_window_s": [round(window[0] - events["t0"], 2),
                                                            round(window[1] - events["t0"], 2)]}
     ok = True
@@ -251,10 +263,10 @@ def analyse(rows, events, args) -> tuple[dict, bool]:
         by_transport.setdefault(f"{r['transport']}/{r['mode']}", []).append(r)
     for name, rs in sorted(by_transport.items()):
         regular = [r for r in rs if not r["robot"].startswith("victim")]
-        outside = [r for r in regular if not (window[0] <= r["t"] <= window[1])]
+        outside = [r for r in regular if not in_window(r)]
         bad = [r for r in outside if r["outcome"] != "ok"]
         lat = [r["lat_ms"] for r in outside if r["outcome"] == "ok"]
-        inside = [r for r in regular if window[0] <= r["t"] <= window[1]]
+        inside = [r for r in regular if in_window(r)]
         robots = sorted({r["robot"] for r in rs})
         recovery = {}
         for rob in robots:

@@ -13,6 +13,7 @@ import contextvars
 import ipaddress
 import json
 import os
+import re
 import socket
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -100,6 +101,11 @@ def settings_error(exc: ValidationError, secret: tuple[str, ...] = ()) -> Settin
         else:
             parts.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
     return SettingsError("invalid setting " + "; ".join(parts))
+
+
+# a DNS name (a trailing dot allowed), or *. and a DNS suffix
+_LABEL = r"[A-Za-z0-9]([A-Za-z0-9-]*[A-Za-z0-9])?"
+_HOST_PATTERN = re.compile(rf"(\*\.)?{_LABEL}(\.{_LABEL})*\.?")
 
 
 def _split_list(v: Any) -> Any:
@@ -215,13 +221,12 @@ class ServeSettings(BaseSettings):
     @classmethod
     def _hosts(cls, v: list[str]) -> list[str]:
         for h in v:
-            bare = h[2:] if h.startswith("*.") else h
             try:
                 ipaddress.ip_address(h)
                 continue  # an address literal (IPv6 without brackets)
             except ValueError:
                 pass
-            if h != "*" and (not bare or any(c in bare for c in "/:*[] ") or not bare.isascii()):
+            if h != "*" and not _HOST_PATTERN.fullmatch(h):
                 raise ValueError(f"{h!r} is not a host name (like robots.lab, *.lab or 10.0.0.5; * for any)")
         return v
 

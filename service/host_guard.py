@@ -12,6 +12,8 @@ reached by any name and is protected by its token instead (``allowed_hosts`` nar
 from __future__ import annotations
 
 import ipaddress
+import logging
+import socket
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,25 +22,63 @@ from starlette.responses import JSONResponse
 from clients import protocol as P
 from clients.errors import BadRequest
 
-LOOPBACK_NAMES = ("localhost",)
+log = logging.getLogger(__name__)
 
 
-def _is_loopback(name: str) -> bool:
-    if name.lower() in LOOPBACK_NAMES or name.lower().endswith(".localhost"):
+def _normal(name: str) -> str:
+    """Lower case, no trailing dot (``localhost.`` is ``localhost``), addresses in their
+    canonical text form."""
+    n = name.strip().lower().rstrip(".")
+    try:
+        return str(ipaddress.ip_address(n))
+    except ValueError:
+        return n
+
+
+def is_loopback_name(name: str) -> bool:
+    """``localhost``, ``*.localhost`` (browsers resolve these to loopback themselves) or a
+    loopback address, IPv4-mapped IPv6 included."""
+    n = _normal(name)
+    if n == "localhost" or n.endswith(".localhost"):
         return True
     try:
-        return ipaddress.ip_address(name).is_loopback
+        ip = ipaddress.ip_address(n)
     except ValueError:
         return False
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
 
 
-def host_name(header: str) -> str:
-    """The name part of a ``Host`` header: ``[::1]:8000`` -> ``::1``, ``a.b:80`` -> ``a.b``."""
+def binds_loopback_only(http_host: str) -> bool:
+    """Whether every address the bind name stands for is a loopback one (a bind to a name
+    such as Debian's ``myhost`` -> 127.0.1.1 is a loopback bind too)."""
+    if is_loopback_name(http_host):
+        return True
+    try:
+        ipaddress.ip_address(http_host)
+        return False  # an address literal that is not loopback (0.0.0.0, ::, a LAN address)
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(http_host, None)
+    except OSError:
+        return False  # the bind itself will fail and say so
+    return bool(infos) and all(is_loopback_name(str(i[4][0]).split("%")[0]) for i in infos)
+
+
+def host_name(header: str) -> str | None:
+    """The name part of a ``Host`` header, or None when it is malformed:
+    ``[::1]:8000`` -> ``::1``, ``a.b:80`` -> ``a.b``, ``[::1]x`` -> None."""
     h = header.strip()
     if h.startswith("["):
-        return h[1:h.find("]")] if "]" in h else h
+        end = h.find("]")
+        rest = h[end + 1:] if end > 0 else None
+        if rest is None or not (rest == "" or (rest[0] == ":" and rest[1:].isdigit())):
+            return None
+        return h[1:end]
     if h.count(":") == 1:
-        return h.split(":", 1)[0]
+        name, port = h.split(":", 1)
+        return name if port.isdigit() else None
     return h  # no port, or a bare IPv6 literal
 
 
@@ -47,11 +87,11 @@ class HostPolicy:
     any loopback name or address (a rebinding attack cannot bring a loopback name)."""
 
     def __init__(self, allowed: Sequence[str] | None) -> None:
-        self.allowed = None if allowed is None else [a.lower() for a in allowed]
+        self.allowed = None if allowed is None else [_normal(a) for a in allowed]
 
     @classmethod
     def from_settings(cls, allowed_hosts: Sequence[str], http_host: str) -> HostPolicy:
-        if "*" in allowed_hosts or (not allowed_hosts and not _is_loopback(http_host)):
+        if "*" in allowed_hosts or (not allowed_hosts and not binds_loopback_only(http_host)):
             return cls(None)
         return cls(allowed_hosts)
 
@@ -62,11 +102,12 @@ class HostPolicy:
     def accepts(self, header: str | None) -> bool:
         if self.allowed is None:
             return True
-        if not header:
+        name = host_name(header) if header else None
+        if not name:
             return False
-        name = host_name(header).lower()
-        if _is_loopback(name):
+        if is_loopback_name(name):
             return True
+        name = _normal(name)
         return any(name == a or (a.startswith("*.") and name.endswith(a[1:])) for a in self.allowed)
 
     def describe(self) -> str:
@@ -81,6 +122,7 @@ class HostGuard:
 
     def __init__(self, app: Any, policy: HostPolicy) -> None:
         self.app, self.policy = app, policy
+        self._logged: set[str] = set()
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] not in ("http", "websocket") or self.policy.open:
@@ -90,11 +132,16 @@ class HostGuard:
         if self.policy.accepts(header):
             await self.app(scope, receive, send)
             return
+        if len(self._logged) < 32 and header not in self._logged:
+            # the names this server answers go to its log, not into the reply, which the
+            # rebinding page could read
+            self._logged.add(str(header))
+            log.warning("refused Host %r (this server answers %s; allowed_hosts adds names)", header,
+                        self.policy.describe())
         if scope["type"] == "websocket":
             await send({"type": "websocket.close", "code": 1008})  # refused before the handshake
             return
-
-        exc = BadRequest(f"Host {header!r} is not one this server answers ({self.policy.describe()}); a server "
-                         "bound to loopback answers only loopback names, against DNS rebinding: add the name "
-                         "to allowed_hosts (FOCUSPOOL_ALLOWED_HOSTS) if it is yours", "host")
+        exc = BadRequest(f"Host {header!r} is not a name this server answers: a server bound to loopback "
+                         "answers loopback names only, against DNS rebinding; if the name is yours, add it "
+                         "to allowed_hosts (FOCUSPOOL_ALLOWED_HOSTS)", "host")
         await JSONResponse(P.error_dict(exc), status_code=exc.http_status)(scope, receive, send)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import logging
 import os
 import time
 from pathlib import Path
@@ -44,6 +45,8 @@ from .core import InferenceCore, ReloadError, ReloadInProgress
 from .host_guard import HostGuard, HostPolicy
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from .ui_routes import add_ui_routes
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from .server import PolicyServer
@@ -429,7 +432,12 @@ def create_app(server: PolicyServer) -> FastAPI:
     add_ui_routes(app, server, auth)
     install_openapi(app)
     s = server.settings
-    app.add_middleware(HostGuard, policy=HostPolicy.from_settings(s.allowed_hosts, s.http_host))
+    hosts = HostPolicy.from_settings(s.allowed_hosts, s.http_host)
+    if hosts.open and s.token is None and s.http_enabled:
+        log.warning("HTTP on %s answers any Host and needs no token: anything that reaches it, a web page "
+                    "through DNS rebinding included, can read /ui/events and post requests; set a token "
+                    "(or allowed_hosts)", s.http_host)
+    app.add_middleware(HostGuard, policy=hosts)
     return app
 
 

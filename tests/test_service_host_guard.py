@@ -9,7 +9,7 @@ import pytest
 
 from clients import protocol as P
 from service.config import SettingsError, load_settings
-from service.host_guard import HostPolicy, host_name
+from service.host_guard import HostPolicy, binds_loopback_only, host_name
 from service.testing import RunningServer
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
@@ -33,8 +33,15 @@ def test_host_names_are_parsed_and_matched():
     loop = HostPolicy.from_settings([], "127.0.0.1")
     for ok in ("localhost", "localhost:8000", "127.0.0.1:8000", "127.5.0.1", "[::1]:8000", "ui.localhost"):
         assert loop.accepts(ok), ok
-    for bad in ("evil.example", "evil.example:8000", "10.0.0.5", "127.0.0.1.evil.example", "", None):
+    for ok in ("localhost.", "a.localhost.:80", "LOCALHOST:8000", "[::ffff:127.0.0.1]:80", "[::1]"):
+        assert loop.accepts(ok), ok
+    for bad in ("evil.example", "evil.example:8000", "10.0.0.5", "127.0.0.1.evil.example", "localhost.evil.example",
+                "[::1]x.evil:80", "127.0.0.1:80x", "", None):
         assert not loop.accepts(bad), bad
+    assert binds_loopback_only("localhost") and binds_loopback_only("::1") and binds_loopback_only("127.0.1.1")
+    assert not binds_loopback_only("0.0.0.0") and not binds_loopback_only("::")
+    ips = HostPolicy.from_settings(["FE80:0::1", "robots.lab."], "127.0.0.1")  # normalised on both sides
+    assert ips.accepts("[fe80::1]:8000") and ips.accepts("robots.lab") and ips.accepts("ROBOTS.LAB.:80")
     lab = HostPolicy.from_settings(["robots.lab", "*.arms.lab"], "0.0.0.0")
     assert lab.accepts("robots.lab:8000") and lab.accepts("ARM1.arms.lab") and lab.accepts("localhost")
     assert not lab.accepts("arms.lab") and not lab.accepts("robots.lab.evil.example")
@@ -68,7 +75,8 @@ def test_allowed_hosts_adds_names_and_a_network_bind_answers_any(tb):
 
 
 def test_a_bad_allowed_hosts_entry_is_refused_naming_the_field(monkeypatch):
-    with pytest.raises(SettingsError, match="allowed_hosts"):
-        load_settings({"allowed_hosts": ["http://robots.lab/"]}, config_file=None)
+    for bad in ("http://robots.lab/", ".lab", "a..lab", "robots lab", ""):
+        with pytest.raises(SettingsError, match="allowed_hosts"):
+            load_settings({"allowed_hosts": [bad]}, config_file=None)
     monkeypatch.setenv("FOCUSPOOL_ALLOWED_HOSTS", "robots.lab, *.arms.lab, ::1")
     assert load_settings({}, config_file=None).allowed_hosts == ["robots.lab", "*.arms.lab", "::1"]

@@ -207,3 +207,19 @@ def test_the_proxys_own_refusals_are_the_json_error_object(proxy, tmp_path):
         assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready" and r.headers["retry-after"] == "1"
     finally:
         dead.close()
+
+
+def test_a_loopback_server_behind_the_proxy_answers_the_names_in_allowed_hosts(tb, tmp_path):
+    # nginx passes the robot's Host on; the server's guard against DNS rebinding answers
+    # loopback names and allowed_hosts only, with its JSON error passed through the proxy
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False, allowed_hosts=["policy.lab"]) as s:
+        proxy = Proxy(tmp_path, s.http_port)
+        try:
+            with httpx.Client(base_url=proxy.url, timeout=10) as c:
+                r = c.post("/v1/act", content=good_body(tb), headers={**MSG, "Host": f"policy.lab:{proxy.port}"})
+                assert r.status_code == 200, r.text[:300]
+                r = c.post("/v1/act", content=good_body(tb), headers={**MSG, "Host": "other.lab"})
+                assert r.status_code == 400 and r.json()["error"]["field"] == "host", r.text[:300]
+                post_ok(c, tb)  # Host: 127.0.0.1:<port>
+        finally:
+            proxy.close()
