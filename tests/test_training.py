@@ -350,3 +350,21 @@ def test_a_checkpoint_from_before_a_setting_existed_resumes_and_a_real_differenc
     changed = policy_config_differences(saved, current)
     assert len(changed) == 2 and changed[0].startswith("encoder.pooling.crop_zoom")
     assert changed[1].startswith("encoder.stage ('l3'")
+
+
+def test_bfloat16_on_the_cpu_trains_under_autocast_keeps_float32_weights_and_resume_holds_it(
+        demo_file, tmp_path, capsys):
+    runs = {}
+    for precision in ("float32", "bfloat16"):
+        trainer = Trainer(smoke_cfg(demo_file, tmp_path / precision, max_steps=2, precision=precision))
+        trainer.fit()
+        runs[precision] = _params(trainer.policy)
+        assert all(p.dtype == torch.float32 for p in trainer.policy.parameters())
+    err = capsys.readouterr().err
+    assert "arithmetic: float32 on cpu" in err and "arithmetic: bfloat16 autocast on cpu" in err
+    # same seed, same data: only the arithmetic differs, and it shows in the weights
+    assert any(not torch.equal(runs["float32"][k], runs["bfloat16"][k]) for k in runs["float32"])
+    with pytest.raises(ValueError, match="precision=bfloat16"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "bfloat16", precision="auto"), resume=True)
+    Trainer(smoke_cfg(demo_file, tmp_path / "bfloat16", precision="bfloat16", max_steps=3), resume=True).fit()
+    assert read_meta(tmp_path / "bfloat16/latest")["step"] == 3

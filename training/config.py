@@ -77,6 +77,10 @@ class TrainConfig(_Strict):
     num_workers: int = Field(2, ge=0, description="DataLoader worker processes")
     seed: int = 0
     device: str = "cpu"
+    precision: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="training arithmetic: auto is bfloat16 autocast on CUDA and float32 on the CPU; "
+                            "bfloat16 on the CPU runs autocast on its bf16 units (AMX), about twice as fast "
+                            "there (benchmarks/train_precision.py); weights, EMA and checkpoints stay float32")
     checkpoint_every_steps: int = Field(500, ge=1, description="how often 'latest' is rewritten")
     log_every_steps: int = Field(10, ge=1)
     pretrained: str | None = Field(None, description="local torchvision resnet18 state-dict file")

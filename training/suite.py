@@ -148,7 +148,8 @@ class Suite:
             return True
         cmd = [*self._cli("training.train"), "--data", str(self.data_path(cell)), "--out", str(run),
                "--preset", self.preset, "--pooling", cell.method, "--stage", cell.stage,
-               "--seed", str(cell.seed), "--device", self.device, "--set", f"eval.task={cell.task}",
+               "--seed", str(cell.seed), "--device", self.device, "--precision", self.a.precision,
+               "--set", f"eval.task={cell.task}",
                "--set", f"eval.robot={cell.robot}", *[x for kv in self.a.set for x in ("--set", kv)]]
         if (run / "latest" / "meta.json").is_file():
             cmd.append("--resume")
@@ -318,6 +319,9 @@ def _parser() -> argparse.ArgumentParser:
     add("--preset", default="auto", choices=("auto", "paper", "cpu", "smoke"),
         help="training preset; auto: paper on a GPU, cpu otherwise")
     add("--device", default="auto", help="auto (cuda when present, else cpu), cpu, cuda or cuda:N")
+    add("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
+        help="training arithmetic for every run (auto: bfloat16 autocast on CUDA, float32 on the CPU); a suite "
+             "directory holds one precision: resuming a run with another is refused")
     add("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra training overrides for every run")
     add("--episodes", type=int, default=50, help="evaluation episodes per run (default 50)")
     add("--eval-seed-start", type=int, default=200000, help="first held-out evaluation seed (default 200000)")

@@ -85,6 +85,11 @@ def _run_artifacts(out: Path) -> list[Path]:
 
 
 
+def uses_bfloat16(precision: str, device: torch.device) -> bool:
+    """Whether a run trains under bfloat16 autocast (``TrainConfig.precision``)."""
+    return precision == "bfloat16" or (precision == "auto" and device.type == "cuda")
+
+
 def policy_config_differences(saved: dict, current: PolicyConfig) -> list[str]:
     """The dotted names of the settings in which a checkpoint's policy config and this
     run's differ. The saved config is read through today's model first, so a setting
@@ -117,6 +122,11 @@ class Trainer:
             self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
+        self.bfloat16 = uses_bfloat16(cfg.precision, self.device)
+        if self.rank == 0:
+            arithmetic = "bfloat16 autocast" if self.bfloat16 else "float32"
+            print(f"focuspool-train: arithmetic: {arithmetic} on {self.device.type} (precision={cfg.precision})",
+                  file=sys.stderr)
         if self.world > 1 and not torch.distributed.is_initialized():
             backend = "nccl" if self.device.type == "cuda" else "gloo"
             torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
@@ -259,6 +269,11 @@ class Trainer:
             if saved[key] != getattr(self.cfg, key):
                 raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has "
                                  f"{getattr(self.cfg, key)}")
+        # a checkpoint from before the setting existed trained as "auto" did
+        if uses_bfloat16(saved.get("precision", "auto"), self.device) != self.bfloat16:
+            raise ValueError(f"cannot resume {latest}: it was trained with precision={saved.get('precision', 'auto')}"
+                             f", this run has {self.cfg.precision} (on {self.device.type}): a different arithmetic "
+                             "halfway through is a different recipe")
         if meta["dataset_sha256"] != self.dataset.dataset_sha256:
             raise ValueError(f"cannot resume {latest}: {self.cfg.data} is not the data set it was trained on (sha256 "
                              "differs)")
@@ -391,7 +406,7 @@ class Trainer:
         if cfg.num_workers > 0:
             loader_kwargs = {"persistent_workers": False, "prefetch_factor": 4}
         autocast = (
-            torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else contextlib.nullcontext()
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bfloat16 else contextlib.nullcontext()
         )
         if self._pending_eval >= 0:
             epochs_done, self._pending_eval = self._pending_eval, -1

@@ -23,7 +23,8 @@ def _build_cli_config(args: argparse.Namespace) -> TrainConfig:
     overrides = [parse_override(text) for text in args.set]
     direct = {
         "data": args.data, "out": args.out, "epochs": args.epochs, "batch_size": args.batch_size,
-        "device": args.device, "num_workers": args.workers, "seed": args.seed, "pretrained": args.pretrained,
+        "device": args.device, "precision": args.precision, "num_workers": args.workers, "seed": args.seed,
+        "pretrained": args.pretrained,
     }
     overrides.insert(0, {k: v for k, v in direct.items() if v is not None})
     if args.pooling:
@@ -68,7 +69,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="action head: diffusion (DDPM training, DDPM/DDIM sampling) or flow matching")
     parser.add_argument("--epochs", type=int, help="training epochs")
     parser.add_argument("--batch-size", type=int, help="batch size per process")
-    parser.add_argument("--device", help="cpu, cuda or cuda:N (cuda trains in bfloat16 autocast)")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N")
+    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"],
+                        help="training arithmetic (default auto: bfloat16 autocast on CUDA, float32 on the CPU)")
     parser.add_argument("--workers", type=int, help="DataLoader worker processes")
     parser.add_argument("--seed", type=int, help="random seed (data order, crops, noise)")
     parser.add_argument("--pretrained", help="local torchvision resnet18 state-dict file for the backbones")
