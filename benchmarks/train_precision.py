@@ -4,10 +4,12 @@ on the CPU, for a method and stage, on the same batch, in the same process.
     .venv/bin/python benchmarks/train_precision.py --data runs/suite/data/stack_panda.hdf5 \\
         --method focuspool --stage l2
 
-Training itself runs float32 on the CPU (bfloat16 autocast on CUDA). This measures what
-autocast would buy on a CPU with bf16 matrix units (AMX on Sapphire Rapids and later); it
-changes no run. The two precisions alternate, twice each, so drift in the machine's load
-shows up as a difference between the two rounds.
+Training runs float32 on the CPU unless ``precision: bfloat16`` is set (bfloat16 autocast
+is the default on CUDA). This measures what autocast buys on a CPU with bf16 matrix units
+(AMX on Sapphire Rapids and later). The timed step is the model's forward and backward
+and the optimiser step; the scheduler and the EMA update (a few percent of a training
+step, in float32 either way) are left out. The two precisions alternate, twice each, so
+drift in the machine's load shows up as a difference between the two rounds.
 """
 
 from __future__ import annotations
@@ -33,9 +35,15 @@ def main() -> int:
     ap.add_argument("--method", default="focuspool")
     ap.add_argument("--stage", default="l2")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--steps", type=int, default=6, help="timed steps per round (the first is left out)")
+    ap.add_argument("--steps", type=int, default=6, help="timed steps per round, at least 2 (the first is left out)")
     args = ap.parse_args()
-    tmp = tempfile.mkdtemp(prefix="focuspool-precision-")
+    if args.steps < 2:
+        ap.error("--steps must be at least 2 (the first step of each round is warm-up)")
+    with tempfile.TemporaryDirectory(prefix="focuspool-precision-") as tmp:
+        return measure(args, tmp)
+
+
+def measure(args: argparse.Namespace, tmp: str) -> int:
     data = args.data
     if data is None:
         data = f"{tmp}/synthetic.hdf5"
@@ -43,7 +51,7 @@ def main() -> int:
     cfg = build_config(args.preset, overrides=[{
         "data": data, "out": f"{tmp}/run", "progress": False, "eval": {"every_epochs": 0},
         "policy": {"encoder": {"stage": args.stage, "pooling": {"method": args.method}}}}])
-    trainer = Trainer(cfg)
+    trainer = Trainer(cfg)  # it reports its own (float32) arithmetic; this script switches per round
     loader = DataLoader(SeededWindows(trainer.dataset, cfg.seed), batch_size=cfg.batch_size,
                         sampler=trainer.order, drop_last=True)
     batch = _to_device(next(iter(loader)), trainer.device)

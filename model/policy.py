@@ -150,7 +150,10 @@ class FocusPoolPolicy(nn.Module):
         entries; each sample's term is kept with probability ``prior_keep_prob``."""
         total, count = 0.0, 0.0
         for cam, attn in attention.items():
-            ce = -(target[cam] * torch.log(attn + PRIOR_EPS)).sum(dim=(-1, -2))  # (B, To)
+            # in float32 whatever the autocast: on the CPU, bfloat16 autocast would run the log
+            # and the sums in bfloat16 (about 0.02 of resolution on a loss near 5)
+            attn, tgt = attn.float(), target[cam].float()
+            ce = -(tgt * torch.log(attn + PRIOR_EPS)).sum(dim=(-1, -2))  # (B, To)
             mask = valid[cam].to(ce.dtype)
             if self.training and self.cfg.prior_keep_prob < 1.0:
                 keep = torch.rand(mask.shape[0], 1, device=mask.device) < self.cfg.prior_keep_prob

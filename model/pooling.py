@@ -160,8 +160,10 @@ class SpatialSoftmax(nn.Module):
 
     def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
         b, _, h, w = features.shape
-        maps = torch.softmax(self.keypoint_conv(features).flatten(2), dim=-1)  # (B, K, N)
-        expected = maps @ grid_coordinates(h, w, features.device).to(features.dtype)  # (B, K, 2)
+        # the softmax in float32 (CPU bfloat16 autocast would run it in bfloat16; the matmul
+        # below is autocast's either way); a no-op in float32
+        maps = torch.softmax(self.keypoint_conv(features).float().flatten(2), dim=-1)  # (B, K, N)
+        expected = maps @ grid_coordinates(h, w, features.device).to(maps.dtype)  # (B, K, 2)
         return PoolOutput(self.out(expected.flatten(1)), maps.mean(1).view(b, h, w), None)
 
 
@@ -221,7 +223,8 @@ class RobotCentricPool(nn.Module):
         keys = F.normalize(self.key(tokens), dim=-1)  # (B, N, E)
         query = F.normalize(self.query(cond), dim=-1)  # (B, E)
         logits = (keys @ query[:, :, None]).squeeze(-1) / self.temperature  # (B, N)
-        soft = torch.softmax(logits, dim=-1)
+        # the softmax in float32 under CPU bfloat16 autocast too (a no-op in float32)
+        soft = torch.softmax(logits.float(), dim=-1)
         hard = F.one_hot(soft.argmax(-1), h * w).to(soft.dtype)
         select = hard - soft.detach() + soft
         picked = (select[:, None] @ tokens).squeeze(1)
@@ -275,7 +278,7 @@ class CropPool(nn.Module):
 
     def forward(self, features: torch.Tensor, cond: torch.Tensor, image: torch.Tensor) -> PoolOutput:
         b, _, h, w = features.shape
-        heat = torch.softmax(self.heat(features).flatten(1), dim=-1)  # (B, h*w)
+        heat = torch.softmax(self.heat(features).float().flatten(1), dim=-1)  # (B, h*w), softmax in float32
         # cell centres in the [-1, 1] coordinates of grid_sample(align_corners=False), where
         # -1 and 1 are the image's outer edges: cell i of n is centred at (2i + 1) / n - 1
         ys = (2 * torch.arange(h, device=heat.device, dtype=heat.dtype) + 1) / h - 1

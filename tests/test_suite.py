@@ -37,7 +37,12 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
     assert t["relative_gain"] == pytest.approx(0.54 / 0.60 - 1)
     text = suite.render_markdown(s, rows)
     assert "| stack | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% |" in text
-    assert "Not evaluated yet: stack/afa_l4_s0." in text
+    assert "Not evaluated yet: stack/afa_l4_s0." in text and "arithmetic" not in text
+    for r, a in zip(rows, ["float32", "float32", "bfloat16", "float32", "float32"], strict=True):
+        r["arithmetic"] = a
+    assert "**Training arithmetic differs between these runs** (" in suite.render_markdown(s, rows)
+    rows[2]["arithmetic"] = "float32"
+    assert "Training arithmetic: float32 in every run." in suite.render_markdown(s, rows)
 
 
 def test_bad_arguments_exit_2_naming_them(capsys):
@@ -56,6 +61,7 @@ def test_a_real_run_then_the_same_command_resumes(tmp_path, capsys):
     assert "collect 2 lift demos" in first and "train lift_panda/focuspool_l2_s0" in first
     res = json.loads((out / "results.json").read_text())
     assert res["rows"][0]["episodes"] == 1 and res["cells"][0]["method"] == "focuspool"
+    assert res["rows"][0]["arithmetic"] == "float32"  # read from the run's own checkpoint
     assert (out / "results.png").stat().st_size > 0
     assert (out / "lift_panda" / "focuspool_l2_s0" / "train.done.json").is_file()
 

@@ -368,3 +368,10 @@ def test_bfloat16_on_the_cpu_trains_under_autocast_keeps_float32_weights_and_res
         Trainer(smoke_cfg(demo_file, tmp_path / "bfloat16", precision="auto"), resume=True)
     Trainer(smoke_cfg(demo_file, tmp_path / "bfloat16", precision="bfloat16", max_steps=3), resume=True).fit()
     assert read_meta(tmp_path / "bfloat16/latest")["step"] == 3
+    # "auto" on CUDA is bfloat16: a checkpoint written there does not resume as "auto" on the CPU
+    meta_file = tmp_path / "float32/latest/meta.json"
+    meta = json.loads(meta_file.read_text())
+    meta["train_config"].update(precision="auto", device="cuda")
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"precision=auto on cuda \(bfloat16 autocast\)"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "float32", precision="auto"), resume=True)

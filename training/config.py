@@ -89,6 +89,12 @@ class TrainConfig(_Strict):
     progress: bool = True
 
 
+def uses_bfloat16(precision: str, device_type: str) -> bool:
+    """Whether a run trains under bfloat16 autocast (``TrainConfig.precision``; device_type
+    "cpu" or "cuda")."""
+    return precision == "bfloat16" or (precision == "auto" and device_type == "cuda")
+
+
 def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in update.items():

@@ -37,6 +37,8 @@ from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
 from clients.stats import wilson_interval
 from model.config import PoolingMethod
 
+from .config import uses_bfloat16
+
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
 STAGES = ("l1", "l2", "l3", "l4")
 # What the paper compares FocusPool against (all other methods are baselines).
@@ -200,6 +202,11 @@ def collect_rows(cells: list[Cell], eval_dir) -> list[dict]:
     for c in cells:
         f = eval_dir(c) / "summary.json"
         row = {"task": c.task, "robot": c.robot, "method": c.method, "stage": c.stage, "seed": c.seed}
+        meta = f.parent.parent / "latest" / "meta.json"
+        if meta.is_file():
+            tc = json.loads(meta.read_text()).get("train_config", {})
+            device_type = str(tc.get("device", "cpu")).split(":")[0]
+            row["arithmetic"] = "bfloat16" if uses_bfloat16(tc.get("precision", "auto"), device_type) else "float32"
         if f.is_file():
             s = json.loads(f.read_text())
             row.update(episodes=int(s["episodes"]), successes=int(s["successes"]),
@@ -258,6 +265,13 @@ def render_markdown(summary: dict, rows: list[dict]) -> str:
         bb_s = f"{_pct(bb['rate'])} ({bb['method']} {bb['stage']})" if bb else "-"
         gain = f"{100 * e['relative_gain']:+.0f}%" if "relative_gain" in e else "-"
         lines.append(f"| {task} | {fp_s} | {bb_s} | {gain} |")
+    arithmetic = sorted({r["arithmetic"] for r in rows if "arithmetic" in r})
+    if len(arithmetic) > 1:
+        mixed = ", ".join(f"{r['task']}/{r['method']}_{r['stage']}_s{r['seed']}: {r['arithmetic']}"
+                          for r in rows if "arithmetic" in r)
+        lines += ["", f"**Training arithmetic differs between these runs** ({mixed}): not one comparison."]
+    elif arithmetic:
+        lines += ["", f"Training arithmetic: {arithmetic[0]} in every run."]
     pending = sorted(f"{r['task']}/{r['method']}_{r['stage']}_s{r['seed']}" for r in rows if "episodes" not in r)
     if pending:
         lines += ["", f"Not evaluated yet: {', '.join(pending)}."]
@@ -320,8 +334,8 @@ def _parser() -> argparse.ArgumentParser:
         help="training preset; auto: paper on a GPU, cpu otherwise")
     add("--device", default="auto", help="auto (cuda when present, else cpu), cpu, cuda or cuda:N")
     add("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
-        help="training arithmetic for every run (auto: bfloat16 autocast on CUDA, float32 on the CPU); a suite "
-             "directory holds one precision: resuming a run with another is refused")
+        help="training arithmetic for new runs (auto: bfloat16 autocast on CUDA, float32 on the CPU); resuming "
+             "a run in another is refused, and results.md says when its runs differ")
     add("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra training overrides for every run")
     add("--episodes", type=int, default=50, help="evaluation episodes per run (default 50)")
     add("--eval-seed-start", type=int, default=200000, help="first held-out evaluation seed (default 200000)")

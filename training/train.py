@@ -23,7 +23,7 @@ from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig
+from .config import TrainConfig, uses_bfloat16
 from .data.dataset import DemoDataset, describe_target_report
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
@@ -85,11 +85,6 @@ def _run_artifacts(out: Path) -> list[Path]:
 
 
 
-def uses_bfloat16(precision: str, device: torch.device) -> bool:
-    """Whether a run trains under bfloat16 autocast (``TrainConfig.precision``)."""
-    return precision == "bfloat16" or (precision == "auto" and device.type == "cuda")
-
-
 def policy_config_differences(saved: dict, current: PolicyConfig) -> list[str]:
     """The dotted names of the settings in which a checkpoint's policy config and this
     run's differ. The saved config is read through today's model first, so a setting
@@ -122,7 +117,7 @@ class Trainer:
             self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
-        self.bfloat16 = uses_bfloat16(cfg.precision, self.device)
+        self.bfloat16 = uses_bfloat16(cfg.precision, self.device.type)
         if self.rank == 0:
             arithmetic = "bfloat16 autocast" if self.bfloat16 else "float32"
             print(f"focuspool-train: arithmetic: {arithmetic} on {self.device.type} (precision={cfg.precision})",
@@ -269,18 +264,26 @@ class Trainer:
             if saved[key] != getattr(self.cfg, key):
                 raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has "
                                  f"{getattr(self.cfg, key)}")
-        # a checkpoint from before the setting existed trained as "auto" did
-        if uses_bfloat16(saved.get("precision", "auto"), self.device) != self.bfloat16:
-            raise ValueError(f"cannot resume {latest}: it was trained with precision={saved.get('precision', 'auto')}"
-                             f", this run has {self.cfg.precision} (on {self.device.type}): a different arithmetic "
-                             "halfway through is a different recipe")
+        # judged on the device it was trained on; a checkpoint from before the setting
+        # existed trained as "auto" did
+        saved_precision, saved_device = saved.get("precision", "auto"), torch.device(saved.get("device", "cpu"))
+        if uses_bfloat16(saved_precision, saved_device.type) != self.bfloat16:
+            def arithmetic(bf16: bool) -> str:
+                return "bfloat16 autocast" if bf16 else "float32"
+
+            raise ValueError(
+                f"cannot resume {latest}: it was trained with precision={saved_precision} on {saved_device.type} "
+                f"({arithmetic(not self.bfloat16)}), this run has precision={self.cfg.precision} on "
+                f"{self.device.type} ({arithmetic(self.bfloat16)}): a different arithmetic halfway through is a "
+                "different recipe")
         if meta["dataset_sha256"] != self.dataset.dataset_sha256:
             raise ValueError(f"cannot resume {latest}: {self.cfg.data} is not the data set it was trained on (sha256 "
                              "differs)")
         if int(meta.get("world_size", 1)) != self.world:
             raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this "
                              f"run has {self.world}")
-        changed = sorted(k for k, v in self.cfg.model_dump(mode="json").items() if saved.get(k) != v and k != "preset")
+        filled = {"precision": "auto", **saved}  # a setting added since counts as its default
+        changed = sorted(k for k, v in self.cfg.model_dump(mode="json").items() if filled.get(k) != v and k != "preset")
         if changed and self.rank == 0:
             print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
         self.policy.load_state_dict(state["model"])
