@@ -89,10 +89,10 @@ class TrainConfig(_Strict):
     progress: bool = True
 
 
-def uses_bfloat16(precision: str, device_type: str) -> bool:
-    """Whether a run trains under bfloat16 autocast (``TrainConfig.precision``; device_type
-    "cpu" or "cuda")."""
-    return precision == "bfloat16" or (precision == "auto" and device_type == "cuda")
+def arithmetic(precision: str, device_type: str) -> Literal["float32", "bfloat16"]:
+    """What a run computes in: "bfloat16" (under autocast) or "float32", from
+    ``TrainConfig.precision`` and the device type ("cpu" or "cuda")."""
+    return "bfloat16" if precision == "bfloat16" or (precision == "auto" and device_type == "cuda") else "float32"
 
 
 def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:

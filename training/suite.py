@@ -37,7 +37,7 @@ from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
 from clients.stats import wilson_interval
 from model.config import PoolingMethod
 
-from .config import uses_bfloat16
+from .config import arithmetic
 
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
 STAGES = ("l1", "l2", "l3", "l4")
@@ -206,7 +206,7 @@ def collect_rows(cells: list[Cell], eval_dir) -> list[dict]:
         if meta.is_file():
             tc = json.loads(meta.read_text()).get("train_config", {})
             device_type = str(tc.get("device", "cpu")).split(":")[0]
-            row["arithmetic"] = "bfloat16" if uses_bfloat16(tc.get("precision", "auto"), device_type) else "float32"
+            row["arithmetic"] = arithmetic(tc.get("precision", "auto"), device_type)
         if f.is_file():
             s = json.loads(f.read_text())
             row.update(episodes=int(s["episodes"]), successes=int(s["successes"]),

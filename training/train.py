@@ -23,7 +23,7 @@ from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig, uses_bfloat16
+from .config import TrainConfig, arithmetic
 from .data.dataset import DemoDataset, describe_target_report
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
@@ -74,6 +74,10 @@ _COLLECTIVE_TIMEOUT = timedelta(hours=4)
 _RESUME_FIXED = ("seed", "batch_size")
 
 
+def _described(arith: str) -> str:
+    return "bfloat16 autocast" if arith == "bfloat16" else arith
+
+
 _RUN_ARTIFACTS = ("latest", "best", "metrics.jsonl", "config.json", "plots", "evals")
 
 
@@ -117,11 +121,10 @@ class Trainer:
             self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
         if self.device.type == "cuda":
             torch.cuda.set_device(self.device)
-        self.bfloat16 = uses_bfloat16(cfg.precision, self.device.type)
+        self.arithmetic = arithmetic(cfg.precision, self.device.type)
         if self.rank == 0:
-            arithmetic = "bfloat16 autocast" if self.bfloat16 else "float32"
-            print(f"focuspool-train: arithmetic: {arithmetic} on {self.device.type} (precision={cfg.precision})",
-                  file=sys.stderr)
+            print(f"focuspool-train: arithmetic: {_described(self.arithmetic)} on {self.device.type} "
+                  f"(precision={cfg.precision})", file=sys.stderr)
         if self.world > 1 and not torch.distributed.is_initialized():
             backend = "nccl" if self.device.type == "cuda" else "gloo"
             torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
@@ -267,22 +270,20 @@ class Trainer:
         # judged on the device it was trained on; a checkpoint from before the setting
         # existed trained as "auto" did
         saved_precision, saved_device = saved.get("precision", "auto"), torch.device(saved.get("device", "cpu"))
-        if uses_bfloat16(saved_precision, saved_device.type) != self.bfloat16:
-            def arithmetic(bf16: bool) -> str:
-                return "bfloat16 autocast" if bf16 else "float32"
-
+        saved_arithmetic = arithmetic(saved_precision, saved_device.type)
+        if saved_arithmetic != self.arithmetic:
             raise ValueError(
                 f"cannot resume {latest}: it was trained with precision={saved_precision} on {saved_device.type} "
-                f"({arithmetic(not self.bfloat16)}), this run has precision={self.cfg.precision} on "
-                f"{self.device.type} ({arithmetic(self.bfloat16)}): a different arithmetic halfway through is a "
-                "different recipe")
+                f"({_described(saved_arithmetic)}), this run has precision={self.cfg.precision} on "
+                f"{self.device.type} ({_described(self.arithmetic)}): a different arithmetic halfway through is "
+                "a different recipe")
         if meta["dataset_sha256"] != self.dataset.dataset_sha256:
             raise ValueError(f"cannot resume {latest}: {self.cfg.data} is not the data set it was trained on (sha256 "
                              "differs)")
         if int(meta.get("world_size", 1)) != self.world:
             raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this "
                              f"run has {self.world}")
-        filled = {"precision": "auto", **saved}  # a setting added since counts as its default
+        filled = {**TrainConfig().model_dump(mode="json"), **saved}  # a setting added since counts as its default
         changed = sorted(k for k, v in self.cfg.model_dump(mode="json").items() if filled.get(k) != v and k != "preset")
         if changed and self.rank == 0:
             print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
@@ -409,7 +410,8 @@ class Trainer:
         if cfg.num_workers > 0:
             loader_kwargs = {"persistent_workers": False, "prefetch_factor": 4}
         autocast = (
-            torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bfloat16 else contextlib.nullcontext()
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if self.arithmetic == "bfloat16"
+            else contextlib.nullcontext()
         )
         if self._pending_eval >= 0:
             epochs_done, self._pending_eval = self._pending_eval, -1
