@@ -244,3 +244,8 @@ def test_training_start_says_which_targets_exist_and_whether_the_prior_is_applie
     err = capsys.readouterr().err
     assert "attention targets, agentview: 0 of" in err and "none: no MuJoCo states" in err
     assert "attention prior: OFF" in err and not trainer.prior_active
+    # the crop baseline learns its heatmap from the targets alone: refused, saying why
+    d["out"] = str(tmp_path / "crop")
+    d.setdefault("policy", {}).setdefault("encoder", {}).setdefault("pooling", {})["method"] = "rvt2_crop"
+    with pytest.raises(ValueError, match="rvt2_crop trains its crop heatmap on the attention targets only.*no frame"):
+        Trainer(config_from_dict(d), resume=False, overwrite=False)

@@ -2,6 +2,7 @@
 resumes instead of redoing finished steps."""
 
 import json
+import sys
 
 import pytest
 
@@ -35,8 +36,10 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
     t = s["tasks"]["stack"]
     assert t["best_baseline"]["method"] == "spatial_softmax"
     assert t["relative_gain"] == pytest.approx(0.54 / 0.60 - 1)
+    assert t["seeds_differ"]  # FocusPool-L2 pooled two training seeds, the baseline one
     text = suite.render_markdown(s, rows)
-    assert "| stack | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% |" in text
+    assert "| stack | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% (training seeds differ) |" in text
+    assert "best stage" not in text  # one stage per method: nothing was picked
     assert "Not evaluated yet: stack/afa_l4_s0." in text and "arithmetic" not in text
     for r, a in zip(rows, ["float32", "float32", "bfloat16", "float32", "float32"], strict=True):
         r["arithmetic"] = a
@@ -45,10 +48,130 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
     assert "Training arithmetic: float32 in every run." in suite.render_markdown(s, rows)
 
 
+def test_the_headline_is_focuspool_l2_against_the_l4_baselines_and_best_stages_are_reported_apart():
+    def row(method, stage, successes):
+        return {"task": "lift", "method": method, "stage": stage, "seed": 0, "episodes": 50, "successes": successes}
+
+    rows = [row("focuspool", "l1", 45), row("focuspool", "l2", 40), row("avgpool", "l2", 35),
+            row("avgpool", "l4", 20), row("rvt2_crop", "l2", 25)]
+    t = suite.summarise(rows)["tasks"]["lift"]
+    # L2 is the paper's FocusPool; AvgPool read out at L2 is not its headline readout, the crop at L2 is
+    assert (t["focuspool"]["stage"], t["best_baseline"]["method"]) == ("l2", "rvt2_crop")
+    assert t["relative_gain"] == pytest.approx(40 / 25 - 1) and "seeds_differ" not in t
+    assert t["focuspool_best_stage"]["stage"] == "l1" and t["baseline_best_stage"]["stage"] == "l2"
+    assert t["relative_gain_best_stages"] == pytest.approx(45 / 35 - 1)
+    text = suite.render_markdown(suite.summarise(rows), rows)
+    assert "| lift | 80.0% (l2) | 50.0% (rvt2_crop l2) | +60% |" in text
+    assert "| lift | 90.0% (l1) | 70.0% (avgpool l2) | +29% |" in text
+
+
+def test_a_step_stops_on_the_suites_signal_passed_on_once_and_is_waited_for(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    child = ("import signal, sys, time\n"
+             "got = []\n"
+             "signal.signal(signal.SIGINT, lambda *a: got.append(1))\n"
+             "print('ready', flush=True)\n"
+             "while not got: time.sleep(0.01)\n"
+             "time.sleep(0.5)\n"  # finishing its step and saving
+             f"open({str(tmp_path / 'saved')!r}, 'w').write(str(len(got)))\n"
+             "sys.exit(130)\n")
+    log = tmp_path / "log"
+
+    def interrupt_when_ready():
+        while "ready" not in (log.read_text() if log.exists() else ""):
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGINT)  # a Ctrl-C that reaches the suite alone
+
+    threading.Thread(target=interrupt_when_ready, daemon=True).start()
+    with open(log, "w") as f:
+        assert suite.run_step([sys.executable, "-c", child], f) == suite.STOPPED
+    assert (tmp_path / "saved").read_text() == "1"  # waited for, and signalled exactly once
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the suite's own handling is back
+    with open(log, "a") as f:
+        assert suite.run_step([sys.executable, "-c", "raise SystemExit(3)"], f) == 3
+
+
+def _fake_run(out, method, stage, *, step=100, best_step=100, successes=10, **overrides):
+    """A run directory as focuspool-train and focuspool-eval leave it, without training."""
+    from training.config import build_config, parse_override
+
+    run = out / "lift_panda" / f"{method}_{stage}_s0"
+    cfg = build_config("cpu", overrides=[{"data": "d.hdf5", "out": str(run)},
+                                         {"policy": {"encoder": {"stage": stage, "pooling": {"method": method}}}},
+                                         {"eval": {"task": "lift", "robot": "Panda"}},
+                                         *[parse_override(f"{k}={v}") for k, v in overrides.items()]])
+    tc = cfg.model_dump(mode="json")
+    for name, at in (("latest", step), ("best", best_step)):
+        (run / name).mkdir(parents=True)
+        (run / name / "meta.json").write_text(json.dumps({"step": at, "train_config": tc, "dataset_sha256": "ab"}))
+    (run / "config.json").write_text(json.dumps(tc))
+    ev = run / "eval_200000x50_noise0"
+    ev.mkdir()
+    (ev / "summary.json").write_text(json.dumps({"episodes": 50, "successes": successes, "step": step}))
+    return run
+
+
+def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_differ(tmp_path):
+    out = tmp_path / "suite"
+    _fake_run(out, "focuspool", "l2", successes=40)
+    _fake_run(out, "avgpool", "l4", successes=20, **{"optim.lr": 5e-4})  # from an earlier grid
+    _fake_run(out, "spatial_softmax", "l4", step=100, best_step=200)  # trained on after its evaluation
+    args = suite._parser().parse_args(["--tasks", "lift", "--methods", "focuspool:l2", "--out", str(out)])
+    st = suite.Suite(args)
+    cells = suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])
+    reported = st.reported(cells)
+    assert [c.name for c in reported] == ["focuspool_l2_s0", "avgpool_l4_s0", "spatial_softmax_l4_s0"]
+    summary = suite.write_results(out, reported, st.eval_dir)
+    assert summary["tasks"]["lift"]["best_baseline"]["method"] == "avgpool"  # the stale one is left out
+    text = (out / "results.md").read_text()
+    assert "| lift | 80.0% (l2) | 40.0% (avgpool l4) | +100% |" in text
+    assert "**lift/avgpool_l4_s0 was trained with another recipe than lift/focuspool_l2_s0**: optim.lr (" in text
+    assert "Evaluations left out, their run trained on since: lift/spatial_softmax_l4_s0 (of step 100" in text
+    # another noise stream is another evaluation: those runs are not reported under it
+    other = suite.Suite(suite._parser().parse_args(["--out", str(out), "--noise-stream", "none"]))
+    assert other.reported(cells) == cells
+
+
+def test_a_finished_run_trained_otherwise_than_asked_is_kept_and_named(tmp_path, capsys):
+    out = tmp_path / "suite"
+    _fake_run(out, "focuspool", "l2")
+    cell = suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])[0]
+    suite.Suite(suite._parser().parse_args(["--out", str(out), "--preset", "cpu"])).check_recipe(cell)
+    assert "warning" not in capsys.readouterr().err
+    asked = ["--out", str(out), "--preset", "smoke", "--set", "optim.lr=0.002", "ema.enabled=true"]
+    suite.Suite(suite._parser().parse_args(asked)).check_recipe(cell)
+    err = capsys.readouterr().err
+    assert "lift_panda/focuspool_l2_s0 was trained with preset 'cpu' (asked: 'smoke'); optim.lr 0.001 (asked: 0.002)" \
+        in err and "ema.enabled" not in err and "kept as it is" in err
+
+
+def test_held_out_seeds_that_picked_best_are_refused(tmp_path):
+    out = tmp_path / "suite"
+    _fake_run(out, "focuspool", "l2", **{"eval.seed_start": 200040, "eval.every_epochs": 10})
+    st = suite.Suite(suite._parser().parse_args(["--out", str(out)]))
+    cell = suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])[0]
+    assert "overlap the seeds 200040..200049 that picked its `best`" in st.selection_overlap(cell)
+    st.a.eval_seed_start = 300000
+    assert st.selection_overlap(cell) is None
+
+
 def test_bad_arguments_exit_2_naming_them(capsys):
     assert suite.main(["--methods", "maxpool", "--dry-run"]) == 2
     assert "unknown method 'maxpool'" in capsys.readouterr().err
     assert suite.main(["--data", "lift", "--dry-run"]) == 2
+    assert "'lift' is not TASK=FILE" in capsys.readouterr().err
+    # a key that names no task of the grid (a typo, another case) would quietly be scripted demos
+    assert suite.main(["--tasks", "PickPlaceCan", "--data", "pickplace=x.hdf5", "--dry-run"]) == 2
+    assert "--data names pickplace, which --tasks does not run (pickplacecan)" in capsys.readouterr().err
+    assert suite.data_files(["PickPlaceCan=x.hdf5"]) == {"pickplacecan": "x.hdf5"}
+    for bad, why in (("-1", "negative"), ("zero", "neither a stream number nor 'none'")):
+        with pytest.raises(SystemExit) as exc:
+            suite.main(["--noise-stream", bad, "--dry-run"])
+        assert exc.value.code == 2 and why in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -71,9 +194,14 @@ def test_a_real_run_then_the_same_command_resumes(tmp_path, capsys):
     assert "collect" not in again and "train lift" not in again and "evaluate" not in again
 
     # an evaluation that did not finish (no summary) is redone, and only it
-    summary = out / "lift_panda" / "focuspool_l2_s0" / "eval_200000x1" / "summary.json"
+    summary = out / "lift_panda" / "focuspool_l2_s0" / "eval_200000x1_noise0" / "summary.json"
+    before = json.loads(summary.read_text())
+    assert before["noise_stream"] == 0
     summary.unlink()
     assert suite.main(argv) == 0
     third = capsys.readouterr().out
     assert "evaluate lift_panda/focuspool_l2_s0" in third and "train lift" not in third
-    assert summary.is_file()
+    # the same noise stream on the same seed: the same actions again, to the last digit
+    after = json.loads(summary.read_text())
+    assert after["executor"]["jerk_mean"] == before["executor"]["jerk_mean"]
+    assert after["executor"]["step_m_mean"] == before["executor"]["step_m_mean"]

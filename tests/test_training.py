@@ -337,6 +337,71 @@ def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unch
             assert torch.allclose(a[k], b[k], atol=1e-6), k
 
 
+class _Killed(BaseException):
+    """What the process sees of a SIGKILL: nothing runs after it (no handler, no finally that saves)."""
+
+
+def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(demo_file, tmp_path, monkeypatch):
+    from training.checkpoint import load_train_state
+
+    cfg = _one_batch_per_epoch(demo_file, tmp_path / "run", max_steps=2)
+    real = Trainer._evaluate
+
+    def killed(self, epochs_done):
+        raise _Killed
+
+    monkeypatch.setattr(Trainer, "_evaluate", killed)
+    with pytest.raises(_Killed):
+        Trainer(cfg).fit()
+    latest = tmp_path / "run" / "latest"
+    assert read_meta(latest)["step"] == 1 and load_train_state(latest)["pending_eval"] == 1
+    monkeypatch.setattr(Trainer, "_evaluate", real)
+    Trainer(cfg, resume=True).fit()
+    evals = [r["step"] for r in read_metrics(tmp_path / "run/metrics.jsonl") if r.get("event") == "eval"]
+    assert evals == [1, 2]  # the killed one first, once
+    assert load_train_state(latest)["pending_eval"] == -1  # and a resume from the end repeats nothing
+
+
+def test_a_second_training_of_the_same_directory_is_refused_naming_the_holder(demo_file, tmp_path):
+    from training.train import LOCK_FILE, RunDirectoryBusy
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, os, sys, time\n"
+         f"f = open({str(out / LOCK_FILE)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+         "f.write(f'{os.getpid()}\\n'); f.flush(); print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunDirectoryBusy, match=f"pid {holder.pid}"):
+            Trainer(smoke_cfg(demo_file, out, max_steps=1)).fit()
+        (out / "latest").mkdir()  # --overwrite must not delete what the holder writes
+        with pytest.raises(RunDirectoryBusy):
+            Trainer(smoke_cfg(demo_file, out, max_steps=1), overwrite=True)
+        assert (out / "latest").is_dir()
+    finally:
+        holder.kill()
+        holder.wait()
+    Trainer(smoke_cfg(demo_file, out, max_steps=1), overwrite=True).fit()  # a dead holder holds nothing
+    assert read_meta(out / "latest")["step"] == 1
+
+
+def test_resume_names_changed_settings_at_any_depth_and_not_settings_added_since(demo_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    Trainer(smoke_cfg(demo_file, out, max_steps=1)).fit()
+    meta_file = out / "latest" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    del meta["train_config"]["prior"]["crop_heatmap_weight"]  # as a version without the setting wrote it
+    meta_file.write_text(json.dumps(meta))
+    capsys.readouterr()
+    Trainer(smoke_cfg(demo_file, out, max_steps=2), resume=True)
+    assert "changed settings: max_steps (1 vs 2)" in capsys.readouterr().err
+    Trainer(smoke_cfg(demo_file, out, max_steps=1, **{"optim.lr": 0.5}), resume=True)
+    err = capsys.readouterr().err
+    assert "changed settings: optim.lr (" in err and "prior" not in err.split("changed settings:")[1]
+
+
 def test_a_checkpoint_from_before_a_setting_existed_resumes_and_a_real_difference_is_named():
     from model.config import PolicyConfig
     from training.train import policy_config_differences

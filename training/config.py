@@ -143,6 +143,14 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def dotted_differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """``name (a vs b)`` for every leaf in which two nested dicts (two configs) differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b))
+                for d in dotted_differences(a.get(k), b.get(k), f"{path}.{k}" if path else k)]
+    return [] if a == b else [f"{path} ({a!r} vs {b!r})"]
+
+
 def parse_override(text: str) -> dict[str, Any]:
     """``a.b.c=value`` -> {"a": {"b": {"c": value}}}; the value is parsed as YAML."""
     if "=" not in text:

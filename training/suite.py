@@ -2,8 +2,8 @@
 
 A grid of tasks x methods x stages x seeds. For every cell it collects the task's
 demonstrations once (``focuspool-collect``), trains (``focuspool-train``), and evaluates
-the run's ``best`` checkpoint on the same held-out seeds for every cell
-(``focuspool-eval``); then it writes a results table (success with 95% Wilson intervals,
+the run's ``best`` checkpoint on the same held-out seeds, with the same sampler noise
+stream, for every cell (``focuspool-eval``); then it writes a results table (success with 95% Wilson intervals,
 FocusPool's relative gain over the best baseline per task) and a plot.
 
 Each step runs as its own process and leaves a marker only when it finished, so the
@@ -17,7 +17,8 @@ Layout under ``--out``::
     data/<task>_<robot>.hdf5
     <task>_<robot>/<method>_<stage>_s<seed>/          a focuspool-train run directory
         train.done.json                               written when training finished
-        eval_<seed-start>x<episodes>/summary.json     written when evaluation finished
+        eval_<seed-start>x<episodes>_noise<N>/summary.json   written when evaluation finished
+                                                      (no ``_noise<N>``: unseeded noise)
     results.md, results.json, results.png
 """
 
@@ -26,23 +27,37 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
 import typing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
+from clients.hashing import sha256_file
 from clients.stats import wilson_interval
 from model.config import PoolingMethod
 
-from .config import arithmetic
+from .checkpoint import CheckpointError, read_meta
+from .config import TrainConfig, arithmetic, dotted_differences, parse_override
 
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
 STAGES = ("l1", "l2", "l3", "l4")
 # What the paper compares FocusPool against (all other methods are baselines).
 PROPOSED = "focuspool"
+# The paper's headline: FocusPool read out at L2 against the baselines at their own readout,
+# L4, except the RVT-2-style crop, whose stage is its heatmap's (design reference).
+HEADLINE_STAGE = "l2"
+BASELINE_STAGE = "l4"
+ANY_STAGE_BASELINES = ("rvt2_crop",)
+# Training settings that may differ between the cells of one comparison: they name the
+# cell (method, stage, seed, task) or where and how a run is kept, not its recipe.
+_NOT_RECIPE = ("out", "data", "seed", "eval", "progress", "device", "num_workers", "checkpoint_every_steps",
+               "log_every_steps", "cache_dir", "preset", "precision", "policy.encoder.stage",
+               "policy.encoder.pooling.method")
 
 
 @dataclass(frozen=True)
@@ -81,6 +96,112 @@ def grid(tasks: list[str], robot: str, methods: list[tuple[str, str]], seeds: li
     return [Cell(t, robot, m, s, seed) for t in tasks for (m, s) in methods for seed in seeds]
 
 
+def data_files(items: list[str]) -> dict[str, str]:
+    """``--data TASK=FILE`` entries by task, the task lowercased as ``--tasks`` are."""
+    out: dict[str, str] = {}
+    for kv in items:
+        task, sep, path = kv.partition("=")
+        if not sep or not task.strip() or not path:
+            raise ValueError(f"--data: {kv!r} is not TASK=FILE")
+        out[task.strip().lower()] = path
+    return out
+
+
+def discover_cells(out: Path) -> list[Cell]:
+    """The runs under a suite directory, read from their own configs (a directory whose
+    config does not name it, a copy say, is left out)."""
+    cells = []
+    for cfg_file in sorted(out.glob("*/*/config.json")):
+        run = cfg_file.parent
+        try:
+            c = json.loads(cfg_file.read_text())
+            enc = c["policy"]["encoder"]
+            cell = Cell(str(c["eval"]["task"]), str(c["eval"]["robot"]), str(enc["pooling"]["method"]),
+                        str(enc["stage"]), int(c["seed"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if cell.group == run.parent.name and cell.name == run.name:
+            cells.append(cell)
+    return cells
+
+
+# The exit code of a step that stopped because the suite was asked to stop (its own
+# signal handler saved what it had): the suite stops too, instead of going on to the next cell.
+STOPPED = -1
+
+
+def run_step(cmd: list[str], log: Any) -> int:
+    """Run one step in its own process group, so that a Ctrl-C at the terminal reaches the
+    suite alone; the suite passes each SIGINT/SIGTERM/SIGHUP on once and waits for the step
+    to stop (a trainer finishes its step, or an evaluation in progress, and saves; a second
+    Ctrl-C makes it stop at once). Returns the exit code, or ``STOPPED``.
+
+    A process group, not a session: with the kernel's autogroup scheduling a new session is
+    a new scheduling group, where ``nice`` no longer yields to the user's other work and a
+    step's threads, given one core's share, ran four times slower here."""
+    group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
+    child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, **group)
+    received: list[int] = []
+
+    def forward(signum: int, _frame: Any) -> None:
+        received.append(signum)
+        try:
+            child.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
+        except ProcessLookupError:
+            pass
+
+    # a signal the suite was started to ignore (SIGHUP under nohup) stays ignored
+    watched = [sig for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP) if signal.getsignal(sig) != signal.SIG_IGN]
+    previous = {sig: signal.signal(sig, forward) for sig in watched}
+    try:
+        rc = child.wait()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return STOPPED if received else rc
+
+
+def _checkpoint_meta(directory: Path) -> dict | None:
+    """A checkpoint's metadata, or None where there is no whole one (found through an
+    interrupted save's aside copy too)."""
+    try:
+        return read_meta(directory)
+    except (CheckpointError, OSError, ValueError):
+        return None
+
+
+def _normalised(train_config: dict) -> dict:
+    """A stored training config read through today's model: a setting added since counts
+    as its default, so configs of different versions compare by what they mean."""
+    try:
+        return TrainConfig.model_validate(train_config).model_dump(mode="json")
+    except Exception:  # noqa: BLE001 - one this version cannot read: compare it as it is
+        return dict(train_config)
+
+
+def _leaf(tree: dict, dotted: str) -> Any:
+    for part in dotted.split("."):
+        if not isinstance(tree, dict) or part not in tree:
+            return None
+        tree = tree[part]
+    return tree
+
+
+def recipe(train_config: dict, dataset_sha256: str | None) -> dict:
+    """What must be the same for every cell of one task's comparison: the training config
+    without what names the cell or where it is kept, and the data's hash."""
+    r = _normalised(train_config)
+    for dotted in _NOT_RECIPE:
+        *parents, last = dotted.split(".")
+        node = r
+        for part in parents:
+            node = node.get(part, {}) if isinstance(node, dict) else {}
+        if isinstance(node, dict):
+            node.pop(last, None)
+    r["dataset_sha256"] = dataset_sha256
+    return r
+
+
 def auto_device() -> str:
     try:
         import torch
@@ -100,7 +221,7 @@ class Suite:
 
     # -------------------------------------------------------------------- paths
     def data_path(self, cell: Cell) -> Path:
-        given = dict(kv.split("=", 1) for kv in self.a.data)
+        given = data_files(self.a.data)
         if cell.task in given:
             return Path(given[cell.task])
         return self.out / "data" / f"{cell.group}.hdf5"
@@ -108,8 +229,17 @@ class Suite:
     def run_dir(self, cell: Cell) -> Path:
         return self.out / cell.group / cell.name
 
+    def reported(self, cells: list[Cell]) -> list[Cell]:
+        """This command's cells and every other run under ``--out`` evaluated the same way
+        (same seeds, episodes and noise), so that a second grid into the same directory
+        (the Lift sweep after Stack) adds to the table instead of replacing it."""
+        others = [c for c in discover_cells(self.out)
+                  if c not in cells and (self.eval_dir(c) / "summary.json").is_file()]
+        return [*cells, *others]
+
     def eval_dir(self, cell: Cell) -> Path:
-        return self.run_dir(cell) / f"eval_{self.a.eval_seed_start}x{self.a.episodes}"
+        noise = "" if self.a.noise_stream is None else f"_noise{self.a.noise_stream}"
+        return self.run_dir(cell) / f"eval_{self.a.eval_seed_start}x{self.a.episodes}{noise}"
 
     # -------------------------------------------------------------------- steps
     def _call(self, what: str, cmd: list[str], log: Path) -> bool:
@@ -119,8 +249,10 @@ class Suite:
         with open(log, "a") as f:
             f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
             f.flush()
-            rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+            rc = run_step(cmd, f)
         dt = time.monotonic() - t0
+        if rc == STOPPED:
+            raise KeyboardInterrupt  # the step stopped as asked and saved what it had
         if rc != 0:
             self.failures.append(f"{what}: exit {rc} (log {log})")
             print(f"focuspool-suite: {what} FAILED (exit {rc}) after {dt / 60:.1f} min; see {log}", flush=True)
@@ -153,41 +285,86 @@ class Suite:
                "--seed", str(cell.seed), "--device", self.device, "--precision", self.a.precision,
                "--set", f"eval.task={cell.task}",
                "--set", f"eval.robot={cell.robot}", *[x for kv in self.a.set for x in ("--set", kv)]]
-        if (run / "latest" / "meta.json").is_file():
+        if _checkpoint_meta(run / "latest") is not None:
             cmd.append("--resume")
         elif run.exists():
             cmd.append("--overwrite")  # a run that died before its first checkpoint holds nothing to keep
         if not self._call(f"train {cell.group}/{cell.name} ({self.preset} preset, {self.device})", cmd,
                           run.parent / f"{cell.name}.train.log"):
             return False
-        meta = json.loads((run / "latest" / "meta.json").read_text())
+        meta = read_meta(run / "latest")
         tmp = done.with_suffix(".partial")
         tmp.write_text(json.dumps({"step": meta.get("step"), "finished": time.time()}))
         tmp.replace(done)
         return True
 
+    def check_recipe(self, cell: Cell) -> None:
+        """A finished run is kept as it is; say so when it was trained otherwise than this
+        command asks (another preset, precision or ``--set`` value, or other data)."""
+        meta = _checkpoint_meta(self.run_dir(cell) / "latest")
+        if meta is None:
+            return
+        stored = _normalised(meta.get("train_config", {}))
+        asked: list[tuple[str, Any, Any]] = [("preset", stored.get("preset"), self.preset)]
+        if self.a.precision != "auto" or stored.get("precision", "auto") != "auto":
+            asked.append(("precision", stored.get("precision", "auto"), self.a.precision))
+        for kv in self.a.set:
+            key = kv.split("=", 1)[0].strip()
+            asked.append((key, _leaf(stored, key), _leaf(parse_override(kv), key)))
+        differ = [f"{k} {old!r} (asked: {new!r})" for k, old, new in asked if old != new]
+        data = self.data_path(cell)
+        if data.is_file() and meta.get("dataset_sha256") not in (None, sha256_file(data)):
+            differ.append(f"data: not {data} as it is now (sha256 differs)")
+        if differ:
+            print(f"focuspool-suite: warning: {cell.group}/{cell.name} was trained with {'; '.join(differ)}; it is "
+                  "kept as it is (delete its directory to train it again)", file=sys.stderr, flush=True)
+
     def ensure_evaluated(self, cell: Cell) -> bool:
         out = self.eval_dir(cell)
         if (out / "summary.json").is_file():
             return True
+        clash = self.selection_overlap(cell)
+        if clash:
+            self.failures.append(f"evaluate {cell.group}/{cell.name}: {clash}")
+            print(f"focuspool-suite: evaluate {cell.group}/{cell.name} refused: {clash}", file=sys.stderr, flush=True)
+            return False
         cmd = [*self._cli("training.evaluate"), "--ckpt", str(self.run_dir(cell) / "best"), "--task", cell.task,
                "--robot", cell.robot, "--episodes", str(self.a.episodes), "--workers", str(self.a.workers),
                "--seed-start", str(self.a.eval_seed_start), "--out", str(out), "--no-progress"]
+        if self.a.noise_stream is not None:
+            cmd += ["--noise-stream", str(self.a.noise_stream)]
         return self._call(f"evaluate {cell.group}/{cell.name} on seeds {self.a.eval_seed_start}+{self.a.episodes}",
                           cmd, self.run_dir(cell).parent / f"{cell.name}.eval.log")
+
+    def selection_overlap(self, cell: Cell) -> str | None:
+        """Held-out seeds that the run's own in-training evaluation (which picks ``best``)
+        also used would make the held-out figure a selected one."""
+        meta = _checkpoint_meta(self.run_dir(cell) / "latest")
+        ev = _normalised((meta or {}).get("train_config", {})).get("eval", {})
+        if not ev or not ev.get("every_epochs"):
+            return None
+        lo, hi = int(ev["seed_start"]), int(ev["seed_start"]) + int(ev["episodes"])
+        a, b = self.a.eval_seed_start, self.a.eval_seed_start + self.a.episodes
+        if lo < b and a < hi:
+            return (f"the held-out seeds {a}..{b - 1} overlap the seeds {lo}..{hi - 1} that picked its `best`; "
+                    "choose another --eval-seed-start")
+        return None
 
     # -------------------------------------------------------------------- main
     def run(self, cells: list[Cell]) -> int:
         self.out.mkdir(parents=True, exist_ok=True)
+        noise = "unseeded" if self.a.noise_stream is None else f"noise stream {self.a.noise_stream}"
         print(f"focuspool-suite: {len(cells)} runs, preset {self.preset}, device {self.device}, "
-              f"evaluation on seeds {self.a.eval_seed_start}..{self.a.eval_seed_start + self.a.episodes - 1}",
-              flush=True)
+              f"evaluation on seeds {self.a.eval_seed_start}..{self.a.eval_seed_start + self.a.episodes - 1} "
+              f"({noise})", flush=True)
         for i, cell in enumerate(cells, 1):
             print(f"focuspool-suite: [{i}/{len(cells)}] {cell.group}/{cell.name}", flush=True)
+            if (self.run_dir(cell) / "train.done.json").is_file():
+                self.check_recipe(cell)
             if self.ensure_data(cell) and self.ensure_trained(cell):
                 self.ensure_evaluated(cell)
-            write_results(self.out, cells, self.eval_dir)
-        write_results(self.out, cells, self.eval_dir, plot=True)
+            write_results(self.out, self.reported(cells), self.eval_dir)
+        write_results(self.out, self.reported(cells), self.eval_dir, plot=True)
         for f in self.failures:
             print(f"focuspool-suite: failed: {f}", file=sys.stderr)
         print(f"focuspool-suite: results in {self.out / 'results.md'}", flush=True)
@@ -198,26 +375,53 @@ class Suite:
 
 
 def collect_rows(cells: list[Cell], eval_dir) -> list[dict]:
-    rows = []
+    """One row per cell: its evaluation if one of its current ``best`` exists, its training
+    arithmetic, and, where its recipe differs from the first run of its task, how."""
+    rows, recipes = [], {}
+    first: dict[str, tuple[str, dict]] = {}
     for c in cells:
         f = eval_dir(c) / "summary.json"
+        run = f.parent.parent
+        name = f"{c.task}/{c.name}"
         row = {"task": c.task, "robot": c.robot, "method": c.method, "stage": c.stage, "seed": c.seed}
-        meta = f.parent.parent / "latest" / "meta.json"
-        if meta.is_file():
-            tc = json.loads(meta.read_text()).get("train_config", {})
+        meta = _checkpoint_meta(run / "latest")
+        if meta is not None:
+            tc = meta.get("train_config", {})
             device_type = str(tc.get("device", "cpu")).split(":")[0]
             row["arithmetic"] = arithmetic(tc.get("precision", "auto"), device_type)
+            row["preset"] = tc.get("preset")
+            recipes[name] = recipe(tc, meta.get("dataset_sha256"))
+            first.setdefault(c.task, (name, recipes[name]))
         if f.is_file():
             s = json.loads(f.read_text())
-            row.update(episodes=int(s["episodes"]), successes=int(s["successes"]),
-                       mean_steps_success=s.get("mean_steps_success"))
+            best = _checkpoint_meta(run / "best")
+            if best is not None and s.get("step") is not None and best.get("step") != s["step"]:
+                # trained on after it was evaluated: the figure is not of the checkpoint there now
+                row["stale_evaluation"] = f"of step {s['step']}; best is now step {best.get('step')}"
+            else:
+                row.update(episodes=int(s["episodes"]), successes=int(s["successes"]),
+                           mean_steps_success=s.get("mean_steps_success"), step=s.get("step"))
+        if name in recipes and first[c.task][0] != name:
+            differs = dotted_differences(first[c.task][1], recipes[name])
+            if differs:
+                row["recipe_differs_from"] = {"run": first[c.task][0], "settings": differs}
         rows.append(row)
     return rows
 
 
+def _is_headline_baseline(cell: dict) -> bool:
+    return cell["method"] != PROPOSED and (cell["stage"] == BASELINE_STAGE or cell["method"] in ANY_STAGE_BASELINES)
+
+
+def _gain(mine: dict | None, base: dict | None) -> float | None:
+    return mine["rate"] / base["rate"] - 1 if mine and base and base["rate"] > 0 else None
+
+
 def summarise(rows: list[dict]) -> dict:
-    """Per (task, method, stage): successes pooled over seeds with a Wilson interval; per
-    task: FocusPool's best stage against the best baseline, and the relative gain."""
+    """Per (task, method, stage): successes pooled over seeds with a Wilson interval. Per
+    task, the paper's headline (FocusPool-L2 against the best baseline at its own readout:
+    L4, or any stage for the crop baseline) and, separately, each side's best stage, which
+    is picked on the evaluation seeds themselves and so flatters both sides."""
     cells: dict[tuple, dict] = {}
     for r in rows:
         if "episodes" not in r:
@@ -233,21 +437,43 @@ def summarise(rows: list[dict]) -> dict:
         agg["ci95"] = list(wilson_interval(agg["successes"], agg["episodes"]))
     tasks = {}
     for task in sorted({k[0] for k in cells}):
-        mine = [v for k, v in cells.items() if k[0] == task and k[1] == PROPOSED]
-        base = [v for k, v in cells.items() if k[0] == task and k[1] != PROPOSED]
+        here = [v for k, v in cells.items() if k[0] == task]
+        mine = [v for v in here if v["method"] == PROPOSED]
+        base = [v for v in here if v["method"] != PROPOSED]
+        headline_base = [v for v in base if _is_headline_baseline(v)]
         entry: dict = {}
+        fp = next((v for v in mine if v["stage"] == HEADLINE_STAGE), None)
+        bb = max(headline_base, key=lambda v: v["rate"]) if headline_base else None
+        if fp:
+            entry["focuspool"] = fp
+        if bb:
+            entry["best_baseline"] = bb
+        if (gain := _gain(fp, bb)) is not None:
+            entry["relative_gain"] = gain
+            if sorted(fp["seeds"]) != sorted(bb["seeds"]):
+                entry["seeds_differ"] = True
         if mine:
-            entry["focuspool"] = max(mine, key=lambda v: v["rate"])
+            entry["focuspool_best_stage"] = max(mine, key=lambda v: v["rate"])
         if base:
-            entry["best_baseline"] = max(base, key=lambda v: v["rate"])
-        if mine and base and entry["best_baseline"]["rate"] > 0:
-            entry["relative_gain"] = entry["focuspool"]["rate"] / entry["best_baseline"]["rate"] - 1
+            entry["baseline_best_stage"] = max(base, key=lambda v: v["rate"])
+        if (gain := _gain(entry.get("focuspool_best_stage"), entry.get("baseline_best_stage"))) is not None:
+            entry["relative_gain_best_stages"] = gain
         tasks[task] = entry
     return {"cells": sorted(cells.values(), key=lambda v: (v["task"], v["method"], v["stage"])), "tasks": tasks}
 
 
 def _pct(v: float) -> str:
     return f"{100 * v:.1f}%"
+
+
+def _cell_s(c: dict | None, with_method: bool = False) -> str:
+    if not c:
+        return "-"
+    return f"{_pct(c['rate'])} ({c['method'] + ' ' if with_method else ''}{c['stage']})"
+
+
+def _gain_s(e: dict, key: str) -> str:
+    return f"{100 * e[key]:+.0f}%" if key in e else "-"
 
 
 def render_markdown(summary: dict, rows: list[dict]) -> str:
@@ -258,13 +484,21 @@ def render_markdown(summary: dict, rows: list[dict]) -> str:
         lines.append(f"| {c['task']} | {c['method']} | {c['stage']} | {len(c['seeds'])} | "
                      f"{c['successes']}/{c['episodes']} = {_pct(c['rate'])} | "
                      f"{_pct(c['ci95'][0])}-{_pct(c['ci95'][1])} |")
-    lines += ["", "| task | FocusPool (best stage) | best baseline | relative gain |", "|---|---|---|---|"]
+    lines += ["", "The paper's comparison: FocusPool-L2 against the best baseline at its own readout (L4; the "
+              "RVT-2-style crop at any stage). The paper reports +36% (52.7% against 38.7%, the mean of six tasks).",
+              "", "| task | FocusPool-L2 | best baseline | relative gain |", "|---|---|---|---|"]
     for task, e in summary["tasks"].items():
-        fp, bb = e.get("focuspool"), e.get("best_baseline")
-        fp_s = f"{_pct(fp['rate'])} ({fp['stage']})" if fp else "-"
-        bb_s = f"{_pct(bb['rate'])} ({bb['method']} {bb['stage']})" if bb else "-"
-        gain = f"{100 * e['relative_gain']:+.0f}%" if "relative_gain" in e else "-"
-        lines.append(f"| {task} | {fp_s} | {bb_s} | {gain} |")
+        note = " (training seeds differ)" if e.get("seeds_differ") else ""
+        lines.append(f"| {task} | {_cell_s(e.get('focuspool'))} | {_cell_s(e.get('best_baseline'), True)} | "
+                     f"{_gain_s(e, 'relative_gain')}{note} |")
+    if any(len({c["stage"] for c in summary["cells"] if c["task"] == t and c["method"] == m}) > 1
+           for t in summary["tasks"] for m in {c["method"] for c in summary["cells"]}):
+        lines += ["", "Each side at its best stage (picked on these same evaluation seeds, so optimistic for "
+                  "both):", "", "| task | FocusPool, best stage | baseline, best stage | relative gain |",
+                  "|---|---|---|---|"]
+        for task, e in summary["tasks"].items():
+            lines.append(f"| {task} | {_cell_s(e.get('focuspool_best_stage'))} | "
+                         f"{_cell_s(e.get('baseline_best_stage'), True)} | {_gain_s(e, 'relative_gain_best_stages')} |")
     arithmetic = sorted({r["arithmetic"] for r in rows if "arithmetic" in r})
     if len(arithmetic) > 1:
         mixed = ", ".join(f"{r['task']}/{r['method']}_{r['stage']}_s{r['seed']}: {r['arithmetic']}"
@@ -272,7 +506,17 @@ def render_markdown(summary: dict, rows: list[dict]) -> str:
         lines += ["", f"**Training arithmetic differs between these runs** ({mixed}): not one comparison."]
     elif arithmetic:
         lines += ["", f"Training arithmetic: {arithmetic[0]} in every run."]
-    pending = sorted(f"{r['task']}/{r['method']}_{r['stage']}_s{r['seed']}" for r in rows if "episodes" not in r)
+    for r in rows:
+        if "recipe_differs_from" in r:
+            d = r["recipe_differs_from"]
+            lines += ["", f"**{r['task']}/{r['method']}_{r['stage']}_s{r['seed']} was trained with another recipe "
+                      f"than {d['run']}**: {'; '.join(d['settings'])}."]
+    stale = [f"{r['task']}/{r['method']}_{r['stage']}_s{r['seed']} ({r['stale_evaluation']})"
+             for r in rows if "stale_evaluation" in r]
+    if stale:
+        lines += ["", f"Evaluations left out, their run trained on since: {', '.join(stale)}."]
+    pending = sorted(f"{r['task']}/{r['method']}_{r['stage']}_s{r['seed']}" for r in rows
+                     if "episodes" not in r and "stale_evaluation" not in r)
     if pending:
         lines += ["", f"Not evaluated yet: {', '.join(pending)}."]
     return "\n".join(lines) + "\n"
@@ -314,6 +558,18 @@ def plot_results(summary: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _noise_stream(text: str) -> int | None:
+    if text.lower() == "none":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a stream number nor 'none'") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative; streams are numbered from 0")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="focuspool-suite",
@@ -339,6 +595,10 @@ def _parser() -> argparse.ArgumentParser:
     add("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra training overrides for every run")
     add("--episodes", type=int, default=50, help="evaluation episodes per run (default 50)")
     add("--eval-seed-start", type=int, default=200000, help="first held-out evaluation seed (default 200000)")
+    add("--noise-stream", type=_noise_stream, default=0, metavar="N|none",
+        help="the evaluation's sampler noise (focuspool-eval --noise-stream): stream N (default 0) gives every "
+             "cell the same initial noise per seed and tick, so a DDIM or flow checkpoint on the same seeds gives "
+             "the same result again (DDPM still draws its per-step noise); none leaves it unseeded")
     add("--workers", type=int, default=2, help="parallel simulator processes for collection and evaluation")
     add("--out", default="runs/suite", help="suite directory (default runs/suite)")
     add("--dry-run", action="store_true", help="print the grid and what is done, run nothing")
@@ -349,9 +609,10 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        for kv in args.data:
-            if "=" not in kv:
-                raise ValueError(f"--data: {kv!r} is not TASK=FILE")
+        unused = sorted(set(data_files(args.data)) - {t.lower() for t in args.tasks})
+        if unused:
+            raise ValueError(f"--data names {', '.join(unused)}, which --tasks does not run "
+                             f"({', '.join(t.lower() for t in args.tasks)})")
         if args.episodes < 1 or args.demos < 1:
             raise ValueError("--episodes and --demos must be at least 1")
         cells = grid([t.lower() for t in args.tasks], args.robot, parse_methods(args.methods, args.stages), args.seeds)

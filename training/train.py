@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import fcntl
 import json
 import math
 import os
@@ -23,7 +24,7 @@ from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig, arithmetic
+from .config import TrainConfig, arithmetic, dotted_differences
 from .data.dataset import DemoDataset, describe_target_report
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
@@ -79,6 +80,11 @@ def _described(arith: str) -> str:
 
 
 _RUN_ARTIFACTS = ("latest", "best", "metrics.jsonl", "config.json", "plots", "evals")
+LOCK_FILE = ".train.lock"
+
+
+class RunDirectoryBusy(OSError):
+    """Another process is training into the same run directory."""
 
 
 def _run_artifacts(out: Path) -> list[Path]:
@@ -98,17 +104,7 @@ def policy_config_differences(saved: dict, current: PolicyConfig) -> list[str]:
         filled = PolicyConfig.model_validate(saved).model_dump(mode="json")
     except Exception as exc:  # a config this version cannot read at all
         return [f"(unreadable: {exc})"]
-    out: list[str] = []
-
-    def walk(a: Any, b: Any, path: str) -> None:
-        if isinstance(a, dict) and isinstance(b, dict):
-            for k in sorted(set(a) | set(b)):
-                walk(a.get(k), b.get(k), f"{path}.{k}" if path else k)
-        elif a != b:
-            out.append(f"{path} ({a!r} vs {b!r})")
-
-    walk(filled, current.model_dump(mode="json"), "")
-    return out
+    return dotted_differences(filled, current.model_dump(mode="json"))
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, resume: bool = False, overwrite: bool = False) -> None:
@@ -129,7 +125,8 @@ class Trainer:
             backend = "nccl" if self.device.type == "cuda" else "gloo"
             torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
         if not resume:
-            self._claim_out_dir(overwrite)
+            with self._run_dir_lock():  # --overwrite must not delete a live run's files
+                self._claim_out_dir(overwrite)
         seed_all(cfg.seed)
 
         pcfg = cfg.policy
@@ -283,8 +280,13 @@ class Trainer:
         if int(meta.get("world_size", 1)) != self.world:
             raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this "
                              f"run has {self.world}")
-        filled = {**TrainConfig().model_dump(mode="json"), **saved}  # a setting added since counts as its default
-        changed = sorted(k for k, v in self.cfg.model_dump(mode="json").items() if filled.get(k) != v and k != "preset")
+        try:  # read through today's model, so a setting added since (at any depth) counts as its default
+            filled = TrainConfig.model_validate(saved).model_dump(mode="json")
+        except Exception:  # noqa: BLE001 - a config this version cannot read: compare what it holds
+            filled = {**TrainConfig().model_dump(mode="json"), **saved}
+        filled.pop("preset", None)
+        changed = dotted_differences(filled, {k: v for k, v in self.cfg.model_dump(mode="json").items()
+                                               if k != "preset"})
         if changed and self.rank == 0:
             print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
         self.policy.load_state_dict(state["model"])
@@ -320,6 +322,44 @@ class Trainer:
     def fit(self, until_step: int | None = None) -> dict[str, Any]:
         """Train to the end of the schedule, or only up to ``until_step`` (the schedule
         stays that of the whole run, so a later ``--resume`` continues the same curve)."""
+        with self._run_dir_lock():
+            return self._fit(until_step)
+
+    @contextlib.contextmanager
+    def _run_dir_lock(self):
+        """One writer per run directory: a second training of the same directory (a suite
+        run again while an orphaned trainer still writes, say) is refused, naming the
+        holder. The lock is the kernel's (flock), so a process that dies releases it."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        verdict: list[str | None] = [None]
+        handle = None
+        if self.rank == 0:
+            handle = open(self.out / LOCK_FILE, "a+")
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "unknown"
+                handle.close()
+                handle = None
+                verdict[0] = (f"{self.out} is being trained by another process (pid {holder}); wait for it to "
+                              "finish or stop it first")
+            else:
+                handle.seek(0)
+                handle.truncate()
+                handle.write(f"{os.getpid()}\n")
+                handle.flush()
+        if self.world > 1:
+            torch.distributed.broadcast_object_list(verdict, src=0)
+        if verdict[0] is not None:
+            raise RunDirectoryBusy(verdict[0])
+        try:
+            yield
+        finally:
+            if handle is not None:
+                handle.close()
+
+    def _fit(self, until_step: int | None) -> dict[str, Any]:
         cfg = self.cfg
         stop_at = self.total_steps if until_step is None else min(until_step, self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -383,6 +423,13 @@ class Trainer:
         report = self.target_report = self.dataset.target_report()
         applies = prior_weight(cfg, 0) > 0
         self.prior_active = applies and self.dataset.has_attention_targets
+        if cfg.policy.encoder.pooling.method == "rvt2_crop" and not self.prior_active:
+            # Its heatmap learns from nothing else: the crops would sit wherever the untrained
+            # heatmap points, and the comparison would be against a broken baseline.
+            why = ("prior.crop_heatmap_weight is 0" if not applies
+                   else "no frame of the training data has an attention target (" +
+                   "; ".join(describe_target_report(report)) + ")")
+            raise ValueError(f"pooling rvt2_crop trains its crop heatmap on the attention targets only, and {why}")
         if not applies:
             state = f"off (not used by {cfg.policy.encoder.pooling.method}" + \
                     (")" if cfg.prior.weight > 0 else "; prior.weight is 0)")
@@ -497,12 +544,17 @@ class Trainer:
     def _end_of_epoch(self, epochs_done: int) -> None:
         if not self._eval_due(epochs_done):
             return
-        # Saved first: a simulator failure during the evaluation must not cost the training.
+        # Saved first, with the evaluation marked pending: a simulator failure during it must
+        # not cost the training, and a process killed during it (no graceful stop) evaluates
+        # on resume instead of skipping this checkpoint for good.
+        self._pending_eval, self._saved_step = epochs_done, -1
         self.save_latest()
         if self.rank == 0:
             self._evaluate(epochs_done)
         if self.world > 1:
             torch.distributed.barrier()
+        self._pending_eval, self._saved_step = -1, -1
+        self.save_latest()  # done: a resume from here must not evaluate it again
 
     def _evaluate(self, epochs_done: int) -> None:
         from .evaluate import evaluate_policy
