@@ -212,6 +212,13 @@ class RobotCentricPool(nn.Module):
 
     @torch.no_grad()
     def _enqueue(self, keys: torch.Tensor) -> None:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # Every rank enqueues every rank's positives (MoCo gathers its keys alike): the
+            # queues stay equal, so DDP's broadcast of rank 0's buffers before each forward
+            # loses no rank's keys.
+            gathered = [torch.empty_like(keys) for _ in range(torch.distributed.get_world_size())]
+            torch.distributed.all_gather(gathered, keys.contiguous())
+            keys = torch.cat(gathered)
         n, size = keys.shape[0], self.queue.shape[0]
         idx = (self.queue_ptr + torch.arange(n, device=keys.device)) % size
         self.queue[idx] = keys.to(self.queue.dtype)

@@ -75,7 +75,8 @@ def test_a_step_stops_on_the_suites_signal_passed_on_once_and_is_waited_for(tmp_
              "got = []\n"
              "signal.signal(signal.SIGINT, lambda *a: got.append(1))\n"
              "print('ready', flush=True)\n"
-             "while not got: time.sleep(0.01)\n"
+             "deadline = time.monotonic() + 30\n"
+             "while not got and time.monotonic() < deadline: time.sleep(0.01)\n"
              "time.sleep(0.5)\n"  # finishing its step and saving
              f"open({str(tmp_path / 'saved')!r}, 'w').write(str(len(got)))\n"
              "sys.exit(130)\n")
@@ -86,13 +87,18 @@ def test_a_step_stops_on_the_suites_signal_passed_on_once_and_is_waited_for(tmp_
             time.sleep(0.01)
         os.kill(os.getpid(), signal.SIGINT)  # a Ctrl-C that reaches the suite alone
 
-    threading.Thread(target=interrupt_when_ready, daemon=True).start()
-    with open(log, "w") as f:
-        assert suite.run_step([sys.executable, "-c", child], f) == suite.STOPPED
-    assert (tmp_path / "saved").read_text() == "1"  # waited for, and signalled exactly once
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the suite's own handling is back
-    with open(log, "a") as f:
-        assert suite.run_step([sys.executable, "-c", "raise SystemExit(3)"], f) == 3
+    # as at a terminal (a shell's background job starts with SIGINT ignored, which the suite keeps)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt_when_ready, daemon=True).start()
+        with open(log, "w") as f:
+            assert suite.run_step([sys.executable, "-c", child], f) == suite.STOPPED
+        assert (tmp_path / "saved").read_text() == "1"  # waited for, and signalled exactly once
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the suite's own handling is back
+        with open(log, "a") as f:
+            assert suite.run_step([sys.executable, "-c", "raise SystemExit(3)"], f) == 3
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _fake_run(out, method, stage, *, step=100, best_step=100, successes=10, **overrides):

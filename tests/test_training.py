@@ -152,13 +152,20 @@ def test_ddp_two_gloo_processes_run_two_steps(demo_file, tmp_path):
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_port()),
         "-m", "training.train", "--preset", "smoke", "--data", str(demo_file), "--out", str(out),
-        "--set", "max_steps=2", "--batch-size", "4",
+        "--set", "max_steps=2", "--batch-size", "4", "--pooling", "rcp",
     ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     steps = [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines() if '"loss"' in x]
     assert steps == [1, 2]
     assert read_meta(out / "latest")["step"] == 2
+    # RcP's negative queue holds both ranks' positives: per camera, 2 steps x 4 windows x 2 observation
+    # frames x 2 ranks (rank 0's alone, as DDP's buffer broadcast left it before, would be 16)
+    from training.checkpoint import load_train_state
+
+    model = load_train_state(out / "latest")["model"]
+    pointers = {k: int(v) for k, v in model.items() if k.endswith("queue_ptr")}
+    assert pointers and set(pointers.values()) == {32}, pointers
 
 
 def test_cli_reports_bad_config_naming_the_field(demo_file, tmp_path):
