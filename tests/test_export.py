@@ -48,6 +48,23 @@ def make_policy(pooling: str, stage: str, head: str) -> FocusPoolPolicy:
     return policy.eval()
 
 
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """``exported(pooling, stage, head)``: make_policy's bundle, exported once per module (an
+    export takes 20-30 s; the tests only read the bundle)."""
+    made: dict[tuple[str, str, str], tuple[FocusPoolPolicy, Path]] = {}
+
+    def get(pooling: str, stage: str, head: str) -> tuple[FocusPoolPolicy, Path]:
+        key = (pooling, stage, head)
+        if key not in made:
+            policy = make_policy(*key)
+            out = tmp_path_factory.mktemp("bundles") / "-".join(key)
+            made[key] = (policy, export_bundle(policy, out, name="parity", trained=False))
+        return made[key]
+
+    return get
+
+
 def frames(n=2, seed=0):
     rng = np.random.default_rng(seed)
     out = []
@@ -76,9 +93,8 @@ def torch_obs(seq):
     [("focuspool", "l2", "diffusion"), ("focuspool", "l1", "flow"), ("spatial_softmax", "l4", "diffusion"),
      ("rvt2_crop", "l2", "diffusion")],
 )
-def test_runtime_matches_torch_predict_action(tmp_path, pooling, stage, head):
-    policy = make_policy(pooling, stage, head)
-    bundle = export_bundle(policy, tmp_path / "bundle", name="parity", trained=False)
+def test_runtime_matches_torch_predict_action(exported, pooling, stage, head):
+    policy, bundle = exported(pooling, stage, head)
     manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["model"]["pooling"] == pooling and manifest["model"]["stage"] == stage
     assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 4,
@@ -179,16 +195,15 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 2  # wrong data
 
 
-def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path):
+def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path, exported):
     from training.data.synthetic import write_synthetic_file
     from training.quantize import calibration_feeds
 
     data = tmp_path / "syn.hdf5"
     write_synthetic_file(str(data), n_demos=4, length=30)
-    policy = make_policy("focuspool", "l2", "diffusion")
+    policy, fp32 = exported("focuspool", "l2", "diffusion")
     feeds = calibration_feeds(data, policy.cfg.encoder.cameras, tuple(policy.cfg.encoder.image_hw), frames=24)
     assert len(feeds) == 24 and feeds[0]["image_agentview"].shape == (1, 3, 76, 76)
-    fp32 = export_bundle(policy, tmp_path / "fp32", name="fp32", trained=False)
     q8 = export_bundle(policy, tmp_path / "q8", name="q8", trained=False, int8_calibration=feeds)
     m = json.loads((q8 / "manifest.json").read_text())
     assert m["precision"]["encoder"] == "int8" and m["precision"]["sampler"] == "float32"

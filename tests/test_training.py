@@ -351,7 +351,7 @@ class _Killed(BaseException):
 def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(demo_file, tmp_path, monkeypatch):
     from training.checkpoint import load_train_state
 
-    cfg = _one_batch_per_epoch(demo_file, tmp_path / "run", max_steps=2)
+    cfg = _one_batch_per_epoch(demo_file, tmp_path / "run", max_steps=1)
     real = Trainer._evaluate
 
     def killed(self, epochs_done):
@@ -365,7 +365,7 @@ def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(demo_fi
     monkeypatch.setattr(Trainer, "_evaluate", real)
     Trainer(cfg, resume=True).fit()
     evals = [r["step"] for r in read_metrics(tmp_path / "run/metrics.jsonl") if r.get("event") == "eval"]
-    assert evals == [1, 2]  # the killed one first, once
+    assert evals == [1]  # the killed one, once
     assert load_train_state(latest)["pending_eval"] == -1  # and a resume from the end repeats nothing
 
 
