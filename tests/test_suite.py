@@ -28,20 +28,27 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
         {"task": "stack", "method": "avgpool", "stage": "l4", "seed": 0, "episodes": 50, "successes": 20},
         {"task": "stack", "method": "spatial_softmax", "stage": "l4", "seed": 0, "episodes": 50, "successes": 36 - 6},
         {"task": "stack", "method": "afa", "stage": "l4", "seed": 0},  # not evaluated yet
+        # another robot is another comparison, not more seeds of this one
+        {"task": "stack", "robot": "XArm7", "method": "focuspool", "stage": "l2", "seed": 0, "episodes": 50,
+         "successes": 5},
     ]
+    for r in rows:
+        r.setdefault("robot", "Panda")
     s = suite.summarise(rows)
-    fp = next(c for c in s["cells"] if c["method"] == "focuspool")
+    fp = next(c for c in s["cells"] if c["method"] == "focuspool" and c["robot"] == "Panda")
     assert (fp["successes"], fp["episodes"], fp["seeds"]) == (54, 100, [0, 1])
     assert fp["ci95"] == list(wilson_interval(54, 100))
-    t = s["tasks"]["stack"]
+    assert set(s["tasks"]) == {"stack/Panda", "stack/XArm7"}
+    t = s["tasks"]["stack/Panda"]
     assert t["best_baseline"]["method"] == "spatial_softmax"
     assert t["relative_gain"] == pytest.approx(0.54 / 0.60 - 1)
     assert t["seeds_differ"]  # FocusPool-L2 pooled two training seeds, the baseline one
     text = suite.render_markdown(s, rows)
-    assert "| stack | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% (training seeds differ) |" in text
+    assert "| stack/Panda | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% (training seeds differ) |" in text
+    assert "| stack | XArm7 | focuspool | l2 | 1 | 5/50 = 10.0% |" in text
     assert "best stage" not in text  # one stage per method: nothing was picked
     assert "Not evaluated yet: stack/afa_l4_s0." in text and "arithmetic" not in text
-    for r, a in zip(rows, ["float32", "float32", "bfloat16", "float32", "float32"], strict=True):
+    for r, a in zip(rows, ["float32", "float32", "bfloat16", "float32", "float32", "float32"], strict=True):
         r["arithmetic"] = a
     assert "**Training arithmetic differs between these runs** (" in suite.render_markdown(s, rows)
     rows[2]["arithmetic"] = "float32"
@@ -50,19 +57,20 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
 
 def test_the_headline_is_focuspool_l2_against_the_l4_baselines_and_best_stages_are_reported_apart():
     def row(method, stage, successes):
-        return {"task": "lift", "method": method, "stage": stage, "seed": 0, "episodes": 50, "successes": successes}
+        return {"task": "lift", "robot": "Panda", "method": method, "stage": stage, "seed": 0, "episodes": 50,
+                "successes": successes}
 
     rows = [row("focuspool", "l1", 45), row("focuspool", "l2", 40), row("avgpool", "l2", 35),
             row("avgpool", "l4", 20), row("rvt2_crop", "l2", 25)]
-    t = suite.summarise(rows)["tasks"]["lift"]
+    t = suite.summarise(rows)["tasks"]["lift/Panda"]
     # L2 is the paper's FocusPool; AvgPool read out at L2 is not its headline readout, the crop at L2 is
     assert (t["focuspool"]["stage"], t["best_baseline"]["method"]) == ("l2", "rvt2_crop")
     assert t["relative_gain"] == pytest.approx(40 / 25 - 1) and "seeds_differ" not in t
     assert t["focuspool_best_stage"]["stage"] == "l1" and t["baseline_best_stage"]["stage"] == "l2"
     assert t["relative_gain_best_stages"] == pytest.approx(45 / 35 - 1)
     text = suite.render_markdown(suite.summarise(rows), rows)
-    assert "| lift | 80.0% (l2) | 50.0% (rvt2_crop l2) | +60% |" in text
-    assert "| lift | 90.0% (l1) | 70.0% (avgpool l2) | +29% |" in text
+    assert "| lift/Panda | 80.0% (l2) | 50.0% (rvt2_crop l2) | +60% |" in text
+    assert "| lift/Panda | 90.0% (l1) | 70.0% (avgpool l2) | +29% |" in text
 
 
 def test_a_step_stops_on_the_suites_signal_passed_on_once_and_is_waited_for(tmp_path):
@@ -101,6 +109,33 @@ def test_a_step_stops_on_the_suites_signal_passed_on_once_and_is_waited_for(tmp_
         signal.signal(signal.SIGINT, before)
 
 
+def test_a_step_whose_suite_is_killed_outright_gets_a_sigterm(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    step = ("import signal, sys, time\n"
+            f"signal.signal(signal.SIGTERM, lambda *a: (open({str(tmp_path / 'term')!r}, 'w').write('1'), "
+            "sys.exit(130)))\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(30)\n")
+    runner = ("import sys\nfrom training import suite\n"
+              f"suite.run_step([sys.executable, '-c', {step!r}], open({str(tmp_path / 'log')!r}, 'w'))\n")
+    parent = subprocess.Popen([sys.executable, "-c", runner], cwd=suite.Path(suite.__file__).parents[1])
+    try:
+        deadline = time.monotonic() + 60
+        while "ready" not in ((tmp_path / "log").read_text() if (tmp_path / "log").exists() else ""):
+            assert time.monotonic() < deadline and parent.poll() is None
+            time.sleep(0.05)
+        parent.send_signal(signal.SIGKILL)  # no handler runs: the kernel tells the step
+        parent.wait()
+        while not (tmp_path / "term").exists():
+            assert time.monotonic() < deadline, "the step outlived its suite without a signal"
+            time.sleep(0.05)
+    finally:
+        parent.kill()
+
+
 def _fake_run(out, method, stage, *, step=100, best_step=100, successes=10, **overrides):
     """A run directory as focuspool-train and focuspool-eval leave it, without training."""
     from training.config import build_config, parse_override
@@ -132,14 +167,24 @@ def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_
     reported = st.reported(cells)
     assert [c.name for c in reported] == ["focuspool_l2_s0", "avgpool_l4_s0", "spatial_softmax_l4_s0"]
     summary = suite.write_results(out, reported, st.eval_dir)
-    assert summary["tasks"]["lift"]["best_baseline"]["method"] == "avgpool"  # the stale one is left out
+    assert summary["tasks"]["lift/Panda"]["best_baseline"]["method"] == "avgpool"  # the stale one is left out
     text = (out / "results.md").read_text()
-    assert "| lift | 80.0% (l2) | 40.0% (avgpool l4) | +100% |" in text
+    assert "| lift/Panda | 80.0% (l2) | 40.0% (avgpool l4) | +100% |" in text
     assert "**lift/avgpool_l4_s0 was trained with another recipe than lift/focuspool_l2_s0**: optim.lr (" in text
     assert "Evaluations left out, their run trained on since: lift/spatial_softmax_l4_s0 (of step 100" in text
     # another noise stream is another evaluation: those runs are not reported under it
     other = suite.Suite(suite._parser().parse_args(["--out", str(out), "--noise-stream", "none"]))
     assert other.reported(cells) == cells
+    # one directory is one run, however the grid spelled its robot
+    assert len(st.reported(suite.grid(["lift"], "panda", [("focuspool", "l2")], [0]))) == 3
+
+    # the stale evaluation is set aside and measured again, of the `best` there now
+    called = []
+    st._call = lambda what, cmd, log: called.append(cmd) or True
+    cell = next(c for c in reported if c.method == "spatial_softmax")
+    assert st.ensure_evaluated(cell) and called and called[0][called[0].index("--ckpt") + 1].endswith("/best")
+    aside = [p.name for p in st.run_dir(cell).iterdir() if p.name.startswith("eval_200000x50_noise0.of-step-100.")]
+    assert aside and not st.eval_dir(cell).exists()
 
 
 def test_a_finished_run_trained_otherwise_than_asked_is_kept_and_named(tmp_path, capsys):
@@ -148,6 +193,8 @@ def test_a_finished_run_trained_otherwise_than_asked_is_kept_and_named(tmp_path,
     cell = suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])[0]
     suite.Suite(suite._parser().parse_args(["--out", str(out), "--preset", "cpu"])).check_recipe(cell)
     assert "warning" not in capsys.readouterr().err
+    suite.Suite(suite._parser().parse_args(["--out", str(out), "--set", "optim.lr=1e-3"])).check_recipe(cell)
+    assert "warning" not in capsys.readouterr().err  # YAML's "1e-3" is the config's 0.001
     asked = ["--out", str(out), "--preset", "smoke", "--set", "optim.lr=0.002", "ema.enabled=true"]
     suite.Suite(suite._parser().parse_args(asked)).check_recipe(cell)
     err = capsys.readouterr().err
@@ -160,9 +207,14 @@ def test_held_out_seeds_that_picked_best_are_refused(tmp_path):
     _fake_run(out, "focuspool", "l2", **{"eval.seed_start": 200040, "eval.every_epochs": 10})
     st = suite.Suite(suite._parser().parse_args(["--out", str(out)]))
     cell = suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])[0]
-    assert "overlap the seeds 200040..200049 that picked its `best`" in st.selection_overlap(cell)
+    assert "overlap the seeds 200040..200049 that pick `best` in training" in st.selection_overlap(cell)
     st.a.eval_seed_start = 300000
     assert st.selection_overlap(cell) is None
+    # known before any training: refused at the start
+    planned = suite.Suite(suite._parser().parse_args(["--out", str(out), "--set", "eval.seed_start=200045"]))
+    with pytest.raises(ValueError, match="--set: the held-out seeds 200000..200049 overlap the seeds 200045"):
+        planned.check_plan()
+    suite.Suite(suite._parser().parse_args(["--out", str(out)])).check_plan()  # the defaults are apart
 
 
 def test_bad_arguments_exit_2_naming_them(capsys):

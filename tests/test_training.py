@@ -350,6 +350,7 @@ class _Killed(BaseException):
 
 def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(demo_file, tmp_path, monkeypatch):
     from training.checkpoint import load_train_state
+    from training.train import PENDING_EVAL_FILE
 
     cfg = _one_batch_per_epoch(demo_file, tmp_path / "run", max_steps=1)
     real = Trainer._evaluate
@@ -360,38 +361,43 @@ def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(demo_fi
     monkeypatch.setattr(Trainer, "_evaluate", killed)
     with pytest.raises(_Killed):
         Trainer(cfg).fit()
-    latest = tmp_path / "run" / "latest"
-    assert read_meta(latest)["step"] == 1 and load_train_state(latest)["pending_eval"] == 1
+    latest, marker = tmp_path / "run" / "latest", tmp_path / "run" / PENDING_EVAL_FILE
+    assert read_meta(latest)["step"] == 1 and load_train_state(latest)["pending_eval"] == -1
+    assert json.loads(marker.read_text()) == {"step": 1, "epoch": 1}
     monkeypatch.setattr(Trainer, "_evaluate", real)
     Trainer(cfg, resume=True).fit()
     evals = [r["step"] for r in read_metrics(tmp_path / "run/metrics.jsonl") if r.get("event") == "eval"]
-    assert evals == [1]  # the killed one, once
-    assert load_train_state(latest)["pending_eval"] == -1  # and a resume from the end repeats nothing
+    assert evals == [1] and not marker.exists()  # the killed one, once
+    Trainer(cfg, resume=True).fit()  # and a resume from the end repeats nothing
+    assert [r["step"] for r in read_metrics(tmp_path / "run/metrics.jsonl") if r.get("event") == "eval"] == [1]
 
 
 def test_a_second_training_of_the_same_directory_is_refused_naming_the_holder(demo_file, tmp_path):
     from training.train import LOCK_FILE, RunDirectoryBusy
 
     out = tmp_path / "run"
-    out.mkdir()
+    Trainer(smoke_cfg(demo_file, out, max_steps=1)).fit()
+    resumed = Trainer(smoke_cfg(demo_file, out, max_steps=2), resume=True)  # built before the other holds it
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import fcntl, os, sys, time\n"
-         f"f = open({str(out / LOCK_FILE)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
-         "f.write(f'{os.getpid()}\\n'); f.flush(); print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True)
+        [sys.executable, "-c", "import fcntl, os, sys\n"
+         f"f = open({str(out / LOCK_FILE)!r}, 'a+'); fcntl.lockf(f, fcntl.LOCK_EX)\n"
+         "f.seek(0); f.truncate(); f.write(f'{os.getpid()}\\n'); f.flush(); print('held', flush=True)\n"
+         "sys.stdin.read()"],  # holds it until killed
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(RunDirectoryBusy, match=f"pid {holder.pid}"):
-            Trainer(smoke_cfg(demo_file, out, max_steps=1)).fit()
-        (out / "latest").mkdir()  # --overwrite must not delete what the holder writes
+            resumed.fit()
         with pytest.raises(RunDirectoryBusy):
+            Trainer(smoke_cfg(demo_file, out, max_steps=2), resume=True)
+        with pytest.raises(RunDirectoryBusy):  # --overwrite must not delete what the holder writes
             Trainer(smoke_cfg(demo_file, out, max_steps=1), overwrite=True)
-        assert (out / "latest").is_dir()
+        assert read_meta(out / "latest")["step"] == 1
     finally:
         holder.kill()
         holder.wait()
-    Trainer(smoke_cfg(demo_file, out, max_steps=1), overwrite=True).fit()  # a dead holder holds nothing
-    assert read_meta(out / "latest")["step"] == 1
+    resumed.fit()  # a dead holder holds nothing
+    assert read_meta(out / "latest")["step"] == 2
 
 
 def test_resume_names_changed_settings_at_any_depth_and_not_settings_added_since(demo_file, tmp_path, capsys):

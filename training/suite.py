@@ -38,11 +38,12 @@ from typing import Any
 
 from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
 from clients.hashing import sha256_file
+from clients.lifetime import die_with_parent
 from clients.stats import wilson_interval
 from model.config import PoolingMethod
 
 from .checkpoint import CheckpointError, read_meta
-from .config import TrainConfig, arithmetic, dotted_differences, parse_override
+from .config import TrainConfig, arithmetic, build_config, dotted_differences, merge_overrides, parse_override
 
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
 STAGES = ("l1", "l2", "l3", "l4")
@@ -55,9 +56,9 @@ BASELINE_STAGE = "l4"
 ANY_STAGE_BASELINES = ("rvt2_crop",)
 # Training settings that may differ between the cells of one comparison: they name the
 # cell (method, stage, seed, task) or where and how a run is kept, not its recipe.
-_NOT_RECIPE = ("out", "data", "seed", "eval", "progress", "device", "num_workers", "checkpoint_every_steps",
-               "log_every_steps", "cache_dir", "preset", "precision", "policy.encoder.stage",
-               "policy.encoder.pooling.method")
+_NOT_RECIPE = ("out", "data", "seed", "eval.task", "eval.robot", "eval.workers", "progress", "device", "num_workers",
+               "checkpoint_every_steps", "log_every_steps", "cache_dir", "preset", "precision",
+               "policy.encoder.stage", "policy.encoder.pooling.method")
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,12 @@ def discover_cells(out: Path) -> list[Cell]:
                         str(enc["stage"]), int(c["seed"]))
         except (OSError, ValueError, KeyError, TypeError):
             continue
+        try:
+            from clients.sim.env import canonical_robot
+
+            cell = Cell(cell.task, canonical_robot(cell.robot), cell.method, cell.stage, cell.seed)
+        except ValueError:
+            pass  # a robot this version does not know: kept as its config spells it
         if cell.group == run.parent.name and cell.name == run.name:
             cells.append(cell)
     return cells
@@ -134,31 +141,54 @@ def run_step(cmd: list[str], log: Any) -> int:
     """Run one step in its own process group, so that a Ctrl-C at the terminal reaches the
     suite alone; the suite passes each SIGINT/SIGTERM/SIGHUP on once and waits for the step
     to stop (a trainer finishes its step, or an evaluation in progress, and saves; a second
-    Ctrl-C makes it stop at once). Returns the exit code, or ``STOPPED``.
+    Ctrl-C makes it stop at once). If the suite itself dies (kill -9), the step gets a
+    SIGTERM and stops the same way. Returns the exit code, or ``STOPPED``.
 
     A process group, not a session: with the kernel's autogroup scheduling a new session is
     a new scheduling group, where ``nice`` no longer yields to the user's other work and a
     step's threads, given one core's share, ran four times slower here."""
-    group = {"process_group": 0} if sys.version_info >= (3, 11) else {"preexec_fn": os.setpgrp}
-    child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, **group)
     received: list[int] = []
+    child: subprocess.Popen | None = None
 
     def forward(signum: int, _frame: Any) -> None:
         received.append(signum)
-        try:
-            child.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
-        except ProcessLookupError:
-            pass
+        if child is not None:
+            try:
+                child.send_signal(signal.SIGTERM if signum == signal.SIGHUP else signum)
+            except ProcessLookupError:
+                pass
 
-    # a signal the suite was started to ignore (SIGHUP under nohup) stays ignored
+    # a signal the suite was started to ignore (SIGHUP under nohup, SIGINT in a shell's
+    # background job) stays ignored
     watched = [sig for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP) if signal.getsignal(sig) != signal.SIG_IGN]
     previous = {sig: signal.signal(sig, forward) for sig in watched}
     try:
+        child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                 preexec_fn=_own_group_dying_with_parent)
+        if received:  # a signal that came while it started
+            child.send_signal(signal.SIGTERM if received[-1] == signal.SIGHUP else received[-1])
         rc = child.wait()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return STOPPED if received else rc
+
+
+def _own_group_dying_with_parent() -> None:  # runs in the child, between fork and exec
+    os.setpgrp()
+    die_with_parent(signal.SIGTERM)
+
+
+_HASHES: dict[tuple[str, int, int], str] = {}
+
+
+def _data_sha256(path: Path) -> str:
+    """A demo file's hash, read once per suite run and file state (they run to gigabytes)."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _HASHES:
+        _HASHES[key] = sha256_file(path)
+    return _HASHES[key]
 
 
 def _checkpoint_meta(directory: Path) -> dict | None:
@@ -233,8 +263,9 @@ class Suite:
         """This command's cells and every other run under ``--out`` evaluated the same way
         (same seeds, episodes and noise), so that a second grid into the same directory
         (the Lift sweep after Stack) adds to the table instead of replacing it."""
+        mine = {self.run_dir(c) for c in cells}
         others = [c for c in discover_cells(self.out)
-                  if c not in cells and (self.eval_dir(c) / "summary.json").is_file()]
+                  if self.run_dir(c) not in mine and (self.eval_dir(c) / "summary.json").is_file()]
         return [*cells, *others]
 
     def eval_dir(self, cell: Cell) -> Path:
@@ -310,10 +341,12 @@ class Suite:
             asked.append(("precision", stored.get("precision", "auto"), self.a.precision))
         for kv in self.a.set:
             key = kv.split("=", 1)[0].strip()
-            asked.append((key, _leaf(stored, key), _leaf(parse_override(kv), key)))
+            # as the config reads it (YAML "1e-4" is a string until the model makes it 0.0001)
+            wanted = _leaf(_normalised(merge_overrides(stored, [parse_override(kv)])), key)
+            asked.append((key, _leaf(stored, key), wanted))
         differ = [f"{k} {old!r} (asked: {new!r})" for k, old, new in asked if old != new]
         data = self.data_path(cell)
-        if data.is_file() and meta.get("dataset_sha256") not in (None, sha256_file(data)):
+        if data.is_file() and meta.get("dataset_sha256") not in (None, _data_sha256(data)):
             differ.append(f"data: not {data} as it is now (sha256 differs)")
         if differ:
             print(f"focuspool-suite: warning: {cell.group}/{cell.name} was trained with {'; '.join(differ)}; it is "
@@ -322,7 +355,14 @@ class Suite:
     def ensure_evaluated(self, cell: Cell) -> bool:
         out = self.eval_dir(cell)
         if (out / "summary.json").is_file():
-            return True
+            done = json.loads((out / "summary.json").read_text()).get("step")
+            best = (_checkpoint_meta(self.run_dir(cell) / "best") or {}).get("step")
+            if done is None or best is None or done == best:
+                return True
+            # the run trained on after it was evaluated: keep that figure aside, measure this one
+            out.rename(out.with_name(f"{out.name}.of-step-{done}.{int(time.time())}"))
+            print(f"focuspool-suite: {cell.group}/{cell.name}: its evaluation was of step {done}, `best` is now "
+                  f"step {best}: evaluating again", flush=True)
         clash = self.selection_overlap(cell)
         if clash:
             self.failures.append(f"evaluate {cell.group}/{cell.name}: {clash}")
@@ -340,18 +380,29 @@ class Suite:
         """Held-out seeds that the run's own in-training evaluation (which picks ``best``)
         also used would make the held-out figure a selected one."""
         meta = _checkpoint_meta(self.run_dir(cell) / "latest")
-        ev = _normalised((meta or {}).get("train_config", {})).get("eval", {})
+        return self._overlap(_normalised((meta or {}).get("train_config", {})).get("eval", {}))
+
+    def check_plan(self) -> None:
+        """What can be known before hours of training: the runs this command would train
+        must not pick `best` on the held-out seeds."""
+        cfg = build_config(self.preset, overrides=[parse_override(kv) for kv in self.a.set])
+        clash = self._overlap(cfg.eval.model_dump(mode="json"))
+        if clash:
+            raise ValueError(f"--set: {clash}")
+
+    def _overlap(self, ev: dict) -> str | None:
         if not ev or not ev.get("every_epochs"):
             return None
         lo, hi = int(ev["seed_start"]), int(ev["seed_start"]) + int(ev["episodes"])
         a, b = self.a.eval_seed_start, self.a.eval_seed_start + self.a.episodes
         if lo < b and a < hi:
-            return (f"the held-out seeds {a}..{b - 1} overlap the seeds {lo}..{hi - 1} that picked its `best`; "
-                    "choose another --eval-seed-start")
+            return (f"the held-out seeds {a}..{b - 1} overlap the seeds {lo}..{hi - 1} that pick `best` in "
+                    "training; choose another --eval-seed-start or eval.seed_start")
         return None
 
     # -------------------------------------------------------------------- main
     def run(self, cells: list[Cell]) -> int:
+        self.check_plan()
         self.out.mkdir(parents=True, exist_ok=True)
         noise = "unseeded" if self.a.noise_stream is None else f"noise stream {self.a.noise_stream}"
         print(f"focuspool-suite: {len(cells)} runs, preset {self.preset}, device {self.device}, "
@@ -426,9 +477,9 @@ def summarise(rows: list[dict]) -> dict:
     for r in rows:
         if "episodes" not in r:
             continue
-        key = (r["task"], r["method"], r["stage"])
-        agg = cells.setdefault(key, {"task": r["task"], "method": r["method"], "stage": r["stage"],
-                                     "episodes": 0, "successes": 0, "seeds": []})
+        key = (r["task"], r["robot"], r["method"], r["stage"])
+        agg = cells.setdefault(key, {"task": r["task"], "robot": r["robot"], "method": r["method"],
+                                     "stage": r["stage"], "episodes": 0, "successes": 0, "seeds": []})
         agg["episodes"] += r["episodes"]
         agg["successes"] += r["successes"]
         agg["seeds"].append(r["seed"])
@@ -436,8 +487,8 @@ def summarise(rows: list[dict]) -> dict:
         agg["rate"] = agg["successes"] / agg["episodes"]
         agg["ci95"] = list(wilson_interval(agg["successes"], agg["episodes"]))
     tasks = {}
-    for task in sorted({k[0] for k in cells}):
-        here = [v for k, v in cells.items() if k[0] == task]
+    for task, robot in sorted({k[:2] for k in cells}):
+        here = [v for k, v in cells.items() if k[:2] == (task, robot)]
         mine = [v for v in here if v["method"] == PROPOSED]
         base = [v for v in here if v["method"] != PROPOSED]
         headline_base = [v for v in base if _is_headline_baseline(v)]
@@ -458,8 +509,9 @@ def summarise(rows: list[dict]) -> dict:
             entry["baseline_best_stage"] = max(base, key=lambda v: v["rate"])
         if (gain := _gain(entry.get("focuspool_best_stage"), entry.get("baseline_best_stage"))) is not None:
             entry["relative_gain_best_stages"] = gain
-        tasks[task] = entry
-    return {"cells": sorted(cells.values(), key=lambda v: (v["task"], v["method"], v["stage"])), "tasks": tasks}
+        tasks[f"{task}/{robot}"] = entry
+    return {"cells": sorted(cells.values(), key=lambda v: (v["task"], v["robot"], v["method"], v["stage"])),
+            "tasks": tasks}
 
 
 def _pct(v: float) -> str:
@@ -479,9 +531,9 @@ def _gain_s(e: dict, key: str) -> str:
 def render_markdown(summary: dict, rows: list[dict]) -> str:
     lines = ["# focuspool-suite results", "",
              "Success over the held-out evaluation seeds, pooled over training seeds; 95% Wilson intervals.", "",
-             "| task | method | stage | seeds | success | 95% CI |", "|---|---|---|---|---|---|"]
+             "| task | robot | method | stage | seeds | success | 95% CI |", "|---|---|---|---|---|---|---|"]
     for c in summary["cells"]:
-        lines.append(f"| {c['task']} | {c['method']} | {c['stage']} | {len(c['seeds'])} | "
+        lines.append(f"| {c['task']} | {c['robot']} | {c['method']} | {c['stage']} | {len(c['seeds'])} | "
                      f"{c['successes']}/{c['episodes']} = {_pct(c['rate'])} | "
                      f"{_pct(c['ci95'][0])}-{_pct(c['ci95'][1])} |")
     lines += ["", "The paper's comparison: FocusPool-L2 against the best baseline at its own readout (L4; the "
@@ -491,8 +543,10 @@ def render_markdown(summary: dict, rows: list[dict]) -> str:
         note = " (training seeds differ)" if e.get("seeds_differ") else ""
         lines.append(f"| {task} | {_cell_s(e.get('focuspool'))} | {_cell_s(e.get('best_baseline'), True)} | "
                      f"{_gain_s(e, 'relative_gain')}{note} |")
-    if any(len({c["stage"] for c in summary["cells"] if c["task"] == t and c["method"] == m}) > 1
-           for t in summary["tasks"] for m in {c["method"] for c in summary["cells"]}):
+    stages: dict[tuple, set] = {}
+    for c in summary["cells"]:
+        stages.setdefault((c["task"], c["robot"], c["method"]), set()).add(c["stage"])
+    if any(len(v) > 1 for v in stages.values()):
         lines += ["", "Each side at its best stage (picked on these same evaluation seeds, so optimistic for "
                   "both):", "", "| task | FocusPool, best stage | baseline, best stage | relative gain |",
                   "|---|---|---|---|"]
@@ -615,7 +669,10 @@ def main(argv: list[str] | None = None) -> int:
                              f"({', '.join(t.lower() for t in args.tasks)})")
         if args.episodes < 1 or args.demos < 1:
             raise ValueError("--episodes and --demos must be at least 1")
-        cells = grid([t.lower() for t in args.tasks], args.robot, parse_methods(args.methods, args.stages), args.seeds)
+        from clients.sim.env import canonical_robot  # robosuite: imported only when the suite runs
+
+        cells = grid([t.lower() for t in args.tasks], canonical_robot(args.robot),
+                     parse_methods(args.methods, args.stages), args.seeds)
     except ValueError as exc:
         print(f"focuspool-suite: error: {exc}", file=sys.stderr)
         return 2

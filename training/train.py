@@ -79,8 +79,15 @@ def _described(arith: str) -> str:
     return "bfloat16 autocast" if arith == "bfloat16" else arith
 
 
-_RUN_ARTIFACTS = ("latest", "best", "metrics.jsonl", "config.json", "plots", "evals")
 LOCK_FILE = ".train.lock"
+PENDING_EVAL_FILE = ".pending_eval.json"
+_RUN_ARTIFACTS = ("latest", "best", "metrics.jsonl", "config.json", "plots", "evals", PENDING_EVAL_FILE)
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
 
 
 class RunDirectoryBusy(OSError):
@@ -181,7 +188,8 @@ class Trainer:
         self._pending_eval = -1  # an evaluation a stop skipped, run first on resume
         self.best_success: float | None = None
         if resume:
-            self._resume()
+            with self._run_dir_lock():  # a refused resume must not write into a live run's log
+                self._resume()
 
     def _claim_out_dir(self, overwrite: bool) -> None:
         """A fresh run must not mix its log, checkpoints or evaluations with an earlier run's.
@@ -306,6 +314,14 @@ class Trainer:
             pass
         self.best_success = None if best < 0 else best
         self._pending_eval = int(state.get("pending_eval", -1))
+        marker = self.out / PENDING_EVAL_FILE
+        if self._pending_eval < 0 and marker.is_file():  # killed during the evaluation of this very step
+            try:
+                pending = json.loads(marker.read_text())
+                if int(pending["step"]) == self.step:
+                    self._pending_eval = int(pending["epoch"])
+            except (ValueError, KeyError, TypeError):
+                pass  # written atomically, so this is not ours: ignore it
         rng = state["rng"]
         set_rng_state(rng[self.rank] if isinstance(rng, list) else rng, self.device)
         self._log({"event": "resumed", "step": self.step})
@@ -329,26 +345,37 @@ class Trainer:
     def _run_dir_lock(self):
         """One writer per run directory: a second training of the same directory (a suite
         run again while an orphaned trainer still writes, say) is refused, naming the
-        holder. The lock is the kernel's (flock), so a process that dies releases it."""
-        self.out.mkdir(parents=True, exist_ok=True)
+        holder. The lock is the kernel's, so a process that dies releases it."""
         verdict: list[str | None] = [None]
         handle = None
         if self.rank == 0:
-            handle = open(self.out / LOCK_FILE, "a+")
             try:
-                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                handle.seek(0)
-                holder = handle.read().strip() or "unknown"
-                handle.close()
-                handle = None
-                verdict[0] = (f"{self.out} is being trained by another process (pid {holder}); wait for it to "
-                              "finish or stop it first")
+                self.out.mkdir(parents=True, exist_ok=True)
+                handle = open(self.out / LOCK_FILE, "a+")
+            except OSError as exc:
+                verdict[0] = f"cannot use {self.out}: {exc}"
             else:
-                handle.seek(0)
-                handle.truncate()
-                handle.write(f"{os.getpid()}\n")
-                handle.flush()
+                try:
+                    # POSIX record locks, not flock: forked DataLoader workers do not inherit
+                    # them, so a killed trainer's lock goes with it, not with its last worker
+                    fcntl.lockf(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except (BlockingIOError, PermissionError):  # EAGAIN or EACCES: another holds it
+                    handle.seek(0)
+                    holder = handle.read().strip() or "unknown"
+                    handle.close()
+                    handle = None
+                    verdict[0] = (f"{self.out} is being trained by another process (pid {holder}); wait for it "
+                                  "to finish or stop it first")
+                except OSError as exc:  # a file system without locks (some NFS, Lustre): train unguarded
+                    handle.close()
+                    handle = None
+                    print(f"focuspool-train: warning: {self.out} cannot be locked ({exc}); nothing stops a "
+                          "second training of it", file=sys.stderr)
+                else:
+                    handle.seek(0)
+                    handle.truncate()
+                    handle.write(f"{os.getpid()}\n")
+                    handle.flush()
         if self.world > 1:
             torch.distributed.broadcast_object_list(verdict, src=0)
         if verdict[0] is not None:
@@ -544,17 +571,16 @@ class Trainer:
     def _end_of_epoch(self, epochs_done: int) -> None:
         if not self._eval_due(epochs_done):
             return
-        # Saved first, with the evaluation marked pending: a simulator failure during it must
-        # not cost the training, and a process killed during it (no graceful stop) evaluates
-        # on resume instead of skipping this checkpoint for good.
-        self._pending_eval, self._saved_step = epochs_done, -1
+        # Saved first: a simulator failure during the evaluation must not cost the training.
         self.save_latest()
         if self.rank == 0:
+            # A process killed during the evaluation (no graceful stop, so `latest` cannot say
+            # so) finds this marker on resume and evaluates then, instead of never.
+            _write_json_atomic(self.out / PENDING_EVAL_FILE, {"step": self.step, "epoch": epochs_done})
             self._evaluate(epochs_done)
+            (self.out / PENDING_EVAL_FILE).unlink(missing_ok=True)
         if self.world > 1:
             torch.distributed.barrier()
-        self._pending_eval, self._saved_step = -1, -1
-        self.save_latest()  # done: a resume from here must not evaluate it again
 
     def _evaluate(self, epochs_done: int) -> None:
         from .evaluate import evaluate_policy
