@@ -124,7 +124,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # 27 samples/s with none against 7 with two; in-process loading waits ~2%.
         "num_workers": 0,
         "checkpoint_every_steps": 100,
-        "eval": {"every_epochs": 10, "episodes": 10},
+        # Two simulator processes: training waits during the evaluation anyway, and ten Lift
+        # episodes took 22 s with two against 33 s with one (docs/results.md).
+        "eval": {"every_epochs": 10, "episodes": 10, "workers": 2},
     },
     # Seconds, for tests: tiny UNet, a few steps, no evaluation.
     "smoke": {
