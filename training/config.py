@@ -145,6 +145,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def normalised_train_config(saved: dict[str, Any]) -> dict[str, Any]:
+    """A stored training config read through today's model: a setting added since (at any
+    depth) counts as its default, so configs of different versions compare by what they
+    mean. One this version cannot read is filled at the top level only."""
+    try:
+        return TrainConfig.model_validate(saved).model_dump(mode="json")
+    except Exception:  # noqa: BLE001 - pydantic's errors, or a config that is not a mapping of fields
+        return {**TrainConfig().model_dump(mode="json"), **saved}
+
+
 def dotted_differences(a: Any, b: Any, path: str = "") -> list[str]:
     """``name (a vs b)`` for every leaf in which two nested dicts (two configs) differ."""
     if isinstance(a, dict) and isinstance(b, dict):

@@ -43,7 +43,14 @@ from clients.stats import wilson_interval
 from model.config import PoolingMethod
 
 from .checkpoint import CheckpointError, read_meta
-from .config import TrainConfig, arithmetic, build_config, dotted_differences, merge_overrides, parse_override
+from .config import (
+    arithmetic,
+    build_config,
+    dotted_differences,
+    merge_overrides,
+    normalised_train_config,
+    parse_override,
+)
 
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
 STAGES = ("l1", "l2", "l3", "l4")
@@ -108,6 +115,17 @@ def data_files(items: list[str]) -> dict[str, str]:
     return out
 
 
+def _robot_name(robot: str) -> str:
+    """The simulator's spelling of a robot (one row and one directory however it was typed);
+    a robot this version does not know is kept as given."""
+    from clients.sim.env import canonical_robot  # robosuite: imported only when the suite runs
+
+    try:
+        return canonical_robot(robot)
+    except ValueError:
+        return robot
+
+
 def discover_cells(out: Path) -> list[Cell]:
     """The runs under a suite directory, read from their own configs (a directory whose
     config does not name it, a copy say, is left out)."""
@@ -117,16 +135,10 @@ def discover_cells(out: Path) -> list[Cell]:
         try:
             c = json.loads(cfg_file.read_text())
             enc = c["policy"]["encoder"]
-            cell = Cell(str(c["eval"]["task"]), str(c["eval"]["robot"]), str(enc["pooling"]["method"]),
+            cell = Cell(str(c["eval"]["task"]), _robot_name(str(c["eval"]["robot"])), str(enc["pooling"]["method"]),
                         str(enc["stage"]), int(c["seed"]))
         except (OSError, ValueError, KeyError, TypeError):
             continue
-        try:
-            from clients.sim.env import canonical_robot
-
-            cell = Cell(cell.task, canonical_robot(cell.robot), cell.method, cell.stage, cell.seed)
-        except ValueError:
-            pass  # a robot this version does not know: kept as its config spells it
         if cell.group == run.parent.name and cell.name == run.name:
             cells.append(cell)
     return cells
@@ -200,15 +212,6 @@ def _checkpoint_meta(directory: Path) -> dict | None:
         return None
 
 
-def _normalised(train_config: dict) -> dict:
-    """A stored training config read through today's model: a setting added since counts
-    as its default, so configs of different versions compare by what they mean."""
-    try:
-        return TrainConfig.model_validate(train_config).model_dump(mode="json")
-    except Exception:  # noqa: BLE001 - one this version cannot read: compare it as it is
-        return dict(train_config)
-
-
 def _leaf(tree: dict, dotted: str) -> Any:
     for part in dotted.split("."):
         if not isinstance(tree, dict) or part not in tree:
@@ -220,7 +223,7 @@ def _leaf(tree: dict, dotted: str) -> Any:
 def recipe(train_config: dict, dataset_sha256: str | None) -> dict:
     """What must be the same for every cell of one task's comparison: the training config
     without what names the cell or where it is kept, and the data's hash."""
-    r = _normalised(train_config)
+    r = normalised_train_config(train_config)
     for dotted in _NOT_RECIPE:
         *parents, last = dotted.split(".")
         node = r
@@ -335,14 +338,14 @@ class Suite:
         meta = _checkpoint_meta(self.run_dir(cell) / "latest")
         if meta is None:
             return
-        stored = _normalised(meta.get("train_config", {}))
+        stored = normalised_train_config(meta.get("train_config", {}))
         asked: list[tuple[str, Any, Any]] = [("preset", stored.get("preset"), self.preset)]
         if self.a.precision != "auto" or stored.get("precision", "auto") != "auto":
             asked.append(("precision", stored.get("precision", "auto"), self.a.precision))
         for kv in self.a.set:
             key = kv.split("=", 1)[0].strip()
             # as the config reads it (YAML "1e-4" is a string until the model makes it 0.0001)
-            wanted = _leaf(_normalised(merge_overrides(stored, [parse_override(kv)])), key)
+            wanted = _leaf(normalised_train_config(merge_overrides(stored, [parse_override(kv)])), key)
             asked.append((key, _leaf(stored, key), wanted))
         differ = [f"{k} {old!r} (asked: {new!r})" for k, old, new in asked if old != new]
         data = self.data_path(cell)
@@ -380,7 +383,7 @@ class Suite:
         """Held-out seeds that the run's own in-training evaluation (which picks ``best``)
         also used would make the held-out figure a selected one."""
         meta = _checkpoint_meta(self.run_dir(cell) / "latest")
-        return self._overlap(_normalised((meta or {}).get("train_config", {})).get("eval", {}))
+        return self._overlap(normalised_train_config((meta or {}).get("train_config", {})).get("eval", {}))
 
     def check_plan(self) -> None:
         """What can be known before hours of training: the runs this command would train
@@ -669,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
                              f"({', '.join(t.lower() for t in args.tasks)})")
         if args.episodes < 1 or args.demos < 1:
             raise ValueError("--episodes and --demos must be at least 1")
-        from clients.sim.env import canonical_robot  # robosuite: imported only when the suite runs
+        from clients.sim.env import canonical_robot
 
         cells = grid([t.lower() for t in args.tasks], canonical_robot(args.robot),
                      parse_methods(args.methods, args.stages), args.seeds)

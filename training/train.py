@@ -24,7 +24,7 @@ from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 
 from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
-from .config import TrainConfig, arithmetic, dotted_differences
+from .config import TrainConfig, arithmetic, dotted_differences, normalised_train_config
 from .data.dataset import DemoDataset, describe_target_report
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
@@ -288,10 +288,7 @@ class Trainer:
         if int(meta.get("world_size", 1)) != self.world:
             raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this "
                              f"run has {self.world}")
-        try:  # read through today's model, so a setting added since (at any depth) counts as its default
-            filled = TrainConfig.model_validate(saved).model_dump(mode="json")
-        except Exception:  # noqa: BLE001 - a config this version cannot read: compare what it holds
-            filled = {**TrainConfig().model_dump(mode="json"), **saved}
+        filled = normalised_train_config(saved)
         filled.pop("preset", None)
         changed = dotted_differences(filled, {k: v for k, v in self.cfg.model_dump(mode="json").items()
                                                if k != "preset"})
