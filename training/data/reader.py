@@ -190,11 +190,17 @@ def env_args(f: h5py.File) -> dict:
     return parsed if isinstance(parsed, dict) else {}
 
 
-def _arm_controller(f: h5py.File) -> dict:
-    """The arm's controller config from ``env_args``: robosuite <= 1.4 keeps it as
+def _controller_configs(args: dict) -> dict:
+    kwargs = args.get("env_kwargs", {})
+    ctrl = kwargs.get("controller_configs", {}) if isinstance(kwargs, dict) else {}
+    return ctrl if isinstance(ctrl, dict) else {}
+
+
+def _arm_controller(args: dict) -> dict:
+    """The arm's controller config from parsed ``env_args``: robosuite <= 1.4 keeps it as
     ``controller_configs`` itself, 1.5 under ``controller_configs.body_parts.right``."""
-    ctrl = env_args(f).get("env_kwargs", {}).get("controller_configs", {})
-    if not isinstance(ctrl, dict):
+    ctrl = _controller_configs(args)
+    if not ctrl:
         return {}
     parts = ctrl.get("body_parts")
     if isinstance(parts, dict):
@@ -203,11 +209,10 @@ def _arm_controller(f: h5py.File) -> dict:
     return ctrl
 
 
-def _declared_absolute(f: h5py.File) -> bool:
-    """Whether ``data.attrs["env_args"]`` says the controller took absolute commands
-    (robosuite <= 1.4 ``control_delta: false``, 1.5 ``input_type: "absolute"``), as in
-    Diffusion Policy's converted ``*_abs.hdf5`` files: 7-d but not deltas."""
-    arm = _arm_controller(f)
+def _declared_absolute(arm: dict) -> bool:
+    """Whether the arm's controller config says it took absolute commands (robosuite <= 1.4
+    ``control_delta: false``, 1.5 ``input_type: "absolute"``), as in Diffusion Policy's
+    converted ``*_abs.hdf5`` files: 7-d but not deltas."""
     return arm.get("control_delta") is False or arm.get("input_type") == "absolute"
 
 
@@ -223,12 +228,15 @@ def delta_scales(f: h5py.File) -> tuple[float, float, str]:
     ``output_max`` in ``env_args`` where it says, else robosuite's defaults (0.05 m,
     0.5 rad). Limits this conversion cannot express (an input range other than [-1, 1],
     asymmetric or per-axis output limits) are refused, naming them."""
-    arm = _arm_controller(f)
+    return _delta_scales(_arm_controller(env_args(f)), f.filename)
+
+
+def _delta_scales(arm: dict, filename: str) -> tuple[float, float, str]:
     try:
         out_max, out_min = _limits(arm.get("output_max"), 6), _limits(arm.get("output_min"), 6)
         in_max, in_min = _limits(arm.get("input_max"), 6), _limits(arm.get("input_min"), 6)
     except (TypeError, ValueError) as exc:
-        raise DemoFileError(f"{f.filename}: its controller's limits in env_args are not numbers: {exc}") from None
+        raise DemoFileError(f"{filename}: its controller's limits in env_args are not numbers: {exc}") from None
     if out_max is None:
         return DEFAULT_POS_SCALE, DEFAULT_ROT_SCALE, "robosuite's defaults (env_args gives no output_max)"
     unsupported = []
@@ -239,7 +247,7 @@ def delta_scales(f: h5py.File) -> tuple[float, float, str]:
     if not (np.allclose(out_max[:3], out_max[0]) and np.allclose(out_max[3:], out_max[3])):
         unsupported.append(f"per-axis output limits {arm.get('output_max')}")
     if unsupported:
-        raise DemoFileError(f"{f.filename}: its controller's {'; '.join(unsupported)}: the delta conversion "
+        raise DemoFileError(f"{filename}: its controller's {'; '.join(unsupported)}: the delta conversion "
                             "supports one position and one rotation limit, symmetric, for inputs in [-1, 1]")
     return float(out_max[0]), float(out_max[3]), "the controller's output_max in env_args"
 
@@ -256,24 +264,26 @@ def delta_ref_frame(f: h5py.File, override: str = "auto") -> tuple[str, str]:
     joint 1 turns for some (IIWA, xArm7). ``env_version`` names the robosuite that wrote
     the file, which for a file re-processed under 1.5 is not the one that ran the
     actions: ``override`` ("world" or "base") then says which it was."""
+    return _delta_ref_frame(env_args(f), f.filename, override)
+
+
+def _delta_ref_frame(args: dict, filename: str, override: str = "auto") -> tuple[str, str]:
     if override not in DELTA_FRAMES:
         raise ValueError(f"delta frame must be one of {DELTA_FRAMES}, got {override!r}")
     if override != "auto":
         return override, "delta_frame set by the user"
-    args = env_args(f)
     version = str(args.get("env_version") or "")
     m = re.match(r"(\d+)\.(\d+)", version)
     release = (int(m.group(1)), int(m.group(2))) if m else None
     if release is not None and release < (1, 5):  # no input_ref_frame before 1.5: always the world
         return "world", f"robosuite {version}"
-    declared = _arm_controller(f).get("input_ref_frame")
+    declared = _arm_controller(args).get("input_ref_frame")
     if declared is not None:
         if declared not in ("world", "base"):
-            raise DemoFileError(f"{f.filename}: its controller's input_ref_frame {declared!r} is neither "
+            raise DemoFileError(f"{filename}: its controller's input_ref_frame {declared!r} is neither "
                                 "'world' nor 'base'")
         return str(declared), "the controller's input_ref_frame in env_args"
-    ctrl = args.get("env_kwargs", {}).get("controller_configs", {})
-    if isinstance(ctrl, dict) and isinstance(ctrl.get("body_parts"), dict):
+    if isinstance(_controller_configs(args).get("body_parts"), dict):
         return "base", "robosuite 1.5's controller layout, whose OSC default is the base frame"
     if release is not None:
         return "base", f"robosuite {version}, whose OSC default is the base frame"
@@ -293,7 +303,10 @@ def eef_quat_frame(f: h5py.File) -> tuple[str, str]:
     *body's* orientation under ``robot0_eef_quat`` instead: for the Panda it sits 90
     degrees about the tool axis from the site. Files written by focuspool say so in
     ``env_args["focuspool"]``; other files are taken by their ``env_version``."""
-    args = env_args(f)
+    return _eef_quat_frame(env_args(f))
+
+
+def _eef_quat_frame(args: dict) -> tuple[str, str]:
     if "focuspool" in args:
         return "site", "written by focuspool"
     if not args:
@@ -378,7 +391,9 @@ def read_episode(
             f"'{demo.name}' attr num_samples={int(demo.attrs['num_samples'])} but obs have {T} frames"
         )
 
-    if action_mode == "delta" and _declared_absolute(f):
+    args = env_args(f)  # parsed once: every provenance rule below reads it
+    arm = _arm_controller(args)
+    if action_mode == "delta" and _declared_absolute(arm):
         raise DemoFileError(
             f"{f.filename}: env_args declares an absolute controller, so the 7-d '{demo.name}/actions' "
             "are absolute pos | axis-angle | gripper, not deltas; that form is not supported"
@@ -387,16 +402,17 @@ def read_episode(
     # orientation where the file reports the hand body's; and, where the site frame is only
     # inferred (no focuspool provenance), to check that inference against the states.
     # And for robosuite 1.5's base-frame deltas, the base's orientation.
-    frame, frame_why = eef_quat_frame(f)
-    ref_frame, ref_why = delta_ref_frame(f, delta_frame) if action_mode == "delta" else ("world", "")
+    frame, frame_why = _eef_quat_frame(args)
+    ref_frame, ref_why = (_delta_ref_frame(args, f.filename, delta_frame) if action_mode == "delta"
+                          else ("world", ""))
     need_geometry = "camera" not in demo and derive_geometry
     need_site = frame == "body" and "robot0_eef_quat_site" not in obs
-    check_site = frame == "site" and "focuspool" not in env_args(f)
+    check_site = frame == "site" and "focuspool" not in args
     need_origin = ref_frame == "base"
-    if need_origin and _arm_controller(f).get("interpolation") not in (None, "null"):
+    if need_origin and arm.get("interpolation") not in (None, "null"):
         # robosuite 1.5 hands the interpolator the base-frame goal as if it were a world one
         raise DemoFileError(f"{f.filename}: base-frame deltas through the controller's interpolator "
-                            f"({_arm_controller(f).get('interpolation')!r}) are not supported")
+                            f"({arm.get('interpolation')!r}) are not supported")
     # where the base frame is what makes a failed replay fatal, the refusal names the way out
     hint = "; if its deltas were commanded in the world frame (robosuite <= 1.4), set delta_frame=world"
     replay, replay_why = None, ""
@@ -467,7 +483,7 @@ def read_episode(
             )
         scale_why = "given"
         if pos_scale is None or rot_scale is None:  # given ones win, even over limits the file could not give
-            file_pos, file_rot, scale_why = delta_scales(f)
+            file_pos, file_rot, scale_why = _delta_scales(arm, f.filename)
             pos_scale = file_pos if pos_scale is None else pos_scale
             rot_scale = file_rot if rot_scale is None else rot_scale
         frame_rot = None
