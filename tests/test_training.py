@@ -273,6 +273,10 @@ def test_cli_config_resolution(tmp_path):
         _cli_config("--config", str(file), "--preset", "cpu")
     with pytest.raises(ValueError, match="key.path=value"):
         _cli_config("--set", "epochs")
+    # a delta frame set for absolute targets would be silently ignored: refused, naming the field
+    assert _cli_config("--set", "action_mode=delta", "--set", "delta_frame=base").delta_frame == "base"
+    with pytest.raises(ValueError, match="delta_frame.*action_mode='delta' only"):
+        _cli_config("--set", "delta_frame=world")
 
 
 def test_environment_variables_sit_between_the_config_file_and_the_flags(tmp_path, monkeypatch):

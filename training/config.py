@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.config import PolicyConfig
@@ -95,6 +95,15 @@ class TrainConfig(_Strict):
     cache_dir: str | None = Field(None, description="where to keep a memory-mapped image cache and the camera "
                                                      "matrices derived from MuJoCo states")
     progress: bool = True
+
+    @field_validator("delta_frame")
+    @classmethod
+    def _frame_needs_deltas(cls, value: str, info: ValidationInfo) -> str:
+        # absolute targets have no commanded frame: a set one would be silently ignored
+        if value != "auto" and info.data.get("action_mode") == "absolute":
+            raise ValueError(f"delta_frame={value!r} applies to action_mode='delta' only (absolute 10-d "
+                             "targets are already in the world frame); leave it 'auto'")
+        return value
 
 
 def arithmetic(precision: str, device_type: str) -> Literal["float32", "bfloat16"]:
