@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
+import http.client
 import json
 
-from .errors import ServiceError
+from .errors import BadRequest, InternalError, NotReady, Overloaded, ServiceError, Timeout, Unauthorized
 from .protocol import JSON, MSGPACK, ActRequest, ActResponse, decode_error, decode_response, encode_request, media_type
 
 __all__ = ["HttpPolicyClient", "ServiceError"]
+
+# What a status means when its body is not the protocol's error object (a proxy's page,
+# uvicorn's own plain-text answers): the codes the executor retries where a retry can help
+_STATUS_ERRORS: dict[int, type[ServiceError]] = {401: Unauthorized, 429: Overloaded, 502: NotReady,
+                                                 503: NotReady, 504: Timeout}
+
+
+def http_error(status: int, data: bytes, fmt: str) -> ServiceError:
+    """The error a non-200 reply carries: the server's own, or one named by the status."""
+    try:
+        return decode_error(data, fmt)
+    except ServiceError:
+        cls = _STATUS_ERRORS.get(status) or (InternalError if status >= 500 else BadRequest)
+        return cls(f"HTTP {status} with a body that is not a focuspool error (a proxy in between?): {data[:120]!r}")
 
 
 class HttpPolicyClient:
@@ -26,8 +41,6 @@ class HttpPolicyClient:
         self._conn = None
 
     def _connection(self):
-        import http.client
-
         if self._conn is None:
             cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
             self._conn = cls(self.host, self.port, timeout=self.timeout)
@@ -50,25 +63,30 @@ class HttpPolicyClient:
             if retry and not isinstance(exc, TimeoutError):
                 return self.request(method, path, body, content_type, retry=False)
             raise
+        except http.client.HTTPException:
+            # a reply http.client could not parse leaves the connection mid-request, where it
+            # refuses every later request: drop it, so the next call connects afresh
+            self.close()
+            raise
 
     def act(self, req: ActRequest) -> ActResponse:
         ctype = MSGPACK if self.fmt == "msgpack" else JSON
         status, rtype, data = self.request("POST", "/v1/act", encode_request(req, self.fmt), ctype)
         fmt = media_type(rtype) or "json"
         if status != 200:
-            raise decode_error(data, fmt)
+            raise http_error(status, data, fmt)
         return decode_response(data, fmt)
 
     def model(self) -> dict:
         status, _, data = self.request("GET", "/v1/model")
         if status != 200:
-            raise decode_error(data, "json")
+            raise http_error(status, data, "json")
         return json.loads(data)
 
     def reset(self, session_id: str) -> dict:
         status, _, data = self.request("POST", f"/v1/sessions/{session_id}/reset")
         if status != 200:
-            raise decode_error(data, "json")
+            raise http_error(status, data, "json")
         return json.loads(data)
 
     def close(self) -> None:

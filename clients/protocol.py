@@ -142,8 +142,15 @@ def auth_attachment(token: str | None) -> bytes | None:
     return None if token is None else msgpack.packb({"token": token})
 
 
+#: The largest Zenoh attachment decoded. It carries only the token, and it is decoded
+#: before the token is checked: msgpack turns each 1-byte empty container into a Python
+#: object of ~60 bytes, so an unbounded attachment lets a peer without the token
+#: exhaust the server's memory.
+MAX_ATTACHMENT_BYTES = 1024
+
+
 def token_from_attachment(att: bytes | None) -> str | None:
-    if not att:
+    if not att or len(att) > MAX_ATTACHMENT_BYTES:
         return None
     try:
         obj = msgpack.unpackb(att, raw=False)
@@ -214,7 +221,10 @@ def decode_tensor(obj: Any, fmt: str, fld: str, *, image: bool = False,
     need = math.prod(shape) * dt.itemsize  # Python integers: no int64 overflow to wrap around
     if len(raw) != need:
         raise InvalidField(f"{len(raw)} bytes of data, but shape {list(shape)} of {dtype} needs {need}", f"{fld}.data")
-    arr = np.frombuffer(raw, dtype=dt).reshape(shape)
+    try:
+        arr = np.frombuffer(raw, dtype=dt).reshape(shape)
+    except ValueError:  # a zero lets any other dimensions pass the byte count; numpy still sizes them
+        raise InvalidField(f"shape {list(shape)} is larger than an array can be", f"{fld}.shape") from None
     return arr if dt.isnative else arr.astype(dt.newbyteorder("="))
 
 

@@ -404,4 +404,14 @@ def load_bundle(bundle_dir: str | os.PathLike, session_options=None, providers=N
             raise BundleError(f"{graph.file}: onnxruntime cannot load the graph: {exc}") from None
         verify_session_io(manifest, role, sess)
         sessions[role] = sess
+    # onnxruntime opened the graphs by path, after they were hashed: an export or a copy
+    # landing in between (focuspool-export replaces the directory) would pair the old
+    # manifest with other graphs. Hash again now that they are open.
+    try:
+        if read_manifest(bundle_dir)[1] != raw:
+            raise BundleError(f"{MANIFEST} was rewritten")
+        verify_files(bundle_dir, manifest)
+    except BundleError as exc:
+        raise BundleError(f"the bundle changed while it was being loaded ({exc}); load it again once it is "
+                          "complete") from None
     return Bundle(bundle_dir, manifest, hashlib.sha256(raw).hexdigest(), sessions["encoder"], sessions["sampler"])

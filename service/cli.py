@@ -6,8 +6,8 @@
     focuspool-serve --bundle DIR --check          # verify + load the bundle, print a summary, exit
 
 Every setting of ``service.config.ServeSettings`` is a flag (``--max-batch 4``, lists
-repeat the flag, booleans have ``--no-...``). Exit status: 0 ok, 1 bundle refused,
-2 invalid setting.
+repeat the flag, booleans have ``--no-...``). Exit status: 0 ok; 2 invalid setting,
+refused bundle or taken port (one line); 1 a bug.
 """
 
 from __future__ import annotations

@@ -61,6 +61,9 @@ class FileSource(PydanticBaseSettingsSource):
         if not isinstance(data, dict):
             raise SettingsError(f"config: {str(path)!r} must hold a mapping of setting names to values")
         fields = settings_cls.model_fields
+        odd = [k for k in data if not isinstance(k, str)]  # YAML reads `on:` or `1:` as a bool or int key
+        if odd:
+            raise SettingsError(f"config: setting names must be strings, got {odd!r} in {str(path)!r}")
         unknown = sorted(k for k in data if k.replace("-", "_") not in fields)
         if unknown:
             raise SettingsError(f"config: unknown setting(s) {unknown} in {str(path)!r}")
@@ -132,7 +135,7 @@ class ServeSettings(BaseSettings):
     thread_pool: Literal["per-session", "global"] = Field("per-session", description="onnxruntime thread "
                                                           "pools: one per graph session, or one global pool")
     warmup_runs: int = Field(3, ge=0, le=1000, description="Warm-up runs per batch size before ready")
-    seed: int | None = Field(None, description="Seed of the server's noise generator")
+    seed: int | None = Field(None, ge=0, description="Seed of the server's noise generator")
 
     # inference core
     batch_window_ms: float = Field(2.0, ge=0, le=1000, description="Longest wait for more requests "
@@ -235,8 +238,10 @@ class ServeSettings(BaseSettings):
     def _token(cls, v: SecretStr | None) -> SecretStr | None:
         if v is not None:
             t = v.get_secret_value()
-            if not t or t != t.strip() or any(c.isspace() for c in t):
-                raise ValueError("must be a non-empty string without whitespace")
+            # printable ASCII: HTTP carries header bytes as latin-1, so a token beyond ASCII
+            # could not be matched by a UTF-8 client (or sent at all by some)
+            if not t or not all("!" <= c <= "~" for c in t):
+                raise ValueError("must be a non-empty string of printable ASCII without whitespace")
         return v
 
     @field_validator("server_id", mode="before")

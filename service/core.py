@@ -198,7 +198,8 @@ class InferenceCore:
                                      "retry later")
                 job.enqueued = time.perf_counter()
                 self._queue.append(job)
-                self._last_seen[sid] = job.enqueued
+                if self.window_s > 0:  # only the batch window reads (and prunes) it
+                    self._last_seen[sid] = job.enqueued
                 self._cond.notify()
         finally:
             for old in superseded:
@@ -291,9 +292,10 @@ class InferenceCore:
         m = self.metrics
         m.batch_size.observe(len(ready))
         r0 = results[0]
-        m.stage_latency.labels("encode").observe(r0.timing["encode_ms"] / 1e3)
+        if any(r.encoded for r in results):  # a batch of retried frames ran no encoder: no encode time
+            m.stage_latency.labels("encode").observe(r0.timing["encode_ms"] / 1e3)
         m.stage_latency.labels("sample").observe(r0.timing["sample_ms"] / 1e3)
-        m.sessions.set(len(rt.sessions()))
+        m.sessions.set(rt.session_count())
         m.encoder_frames.set(rt.stats.encoder_frames)
         for job, res in zip(ready, results):
             m.stage_latency.labels("queue").observe(job.dequeued - job.enqueued)

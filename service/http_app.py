@@ -248,6 +248,11 @@ def install_error_handlers(app: FastAPI) -> None:
             err.code, err.http_status = "http_error", exc.status_code
         return _error_response(err, dict(exc.headers or {}) or None)
 
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception):
+        # a bug still answers in the protocol's form (Starlette logs the traceback after this)
+        return _error_response(ServiceError(f"internal error: {type(exc).__name__}"))
+
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
         err = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
@@ -301,6 +306,11 @@ def add_act_route(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         except ServiceError as exc:
             core.count_error("http", exc)
             raise
+        except Exception as exc:  # a request the checks let through and the code could not take: a bug
+            log.exception("http act request failed")
+            err = ServiceError(f"internal error: {type(exc).__name__}")
+            core.count_error("http", err)
+            raise err from exc
         try:
             job, result, error = await asyncio.wait_for(fut, settings.request_timeout_s)
         except asyncio.TimeoutError:
@@ -331,7 +341,8 @@ def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         auth.robot(request)
         if not P.SESSION_ID_RE.fullmatch(session_id):
             raise InvalidField("session_id must be 1-128 characters of A-Z a-z 0-9 _ . : -", "session_id")
-        return {"session_id": session_id, "existed": core.reset(session_id)}
+        # the runtime's lock is held for a whole batch: wait for it off the event loop
+        return {"session_id": session_id, "existed": await run_in_threadpool(core.reset, session_id)}
 
     @app.post("/v1/admin/reload", summary="Hot reload: load + verify + warm a bundle, then swap",
               description="Needs the admin token (admin_token; the robot token gets 403, and without an "
@@ -390,7 +401,7 @@ def add_probe_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         rt = core.runtime
         server.metrics.queue_depth.set(core.queue_depth())
         if rt is not None:
-            server.metrics.sessions.set(len(rt.sessions()))
+            server.metrics.sessions.set(rt.session_count())
             server.metrics.encoder_frames.set(rt.stats.encoder_frames)
         return Response(server.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 

@@ -182,5 +182,5 @@ def _server(metrics: Any, queue_depth: int, runtime: Any) -> dict:
               for st in ("queue", "preprocess", "encode", "sample")}
     stages["request"] = _histogram(metrics.request_latency)
     return {"stages_s": stages, "batch_size": _histogram(metrics.batch_size), "queue_depth": queue_depth,
-            "sessions": len(runtime.sessions()) if runtime is not None else 0,
+            "sessions": runtime.session_count() if runtime is not None else 0,
             "reloads": _counter(metrics.reloads, "outcome"), "requests": _counter(metrics.requests, "outcome")}

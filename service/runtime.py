@@ -519,6 +519,11 @@ class PolicyRuntime:
         with self._lock:
             return list(self._histories)
 
+    def session_count(self) -> int:
+        """How many sessions have a history, without waiting for a batch that holds the
+        lock: ``len`` of a dict is atomic, and a gauge may be one request stale."""
+        return len(self._histories)
+
     def session_frames(self, session_id: str) -> int:
         with self._lock:
             h = self._histories.get(session_id)

@@ -166,7 +166,13 @@ class PolicyServer:
         # uvicorn installs its own SIGINT/SIGTERM handlers while serving and, once shut
         # down, restores these and re-raises the signal: with these in place the process
         # then returns here and closes Zenoh and the core instead of dying on the signal.
+        signalled: list[int] = []
+
         def on_stop(*_):  # Zenoh only (uvicorn handles the signals while HTTP runs)
+            if signalled:  # a second signal stops at once, as uvicorn does
+                stop.set()
+                return
+            signalled.append(1)
             threading.Thread(target=lambda: (self.drain(), stop.set()), daemon=True).start()
 
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -201,7 +201,14 @@ class ZenohTransport:
 
     def _publish_error(self, robot_id: str, exc: ServiceError) -> None:
         try:
-            self._publishers_for(robot_id)[1].put(self._err_bytes(exc))
+            with self._pub_lock:
+                pair = self._publishers.get(robot_id)
+            if pair is not None:
+                pair[1].put(self._err_bytes(exc))
+            else:
+                # no publisher declared for a sender that has had no chunk: a stream of refused
+                # messages (a peer without the token, on many ids) must not evict the robots' ones
+                self.session.put(P.error_key(self.ns, robot_id), self._err_bytes(exc), encoding=P.JSON)
         except Exception:
             log.exception("zenoh error publication failed")
 

@@ -123,6 +123,8 @@ def test_keys_and_attachment():
     assert P.robot_id_from_key("focuspool/lab/robots/arm1/action") is None
     assert P.token_from_attachment(P.auth_attachment("t0k")) == "t0k"
     assert P.token_from_attachment(b"\xc1") is None and P.token_from_attachment(None) is None
+    big = msgpack.packb({"token": "t0k", "pad": "x" * P.MAX_ATTACHMENT_BYTES})
+    assert P.token_from_attachment(big) is None  # not decoded at all past the cap
     assert P.media_type("application/msgpack; charset=binary") == "msgpack"
     assert P.media_type("application/json") == "json" and P.media_type("text/plain") is None
     assert P.media_type("text/html, application/json;q=0.9") == "json" and P.media_type("*/*") is None

@@ -20,13 +20,14 @@ pytestmark = pytest.mark.slow
 
 BUNDLE = Path(__file__).resolve().parents[1] / "service" / "default_bundle"
 TOKEN = "operator-page-test-token"
+ADMIN = "operator-page-admin-token"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 
 
 @pytest.fixture(scope="module")
 def server():
-    with RunningServer(BUNDLE, token=TOKEN, ui_rate_hz=4.0) as srv:
+    with RunningServer(BUNDLE, token=TOKEN, admin_token=ADMIN, ui_rate_hz=4.0) as srv:
         yield srv
 
 
@@ -71,6 +72,10 @@ def test_a_live_episode_shows_up_with_attention_and_latency_in_chromium(server, 
         finally:
             policy.close()
 
+    # a reload that fails (no bundle there): the page's counter must show it
+    r = httpx.post(server.url + "/v1/admin/reload", json={"bundle": str(BUNDLE.parent / "no-such-bundle")},
+                   headers={"Authorization": f"Bearer {ADMIN}"}, timeout=30)
+    assert r.status_code == 422 and "no-such-bundle" in r.text, r.text
     thread = threading.Thread(target=robot, daemon=True)
     thread.start()
     options = webdriver.ChromeOptions()
@@ -92,6 +97,7 @@ def test_a_live_episode_shows_up_with_attention_and_latency_in_chromium(server, 
                         lit: cams.map(c => +(c.dataset.attentionCells || 0)),
                         encoded: enc ? +(enc.dataset.count || 0) : 0,
                         status: document.getElementById('status').textContent,
+                        stats: document.getElementById('serverstats').textContent,
                         model: document.getElementById('modelbody').textContent};""")
             if state["session"] and state["cams"] == 2 and min(state["lit"] or [0]) > 0 and state["encoded"] >= 5:
                 break
@@ -101,6 +107,7 @@ def test_a_live_episode_shows_up_with_attention_and_latency_in_chromium(server, 
         assert state["cams"] == 2 and min(state["lit"]) > 0, state  # an attention overlay on both cameras
         assert state["encoded"] >= 5, state  # the encode-stage histogram fills as the episode runs
         assert "lift-panda-focuspool-l2" in state["model"]
+        assert "0 / 1reloads ok / failed" in state["stats"], state["stats"]
         # the overlay really coloured pixels: count red-dominant ones in a camera canvas
         red = driver.execute_script("""
             const c = document.querySelector('[data-session="ui-robot"] .cams canvas');

@@ -58,6 +58,27 @@ def test_tampered_file_is_refused(bundle):
     refused(p, "sha256 mismatch", "encoder.onnx.data")
 
 
+def test_a_bundle_replaced_while_its_graphs_open_is_refused(bundle):
+    # onnxruntime opens the graphs by path after hashing: a file rewritten in between (as an
+    # export landing mid-load would) must not be served under the manifest read before it
+    import onnxruntime as ort
+
+    p = bundle("external")
+    calls = []
+
+    def options():
+        calls.append(1)
+        if len(calls) == 2:  # the encoder is open; the sampler's data changes before it opens
+            data = bytearray((p / "sampler.onnx.data").read_bytes())
+            data[10] ^= 0xFF
+            (p / "sampler.onnx.data").write_bytes(bytes(data))
+        return ort.SessionOptions()
+
+    with pytest.raises(BundleError, match=r"changed while it was being loaded \(sha256 mismatch for sampler"):
+        load_bundle(p, session_options=options)
+    assert len(calls) == 2
+
+
 def test_missing_file_is_refused(bundle):
     p = bundle("external")
     (p / "sampler.onnx.data").unlink()

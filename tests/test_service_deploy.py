@@ -80,6 +80,8 @@ def test_precedence_flag_env_file_default(tmp_path, monkeypatch):
     ({"thread_pool": "shared"}, "thread_pool"),
     ({"namespace": "a/b"}, "namespace"),
     ({"token": "has space"}, "token"),
+    ({"token": "caf\u00e9-token"}, "token"),  # HTTP headers are latin-1: a UTF-8 client could never match it
+    ({"seed": -1}, "seed"),
     ({"http_enabled": False, "zenoh_enabled": False}, "nothing would be served"),
 ])
 def test_bad_settings_name_the_field(overrides, field):
@@ -96,6 +98,9 @@ def test_bad_config_file(tmp_path):
         load_settings({}, bad)
     with pytest.raises(SettingsError, match="does not exist"):
         load_settings({}, tmp_path / "none.yaml")
+    bad.write_text("on: 1\n")  # YAML 1.1 reads `on` as true: a clear error, not a traceback
+    with pytest.raises(SettingsError, match="setting names must be strings"):
+        load_settings({}, bad)
 
 
 def test_cli_fails_at_start_naming_the_field(tmp_path):

@@ -102,6 +102,12 @@ def test_a_shape_whose_product_overflows_int64_is_refused_as_invalid(client, tb)
     assert_refused(client, tb, r, 422, "invalid_field", "noise.data")
     obj["noise"] = {"dtype": "uint8", "shape": [2**32, 2**32, 2**32], "data": b""}
     assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "noise.data")
+    # a zero makes any other dimensions pass the byte count; numpy still refuses to size them
+    internal_before = metric(client, "internal")
+    for shape in ([0, 2**63], [0, 2**40, 2**40]):
+        obj["noise"] = {"dtype": "uint8", "shape": shape, "data": b""}
+        assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "noise.shape")
+    assert metric(client, "internal") == internal_before
 
 
 def test_huge_json_integers_are_range_checked(client, tb):

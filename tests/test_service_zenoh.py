@@ -142,6 +142,14 @@ def test_stream_errors_go_to_the_error_key(tb, srv, session, rng):
     session.put(P.obs_key(NS, "arm8"), msgpack.packb(body), attachment=P.auth_attachment(TOKEN))
     resp, err = got.get(timeout=5)
     assert err.field == "session_id"
+    # a sender that has only been refused gets its error without a publisher declared for it,
+    # so refused messages on many ids cannot evict the publishers of robots being served
+    c.on_action("intruder", lambda resp, err: got.put((resp, err)))
+    wait_until_server_sees(srv, P.error_key(NS, "intruder"))
+    ZenohPolicyClient(session=session, namespace=NS, token="nope").publish("intruder", request(tb, rng, None))
+    resp, err = got.get(timeout=5)
+    assert err.code == "unauthorized"
+    assert "intruder" not in srv.server.zenoh._publishers and "arm8" in srv.server.zenoh._publishers
 
 
 def mutated(tb, rng, **changes):
@@ -192,6 +200,15 @@ def test_token_is_required(tb, session, rng, token):
     assert err["code"] == "unauthorized"
     replies = list(session.get(P.model_key(NS), attachment=P.auth_attachment(token), timeout=5))
     assert json.loads(replies[0].err.payload.to_bytes())["error"]["code"] == "unauthorized"
+    assert query(session, P.encode_request(request(tb, rng))).ok is not None
+
+
+def test_an_oversized_attachment_is_refused_before_decoding(tb, session, rng):
+    # decoded before the token is checked, so its size is capped: even the right token is refused in one
+    padded = msgpack.packb({"token": TOKEN, "pad": [[]] * P.MAX_ATTACHMENT_BYTES})
+    replies = list(session.get(P.act_key(NS), payload=P.encode_request(request(tb, rng)), attachment=padded,
+                               timeout=5))
+    assert error_of(replies[0])["code"] == "unauthorized"
     assert query(session, P.encode_request(request(tb, rng))).ok is not None
 
 

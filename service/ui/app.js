@@ -92,7 +92,7 @@ function renderServer(s) {
   const reloads = s.reloads || {};
   document.getElementById("serverstats").innerHTML = [
     ["sessions", s.sessions], ["queue depth", s.queue_depth], ["requests ok", req.ok || 0], ["errors", errors],
-    ["reloads ok / failed", `${reloads.ok || 0} / ${reloads.error || 0}`],
+    ["reloads ok / failed", `${reloads.ok || 0} / ${reloads.failed || 0}`],
   ].map(([k, v]) => `<div><b>${esc(v)}</b>${esc(k)}</div>`).join("");
   const box = document.getElementById("histograms");
   const wanted = [["queue", "queue"], ["preprocess", "preprocess"], ["encode", "encode"], ["sample", "sample"],
