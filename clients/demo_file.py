@@ -27,6 +27,10 @@ VALID_FRACTION = 0.1
 IMAGE_COMPRESSION = dict(compression="gzip", compression_opts=4)
 
 
+class ResumeError(ValueError):
+    """A ``.partial`` file that cannot be resumed: cut off, or collected with other settings."""
+
+
 class DemoWriter:
     """Appends demos to ``<out>.partial`` and publishes the finished file."""
 
@@ -43,7 +47,7 @@ class DemoWriter:
             try:
                 self.f = h5py.File(self.partial, "a")
             except OSError as e:
-                raise SystemExit(
+                raise ResumeError(
                     f"cannot reopen {self.partial} to resume ({e}); it was probably cut off while "
                     "being written. Delete it (or run without --resume) to start over."
                 ) from None
@@ -52,7 +56,7 @@ class DemoWriter:
             wanted = env_args["focuspool"]
             for key in (self.MATCH_KEYS if match_keys is None else tuple(match_keys)):
                 if stored.get(key) != wanted.get(key):
-                    raise SystemExit(
+                    raise ResumeError(
                         f"{self.partial} was collected with {key}={stored.get(key)!r}, "
                         f"this run asks for {wanted.get(key)!r}"
                     )

@@ -36,6 +36,12 @@ def chunk_from_response(resp: ActResponse, round_trip_ms: float) -> Chunk:
                  frame_id=resp.frame_id, actions_sim7=resp.action_sim7)
 
 
+def check_session_id(session_id: Any) -> None:
+    """Refuse an id the server would refuse, before any connection is opened for it."""
+    if not isinstance(session_id, str) or not SESSION_ID_RE.fullmatch(session_id):
+        raise ValueError(f"session id {session_id!r} must be 1-128 characters of A-Z a-z 0-9 _ . : -")
+
+
 class _RemotePolicy:
     """What the three transports share: the session id, reset-on-next-request, frame
     ids for observations that carry none, the model spec fetched once, and
@@ -43,8 +49,7 @@ class _RemotePolicy:
     ``close()`` (``HttpPolicyClient``, ``ZenohPolicyClient``)."""
 
     def __init__(self, client: Any, session_id: str, attention: bool = True):
-        if not isinstance(session_id, str) or not SESSION_ID_RE.fullmatch(session_id):
-            raise ValueError(f"session id {session_id!r} must be 1-128 characters of A-Z a-z 0-9 _ . : -")
+        check_session_id(session_id)
         self.client = client
         self.session_id = session_id
         self.attention = bool(attention)
@@ -108,6 +113,7 @@ class ZenohQueryPolicy(_RemotePolicy):
                  token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None):
         from .zenoh_client import ZenohPolicyClient
 
+        check_session_id(session_id)  # before a Zenoh session is opened that nothing would close
         client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session)
         super().__init__(client, session_id, attention)
 
@@ -127,6 +133,7 @@ class ZenohStreamPolicy(_RemotePolicy):
                  token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None):
         from .zenoh_client import ZenohPolicyClient
 
+        check_session_id(session_id)
         client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session)
         try:
             super().__init__(client, session_id, attention)
@@ -197,13 +204,21 @@ def zenoh_endpoints(address: str) -> list[str]:
     return eps
 
 
+def check_address(address: str, stream: bool = False) -> None:
+    """Refuse a server address of no known form (or HTTP in stream mode), naming it."""
+    if is_http_address(address):
+        if stream:
+            raise ValueError("stream mode is a Zenoh mode; give a Zenoh locator such as tcp/HOST:7447")
+    else:
+        zenoh_endpoints(address)
+
+
 def connect_policy(address: str, *, session_id: str = "robot", stream: bool = False, namespace: str = "default",
                    token: str | None = None, timeout: float = 5.0, attention: bool = True,
                    fmt: str = "msgpack") -> HttpPolicy | ZenohQueryPolicy | ZenohStreamPolicy:
     """A remote policy for ``address`` (see the module docstring for the forms)."""
+    check_address(address, stream)
     if is_http_address(address):
-        if stream:
-            raise ValueError("stream mode is a Zenoh mode; give a Zenoh locator such as tcp/HOST:7447")
         return HttpPolicy(address, session_id=session_id, token=token, fmt=fmt, timeout=timeout, attention=attention)
     eps = zenoh_endpoints(address)
     cls = ZenohStreamPolicy if stream else ZenohQueryPolicy

@@ -89,6 +89,9 @@ def test_bad_addresses_and_unreachable_servers_are_reported(tmp_path, capsys):
     assert cli.main(["--server", "localhost:7447", "--out", str(tmp_path)]) == 2
     assert "neither an http(s):// URL nor a Zenoh locator" in capsys.readouterr().err
     assert cli.main(["--server", "http://127.0.0.1:8000", "--stream", "--out", str(tmp_path)]) == 2
+    # the stepped clock runs at robosuite's rate: another --rate would only mislabel times
+    assert cli.main(["--server", "tcp/127.0.0.1:7447", "--rate", "10", "--out", str(tmp_path)]) == 2
+    assert "--rate 10: the stepped clock ticks once per robosuite step" in capsys.readouterr().err
     port = free_port()
     assert cli.main(["--server", f"http://127.0.0.1:{port}", "--out", str(tmp_path), "--timeout", "1"]) == 3
     assert "cannot reach a policy server" in capsys.readouterr().err

@@ -289,6 +289,13 @@ def test_bad_configuration_fails_at_start_naming_the_field(capsys):
     assert "--dry-run cannot be combined with --driver teach" in capsys.readouterr().err
     assert cli.main(["run", "--backend", "real", "--server", "tcp/127.0.0.1:1", "--timeout", "0.5"]) == 3
     assert "cannot reach a policy server" in capsys.readouterr().err
+    # malformed, not unreachable: refused before anything is opened
+    assert cli.main(["run", "--server", "foo:7447"]) == 2
+    assert "neither an http(s):// URL nor a Zenoh locator" in capsys.readouterr().err
+    assert cli.main(["run", "--server", "tcp/127.0.0.1:1", "--session", "a b"]) == 2
+    assert "session id 'a b'" in capsys.readouterr().err
+    assert cli.main(["run", "--server", "tcp/127.0.0.1:1", "--rows", "0"]) == 2
+    assert "rows" in capsys.readouterr().err
 
 
 def test_a_recorded_demonstration_loads_in_the_reader_and_trains(tmp_path):
@@ -307,6 +314,11 @@ def test_a_recorded_demonstration_loads_in_the_reader_and_trains(tmp_path):
     rc = cli.main(["record", "--backend", "sim", "--waypoints", str(wp), "--episodes", "3", "--seed", "11",
                    "--out", str(out), "--quiet"])
     assert rc == 0 and out.exists() and not Path(str(out) + ".partial").exists()
+    # a dry run moves nothing: what it would record is no demonstration, and no file is written
+    dry = tmp_path / "dry.hdf5"
+    assert cli.main(["record", "--backend", "sim", "--waypoints", str(wp), "--out", str(dry), "--dry-run",
+                     "--quiet", "--max-seconds", "1"]) == 0
+    assert not dry.exists() and not Path(str(dry) + ".partial").exists()
     eps = read_episodes(str(out), split=None)
     assert len(eps) == 3 and all(len(e.action) >= 20 for e in eps)
     e = eps[0]

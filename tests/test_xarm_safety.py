@@ -213,6 +213,12 @@ def test_dry_run_sends_nothing_and_records_the_commands_it_would_send():
     kinds = [c[0] for c in st.stats.commands]
     assert kinds.count("servo") >= 10 and kinds.count("gripper") == 1
     assert any(line.startswith("dry run: servo") for line in lines) and "dry run: gripper +1.000" in lines
+    # --quiet silences the per-command lines only: why the arm stopped still reaches the operator
+    lines, warned = [], []
+    st = ServoStreamer(arm, SafetyLimits(), control_rate_hz=10.0, dry_run=True, log=lines.append, warn=warned.append)
+    st.start(START)
+    st.stop("watchdog")
+    assert warned == ["stopping the arm: watchdog"] and not any("stopping" in line for line in lines)
 
 
 # ------------------------------------------------------------------- the SDK backend
@@ -359,6 +365,18 @@ def test_real_backend_connects_clears_and_reports_errors_by_code_and_enters_serv
     np.testing.assert_allclose(state.pos, [0.3, 0.0, 0.2])  # mm -> m
     np.testing.assert_allclose(state.rot, rotation.rpy_to_matrix([np.pi, 0, 0]))
     assert state.gripper == 1.0  # 850 = fully open
+
+
+def test_teach_mode_sets_the_gripper_up_before_the_keyboard_can_move_it():
+    # the teach path never runs enable(), which is where the gripper used to be set up
+    backend, apis = sdk_backend()
+    backend.connect()
+    backend.teach(True)
+    names = apis[0].names()
+    assert names.index("set_mode") < names.index("set_gripper_mode") < names.index("set_gripper_enable")
+    assert [c[2] for c in apis[0].calls if c[1] == "set_mode"] == [(2,)]
+    backend.gripper(1.0)
+    assert names.index("set_gripper_enable") < apis[0].names().index("set_gripper_position")
 
 
 def test_real_backend_streams_servo_targets_at_the_servo_rate_within_limits_and_stops_on_watchdog():

@@ -20,7 +20,7 @@ from functools import partial
 from pathlib import Path
 
 from ..cli_support import add_debug_flag, run_cli
-from ..remote import connect_policy, is_http_address, zenoh_endpoints
+from ..remote import check_address, connect_policy, is_http_address
 
 DEFAULT_SEED_START = 300_000  # apart from training's 100000+ and focuspool-eval's 200000+
 
@@ -56,8 +56,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=["stepped", "wall"], default="stepped",
                    help="stepped: the simulation waits for each chunk (default); wall: run as a real robot would, "
                    "one tick every 1/--rate s with requests in the background")
-    p.add_argument("--rate", type=float, help="control rate in Hz (default: 20, robosuite's control rate, stepped; "
-                   "10 wall)")
+    p.add_argument("--rate", type=float, help="control rate in Hz: wall clock only, default 10 (the stepped "
+                   "clock runs at robosuite's 20)")
     p.add_argument("--low-water", type=int,
                    help="request the next chunk when at most this many actions remain (default 0 stepped, 3 wall)")
     p.add_argument("--blend", type=float, help="blend overlapping chunks with temporal-ensembling decay M "
@@ -104,17 +104,17 @@ def _main(args: argparse.Namespace) -> int:
     try:
         if args.episodes < 1 or args.workers < 1:
             raise ValueError("--episodes and --workers must be at least 1")
-        if is_http_address(args.server):
-            if args.stream:
-                raise ValueError("--stream needs a Zenoh locator (tcp/HOST:PORT), not an http:// URL")
-        else:
-            zenoh_endpoints(args.server)
+        check_address(args.server, args.stream)
         from ..executor import delay_ticks
         from .env import CONTROL_FREQ, canonical_robot, canonical_task
         from .episodes import sim_executor_config
 
         task, robot = canonical_task(args.task), canonical_robot(args.robot)
         wall = args.clock == "wall"
+        if not wall and args.rate is not None and args.rate != CONTROL_FREQ:
+            # each stepped tick is one robosuite step: another rate would only rescale delays and times
+            raise ValueError(f"--rate {args.rate:g}: the stepped clock ticks once per robosuite step "
+                             f"({CONTROL_FREQ} Hz); another rate needs --clock wall")
         rate = args.rate or (10.0 if wall else float(CONTROL_FREQ))
         low_water = args.low_water
         if low_water is None:  # request early enough that the chunk comes before the queue runs dry

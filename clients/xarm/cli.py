@@ -81,8 +81,10 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--seed", type=int, default=0, help="sim backend: first scene seed (default 0)")
         q.add_argument("--episodes", type=int, default=1, help="episodes (default 1)")
         q.add_argument("--dry-run", action="store_true",
-                       help="connect and read, but print the commands instead of sending them")
-        q.add_argument("--quiet", action="store_true", help="no per-command dry-run lines, no progress lines")
+                       help="connect and read, but print the commands instead of sending them (record: and "
+                            "write no demo file)")
+        q.add_argument("--quiet", action="store_true", help="no per-command dry-run lines, no progress lines (why "
+                       "the arm stopped and controller warnings are always printed)")
 
     run = sub.add_parser("run", help="run a served policy on the arm")
     common(run)
@@ -142,12 +144,29 @@ def build_backend(args, image_hw: tuple[int, int]):
     backend.connect()
     for line in backend.reported:
         print(f"focuspool-xarm: the arm reports {line}", file=sys.stderr)
-    cameras = {role: camera_from_config(role, cfg, image_hw) for role, cfg in spec.items()}
+    cameras: dict = {}
+    try:
+        for role, cfg in spec.items():
+            cameras[role] = camera_from_config(role, cfg, image_hw)
+    except BaseException:  # a camera that does not open: release the ones that did, and the arm
+        _release(backend, cameras)
+        raise
     return backend, cameras
 
 
+def _release(backend, cameras: dict) -> None:
+    for cam in cameras.values():
+        cam.close()
+    backend.close()
+
+
+def _warn(msg: str) -> None:
+    """What --quiet never silences: why the arm stopped, controller warnings."""
+    print(f"focuspool-xarm: {msg}", file=sys.stderr)
+
+
 def _log(args):
-    return (lambda msg: None) if args.quiet else (lambda msg: print(f"focuspool-xarm: {msg}", file=sys.stderr))
+    return (lambda msg: None) if args.quiet else _warn
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
+    config: ExecutorConfig | None = None
     try:
         limits = load_limits(args.backend, args.limits, args.set)
         if args.episodes < 1 or not args.rate > 0:
@@ -166,6 +186,14 @@ def _main(args: argparse.Namespace) -> int:
             raise ValueError("--driver teach needs the real arm (--backend real)")
         if args.command == "record" and args.driver == "teach" and args.dry_run:
             raise ValueError("--dry-run cannot be combined with --driver teach (hand guiding releases the arm)")
+        if args.command == "run":  # malformed before anything is opened: exit 2, not "unreachable"
+            from ..remote import check_address, check_session_id
+
+            check_address(args.server, args.stream)
+            check_session_id(args.session)
+            # the executor's settings too, before the arm and the cameras are opened
+            config = ExecutorConfig(rate_hz=args.rate, low_water=args.low_water, clock="wall", prefix=args.prefix,
+                                    rows=args.rows)
     except ValueError as exc:
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 2
@@ -173,16 +201,16 @@ def _main(args: argparse.Namespace) -> int:
 
     with stop_on_signals():  # Ctrl-C / SIGTERM anywhere (connecting, enabling, between episodes) stops cleanly
         try:
-            return _run(args, limits) if args.command == "run" else _record(args, limits)
+            return _run(args, limits, config) if args.command == "run" else _record(args, limits)
         except Interrupted as exc:
             print(f"focuspool-xarm: interrupted ({exc})", file=sys.stderr)
             return 4
 
 
-def _run(args, limits: SafetyLimits) -> int:
+def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
     from ..remote import connect_policy
     from .robot import XArmRobot
-    from .run import run_policy
+    from .run import Interrupted, run_policy
 
     token = args.token if args.token is not None else os.environ.get("FOCUSPOOL_TOKEN")
     log = _log(args)
@@ -190,6 +218,8 @@ def _run(args, limits: SafetyLimits) -> int:
         policy = connect_policy(args.server, session_id=args.session, stream=args.stream, namespace=args.namespace,
                                 token=token, timeout=args.timeout, attention=False)
         spec = policy.spec
+    except Interrupted:  # Ctrl-C while connecting: the interruption, not an unreachable server
+        raise
     except Exception as exc:
         print(f"focuspool-xarm: error: cannot reach a policy server at {args.server}: {type(exc).__name__}: {exc}",
               file=sys.stderr)
@@ -203,7 +233,10 @@ def _run(args, limits: SafetyLimits) -> int:
         backend, cameras = build_backend(args, sizes.pop())
         missing = [c for c in spec.cameras if c not in cameras]
         if missing:
+            _release(backend, cameras)
             raise ValueError(f"the model needs camera role(s) {missing}; the cameras file has {sorted(cameras)}")
+        for role in set(cameras) - set(spec.cameras):  # opened by the file, not used by the model
+            cameras.pop(role).close()
         cameras = {c: cameras[c] for c in spec.cameras}
     except ValueError as exc:
         policy.close()
@@ -213,8 +246,6 @@ def _run(args, limits: SafetyLimits) -> int:
         policy.close()
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 3
-    config = ExecutorConfig(rate_hz=args.rate, low_water=args.low_water, clock="wall", prefix=args.prefix,
-                            rows=args.rows)
     summaries, code = [], 0
     try:
         if not args.dry_run:
@@ -222,7 +253,7 @@ def _run(args, limits: SafetyLimits) -> int:
         for episode in range(args.episodes):
             if episode and args.backend == "sim":
                 backend.reset(args.seed + episode)
-            streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log)
+            streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log, warn=_warn)
             robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
             result = run_policy(policy, robot, config, duration_s=args.duration,
                                 until=(lambda: backend.success) if args.backend == "sim" else None)
@@ -246,9 +277,7 @@ def _run(args, limits: SafetyLimits) -> int:
         if not args.dry_run:  # a dry run sends nothing at all, not even a stop
             backend.stop()
         policy.close()
-        for cam in cameras.values():
-            cam.close()
-        backend.close()
+        _release(backend, cameras)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(args.out + ".partial")
@@ -283,8 +312,15 @@ def _record(args, limits: SafetyLimits) -> int:
         return 3
     sim_args = backend.env.env_args() if args.backend == "sim" else None
     env_args = recording_env_args(backend, cameras, args.image_size, args.rate, sim_args)
-    writer = DemoWriter(args.out, env_args, resume=args.resume, match_keys=("robot", "backend", "image_size",
-                                                                             "rate_hz", "cameras"))
+    writer = None  # a dry run moves nothing, so what it would record is not a demonstration
+    if not args.dry_run:
+        try:
+            writer = DemoWriter(args.out, env_args, resume=args.resume,
+                                match_keys=("robot", "backend", "image_size", "rate_hz", "cameras"))
+        except BaseException:  # a .partial that cannot be resumed: say so with the arm released
+            _release(backend, cameras)
+            raise
+    kept = "" if writer is None else f"; finished episodes are kept in {writer.partial}"
     code = 0
     try:
         keys = None
@@ -294,7 +330,7 @@ def _record(args, limits: SafetyLimits) -> int:
             keys = KeyboardGripper()
         elif not args.dry_run:
             backend.enable()
-        start_count = writer.count
+        start_count = 0 if writer is None else writer.count
         for episode in range(start_count, start_count + args.episodes):
             seed = args.seed + episode
             if args.backend == "sim":
@@ -302,7 +338,7 @@ def _record(args, limits: SafetyLimits) -> int:
             if args.driver == "teach":
                 buf = record_guided(backend, cameras, keys, args.rate, max_s=args.max_seconds)
             else:
-                streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log)
+                streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log, warn=_warn)
                 robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
                 state = backend.state()
                 start = Target(state.pos, state.rot, -1.0)
@@ -314,28 +350,30 @@ def _record(args, limits: SafetyLimits) -> int:
                     streamer.stop("episode recorded")
                 if not args.dry_run:
                     backend.enable()
+            if writer is None:
+                print(f"episode {episode}: dry run, {len(buf)} ticks, nothing written", file=sys.stderr)
+                continue
             if len(buf) < 2:
                 log(f"episode {episode}: too short ({len(buf)} ticks), not kept")
                 continue
             name = writer.append(buf.demo(seed))
             writer.note_seed(seed + 1)
             print(f"episode {episode}: {len(buf)} ticks written as {name}", file=sys.stderr)
-        writer.finish(split_seed=0)
-        print(f"wrote {args.out}")
+        if writer is not None:
+            writer.finish(split_seed=0)
+            print(f"wrote {args.out}")
     except (KeyboardInterrupt, Interrupted) as exc:
-        print(f"focuspool-xarm: interrupted ({exc}); finished episodes are kept in {writer.partial} "
-              "(--resume goes on)", file=sys.stderr)
+        print(f"focuspool-xarm: interrupted ({exc}){kept}{' (--resume goes on)' if kept else ''}", file=sys.stderr)
         code = 4
     except (ArmError, RuntimeError, ValueError) as exc:
-        print(f"focuspool-xarm: error: {exc}; finished episodes are kept in {writer.partial}", file=sys.stderr)
+        print(f"focuspool-xarm: error: {exc}{kept}", file=sys.stderr)
         code = 4
     finally:
         if not args.dry_run:
             backend.stop()
-        writer.close()
-        for cam in cameras.values():
-            cam.close()
-        backend.close()
+        if writer is not None:
+            writer.close()
+        _release(backend, cameras)
     return code
 
 

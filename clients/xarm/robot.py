@@ -72,7 +72,7 @@ class XArmRobot:
                            f"({controller_text('error', state.error_code)}) while running")
         prev = 0 if self.last_state is None else self.last_state.warn_code
         if state.warn_code and state.warn_code != prev:
-            self.streamer.log(f"controller warning W{state.warn_code}: {controller_text('warn', state.warn_code)}")
+            self.streamer.warn(f"controller warning W{state.warn_code}: {controller_text('warn', state.warn_code)}")
 
     def apply(self, action: np.ndarray) -> None:
         target, reasons = self.safety.filter(action)

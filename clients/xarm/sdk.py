@@ -176,6 +176,11 @@ class XArmSdkBackend(ArmBackend):
                                f"{STATES.get(state, '?')}); {self._err_warn_text()}")
             time.sleep(0.05)
         self._wait_mode(SERVO_MODE)
+        self._setup_gripper()
+
+    def _setup_gripper(self) -> None:
+        """Position mode, enabled, at its speed: after a power cycle the gripper takes no
+        position command before this, and the commands are sent without auto-enable."""
         if self.use_gripper:
             self._check("set_gripper_mode(0)", self.api.set_gripper_mode(0))
             self._check("set_gripper_enable", self.api.set_gripper_enable(True))
@@ -255,6 +260,8 @@ class XArmSdkBackend(ArmBackend):
         self._check(f"set_mode({mode})", self.api.set_mode(mode))
         self._check("set_state(0)", self.api.set_state(0))
         self._wait_mode(mode)
+        if on:  # a teach session opens and closes the gripper from the keyboard; enable() is not run
+            self._setup_gripper()
 
     def close(self) -> None:
         if self.api is not None:

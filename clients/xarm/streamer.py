@@ -60,13 +60,16 @@ class StreamerStats:
 class ServoStreamer:
     def __init__(self, backend: ArmBackend, limits: SafetyLimits, control_rate_hz: float, *,
                  dry_run: bool = False, log: Callable[[str], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 warn: Callable[[str], None] | None = None, clock: Callable[[], float] = time.monotonic):
+        """``log`` takes the dry run's per-command lines; ``warn`` (default ``log``) what
+        must be seen even when those are silenced: why the arm stopped, controller warnings."""
         self.backend = backend
         self.limits = limits
         self.control_dt = 1.0 / float(control_rate_hz)
         self.servo_dt = 1.0 / float(backend.servo_rate_hz)
         self.dry_run = dry_run
         self.log = log or (lambda msg: None)
+        self.warn = warn or self.log
         self.clock = clock
         self.stats = StreamerStats()
         self.limiter = RateLimiter(limits, self.servo_dt)
@@ -125,7 +128,7 @@ class ServoStreamer:
             if not self.dry_run:
                 self.backend.stop()
             try:
-                self.log(f"stopping the arm: {reason}")
+                self.warn(f"stopping the arm: {reason}")
             except Exception:
                 pass
         for t in (self._thread, self._gripper_thread):
