@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="focuspool-eval",
         description="Run a checkpoint's EMA policy closed-loop in the simulator and report its success rate "
-        "(95%% Wilson interval), episode lengths and per-seed results.",
+        "(95% Wilson interval), episode lengths and per-seed results.",
     )
     parser.add_argument("--ckpt", required=True, help="checkpoint directory, e.g. runs/NAME/best")
     parser.add_argument("--task", help="task (default: the one the checkpoint was evaluated on)")

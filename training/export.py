@@ -334,9 +334,10 @@ def main(argv: list[str] | None = None) -> int:
                              "leaving its graphs as they are: the results were measured on those very files")
     source.add_argument("--untrained", metavar="PRESET", choices=["paper", "cpu", "smoke"],
                         help="export a randomly initialised policy of a preset's architecture, marked "
-                             "untrained in its manifest (the server's built-in default bundle)")
+                             "untrained in its manifest (for tests and wiring checks)")
     parser.add_argument("--out", help="bundle directory to write (replaced if it exists)")
-    parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's)")
+    parser.add_argument("--sampler", choices=["ddim", "flow"], help="inference sampler (default: the checkpoint's; "
+                        "a DDPM checkpoint, as the paper preset trains, needs --sampler ddim)")
     parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the "
                                                   "checkpoint's)")
     parser.add_argument("--name", help="bundle name (default: the output directory's name)")

@@ -150,6 +150,8 @@ def discover_cells(out: Path) -> list[Cell]:
 # The exit code of a step that stopped because the suite was asked to stop (its own
 # signal handler saved what it had): the suite stops too, instead of going on to the next cell.
 STOPPED = -1
+# The suite's own outcome when some cells failed and the rest ran (1 is kept for bugs)
+EXIT_CELLS_FAILED = 3
 
 
 def run_step(cmd: list[str], log: Any) -> int:
@@ -465,7 +467,7 @@ class Suite:
         for f in self.failures:
             print(f"focuspool-suite: failed: {f}", file=sys.stderr)
         print(f"focuspool-suite: results in {self.out / 'results.md'}", flush=True)
-        return 1 if self.failures else 0
+        return EXIT_CELLS_FAILED if self.failures else 0
 
 
 # ------------------------------------------------------------------------ results
@@ -739,7 +741,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Run a grid of tasks x methods x stages x seeds (collect, train, evaluate on the same "
                     "held-out seeds) and write a results table. Resumable: run the same command again.",
         epilog="Example (the paper's Stack comparison on this machine): focuspool-suite --tasks stack "
-               "--methods focuspool:l2 avgpool:l4 spatial_softmax:l4 --out runs/suite")
+               "--methods focuspool:l2 avgpool:l4 spatial_softmax:l4 --out runs/suite. Exit status: 0 every cell "
+               "done, 3 some cells failed (the others ran; each failure names its log), 2 bad arguments.")
     add = p.add_argument
     add("--tasks", nargs="+", default=["lift"], help="tasks (lift, stack, pickplacecan, square, stack_three)")
     add("--robot", default="Panda", help="robot for every task (default Panda)")

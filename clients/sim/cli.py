@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="focuspool-sim",
         description="Run simulated robots (robosuite) closed-loop against a running policy server and report the "
-        "success rate (95%% Wilson interval), episode lengths, chunk round trip p50/p99, underruns and delay.",
+        "success rate (95% Wilson interval), episode lengths, chunk round trip p50/p99, underruns and delay.",
         epilog="Server address forms: http://HOST:PORT (HTTP), or a Zenoh locator tcp/HOST:PORT "
         "(also udp/, tls/, quic/, ws/, unixsock-stream/PATH; several comma-separated). Zenoh uses query/reply "
         "unless --stream is given.",
@@ -59,7 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, help="control rate in Hz: wall clock only, default 10 (the stepped "
                    "clock runs at robosuite's 20)")
     p.add_argument("--low-water", type=int,
-                   help="request the next chunk when at most this many actions remain (default 0 stepped, 3 wall)")
+                   help="request the next chunk when at most this many actions remain (default: 3 wall; stepped 0, "
+                   "or the --delay-ms delay in ticks without --synchronous, plus 3 with a prefix)")
     p.add_argument("--blend", type=float, help="blend overlapping chunks with temporal-ensembling decay M "
                    "(default: a new chunk replaces the queue)")
     p.add_argument("--delay-ms", type=float, help="stepped clock: run as a real robot would, the simulation "

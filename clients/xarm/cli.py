@@ -92,7 +92,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="policy server: http://HOST:PORT or a Zenoh locator tcp/HOST:PORT (default: "
                      "$FOCUSPOOL_SERVER or tcp/127.0.0.1:7447)")
     run.add_argument("--stream", action="store_true", help="Zenoh stream mode")
-    run.add_argument("--namespace", default=os.environ.get("FOCUSPOOL_NAMESPACE", "default"))
+    run.add_argument("--namespace", default=os.environ.get("FOCUSPOOL_NAMESPACE", "default"),
+                     help="Zenoh namespace of the server (default: $FOCUSPOOL_NAMESPACE or default)")
     run.add_argument("--token", default=None, help="access token (default: $FOCUSPOOL_TOKEN)")
     run.add_argument("--session", default="xarm", help="session id on the server (default xarm)")
     run.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for one chunk (default 2)")
