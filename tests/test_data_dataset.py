@@ -186,3 +186,12 @@ def test_image_errors_name_the_key(tmp_path):
         del f["data/demo_1/obs/agentview_image"]
     with pytest.raises(ValueError, match="missing key '/data/demo_1/obs/agentview_image'"):
         DemoDataset(path)
+    # one camera at another size than the other: the checkpoint and the bundle carry one size
+    write_synthetic_file(path, n_demos=2, length=20, n_valid=0)
+    with h5py.File(path, "a") as f:
+        for name in ("demo_0", "demo_1"):
+            img = f[f"data/{name}/obs/robot0_eye_in_hand_image"][()]
+            del f[f"data/{name}/obs/robot0_eye_in_hand_image"]
+            f[f"data/{name}/obs/robot0_eye_in_hand_image"] = np.pad(img, ((0, 0), (0, 8), (0, 8), (0, 0)))
+    with pytest.raises(ValueError, match="the cameras' images differ in size"):
+        DemoDataset(path)

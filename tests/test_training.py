@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from training.checkpoint import CheckpointError, load_policy, read_meta, save_checkpoint
+from training.checkpoint import CheckpointError, load_policy, load_train_state, read_meta, save_checkpoint
 from training.config import build_config, parse_override
 from training.data.synthetic import write_synthetic_file
 from training.plots import read_metrics
@@ -238,8 +238,6 @@ def test_ddp_two_gloo_processes_run_two_steps(demo_file, tmp_path):
     assert read_meta(out / "latest")["step"] == 2
     # RcP's negative queue holds both ranks' positives: per camera, 2 steps x 4 windows x 2 observation
     # frames x 2 ranks (rank 0's alone, as DDP's buffer broadcast left it before, would be 16)
-    from training.checkpoint import load_train_state
-
     model = load_train_state(out / "latest")["model"]
     pointers = {k: int(v) for k, v in model.items() if k.endswith("queue_ptr")}
     assert pointers and set(pointers.values()) == {32}, pointers
@@ -332,6 +330,23 @@ def test_resume_refuses_a_different_seed_or_data_set(demo_file, tmp_path):
     write_synthetic_file(str(other), n_demos=4, length=41)
     with pytest.raises(ValueError, match="not the data set"):
         Trainer(smoke_cfg(other, tmp_path / "s"), resume=True)
+    with pytest.raises(ValueError, match="data_split=train, this run has all"):  # other windows, other stats
+        Trainer(smoke_cfg(demo_file, tmp_path / "s", data_split="all"), resume=True)
+
+
+def test_a_resume_applies_changed_optimiser_settings(demo_file, tmp_path):
+    # restoring the optimiser's state puts back the saved lr, betas and weight decay; the
+    # settings the resume reports as changed must be the ones it trains with
+    Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=2)).fit()
+    same = Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=2), resume=True)
+    saved = load_train_state(tmp_path / "o" / "latest")["optimizer"]["param_groups"][0]
+    assert same.optimizer.param_groups[0]["lr"] == saved["lr"]  # unchanged settings: the very same values
+    changed = Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=2, **{"optim.lr": 3e-5,
+                                                                           "optim.weight_decay": 0.1}), resume=True)
+    group, lam = changed.optimizer.param_groups[0], changed.scheduler.lr_lambdas[0]
+    assert group["weight_decay"] == 0.1 and changed.scheduler.base_lrs == [3e-5]
+    assert group["lr"] == pytest.approx(3e-5 * lam(changed.scheduler.last_epoch))
+    assert group["lr"] != pytest.approx(saved["lr"])
 
 
 def test_a_checkpoint_moved_aside_by_a_dead_save_is_recovered(tmp_path):
@@ -397,7 +412,8 @@ def _one_batch_per_epoch(demo_file, out, **extra):
                                                                       "eval.max_steps": 2, **extra})
 
 
-def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unchanged(demo_file, tmp_path):
+def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unchanged(demo_file, tmp_path,
+                                                                                       monkeypatch):
     straight = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "a", max_steps=3))
     straight.fit()
     # Step 1 is also a checkpoint step: the stop must rewrite `latest` with the evaluation pending.
@@ -411,6 +427,25 @@ def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unch
     resumed.fit()
     evals = [r["step"] for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
     assert evals == [1, 2, 3]  # the evaluation the stop skipped ran first
+    # A stop that arrives during that pending evaluation: once it has run, `latest` no
+    # longer says pending, and the next resume does not run it again.
+    d = tmp_path / "d"
+    first = Trainer(_one_batch_per_epoch(demo_file, d, max_steps=3, checkpoint_every_steps=1))
+    first._signal = signal.SIGTERM
+    first.fit()
+    real = Trainer._evaluate
+
+    def stopped_during(self, epochs_done):
+        real(self, epochs_done)
+        self._signal = signal.SIGTERM
+
+    monkeypatch.setattr(Trainer, "_evaluate", stopped_during)
+    assert Trainer(_one_batch_per_epoch(demo_file, d, max_steps=3, checkpoint_every_steps=1),
+                   resume=True).fit()["interrupted"]
+    monkeypatch.undo()
+    assert load_train_state(d / "latest")["pending_eval"] == -1
+    Trainer(_one_batch_per_epoch(demo_file, d, max_steps=3, checkpoint_every_steps=1), resume=True).fit()
+    assert [r["step"] for r in read_metrics(d / "metrics.jsonl") if r.get("event") == "eval"] == [1, 2, 3]
     # A run that ended right after an evaluation (its `latest` saved just before it) and
     # resumed: the evaluation drew sampling noise, which must not have moved the training RNG.
     after_eval = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "c", max_steps=3))

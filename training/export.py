@@ -132,9 +132,14 @@ def export_bundle(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a failed export leaves nothing behind
         raise
+    # Two renames, not delete-then-rename: a server reading `out` meanwhile finds the old
+    # bundle whole or the new one whole, never a directory half deleted (and one that reads
+    # across the swap is refused by its re-hash, service.bundle.load_bundle)
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
     if out.exists():
-        shutil.rmtree(out)
+        out.rename(old)
     tmp.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
     return out
 
 

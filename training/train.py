@@ -25,7 +25,14 @@ from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 from model.resnet import ResNet18Trunk
 
-from .checkpoint import CheckpointError, load_policy_weights, load_train_state, read_meta, save_checkpoint
+from .checkpoint import (
+    CheckpointError,
+    load_policy_weights,
+    load_train_state,
+    read_meta,
+    recover_checkpoint,
+    save_checkpoint,
+)
 from .config import TrainConfig, arithmetic, dotted_differences, normalised_train_config, stored_policy_config
 from .data.dataset import DemoDataset, describe_target_report
 from .data.reader import training_split
@@ -76,7 +83,9 @@ _COLLECTIVE_TIMEOUT = timedelta(hours=4)
 
 # What a resumed run must share with the run that wrote the checkpoint: these fix the data
 # order, the crops and the step <-> epoch mapping.
-_RESUME_FIXED = ("seed", "batch_size")
+# What decides the data order or the targets: a resume that changed one would train on
+# other windows than its checkpoint's normaliser and sampler position describe
+_RESUME_FIXED = ("seed", "batch_size", "data_split", "action_mode")
 
 
 def _described(arith: str) -> str:
@@ -276,6 +285,18 @@ class Trainer:
         """Rank 0 only (it alone evaluates)."""
         save_checkpoint(self.out / "best", self._eval_policy(), self._meta(evaluation))
 
+    def _apply_optim_settings(self) -> None:
+        """This run's optimiser settings over the restored state: ``load_state_dict`` puts
+        back the saved learning rate, betas and weight decay (and the schedule's base rate),
+        which would silently undo a changed ``optim.*`` that the resume reports as changed.
+        With unchanged settings this recomputes the very same values."""
+        o = self.cfg.optim
+        self.scheduler.base_lrs = [o.lr for _ in self.optimizer.param_groups]
+        for group, lam in zip(self.optimizer.param_groups, self.scheduler.lr_lambdas):
+            group.update(betas=tuple(o.betas), weight_decay=o.weight_decay, initial_lr=o.lr,
+                         lr=o.lr * lam(self.scheduler.last_epoch))
+        self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+
     def _resume(self) -> None:
         latest = self.out / "latest"
         meta = read_meta(latest)
@@ -285,9 +306,10 @@ class Trainer:
         if changed:
             raise ValueError(f"cannot resume {latest}: its policy config differs from this run's in "
                              f"{', '.join(changed)}")
+        filled = normalised_train_config(saved)  # settings added since count as their defaults
         for key in _RESUME_FIXED:
-            if saved[key] != getattr(self.cfg, key):
-                raise ValueError(f"cannot resume {latest}: it was trained with {key}={saved[key]}, this run has "
+            if filled[key] != getattr(self.cfg, key):
+                raise ValueError(f"cannot resume {latest}: it was trained with {key}={filled[key]}, this run has "
                                  f"{getattr(self.cfg, key)}")
         # judged on the device it was trained on; a checkpoint from before the setting
         # existed trained as "auto" did
@@ -305,7 +327,6 @@ class Trainer:
         if int(meta.get("world_size", 1)) != self.world:
             raise ValueError(f"cannot resume {latest}: it was trained by {meta.get('world_size', 1)} process(es), this "
                              f"run has {self.world}")
-        filled = normalised_train_config(saved)
         filled.pop("preset", None)
         changed = dotted_differences(filled, {k: v for k, v in self.cfg.model_dump(mode="json").items()
                                                if k != "preset"})
@@ -316,6 +337,7 @@ class Trainer:
             self.ema.model.load_state_dict(load_policy_weights(latest))
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        self._apply_optim_settings()
         self.step = int(state["step"])
         self._saved_step = self.step
         best = float(state["best_success"])
@@ -429,6 +451,8 @@ class Trainer:
             )
             return {"step": self.step, **last, "best_success": self.best_success, "interrupted": True}
         if self.rank == 0 and self.step >= self.total_steps:
+            # a `best` that a dead save moved aside is still the best: put back, not replaced
+            recover_checkpoint(self.out / "best")
             if not (self.out / "best").exists():
                 self.save_best(None)
             self._plot()
@@ -504,6 +528,9 @@ class Trainer:
         )
         if self._pending_eval >= 0:
             epochs_done, self._pending_eval = self._pending_eval, -1
+            # `latest` still says pending: rewritten before the evaluation (as at any epoch's
+            # end), or a stop during it would leave the evaluation to be run again on every resume
+            self._saved_step = -1
             self._end_of_epoch(epochs_done)
             if self._should_stop():
                 self._stopped = True
@@ -536,6 +563,7 @@ class Trainer:
                     losses = self.model(batch, prior_weight=weight)
                 self.optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
+                lr = self.optimizer.param_groups[0]["lr"]  # the rate this step trains with, logged below
                 self.optimizer.step()
                 self.scheduler.step()
                 self.step += 1
@@ -551,7 +579,7 @@ class Trainer:
                         "epoch": epoch,
                         **last,
                         "prior_weight": weight,
-                        "lr": self.scheduler.get_last_lr()[0],
+                        "lr": lr,
                         "samples_per_s": samples_seen / max(elapsed, 1e-9),
                         "data_wait_frac": wait_time / max(wait_time + step_time, 1e-9),
                     }
@@ -562,7 +590,9 @@ class Trainer:
                 if progress is not None:
                     progress.update(1)
                 if self.step % cfg.checkpoint_every_steps == 0:
+                    paused = time.perf_counter()
                     self.save_latest()
+                    window_start += time.perf_counter() - paused  # samples/s counts training time only
                 if self.step >= stop_at:
                     break
                 if self._should_stop():
@@ -577,7 +607,9 @@ class Trainer:
                     self._saved_step = -1  # `latest` may hold this step already, without the pending evaluation
                 break
             if closes_epoch:
+                paused = time.perf_counter()
                 self._end_of_epoch(epochs_done)
+                window_start += time.perf_counter() - paused  # an evaluation is not training time
                 if self._should_stop():  # a signal during the evaluation
                     self._stopped = True
                     break

@@ -18,6 +18,7 @@ from .cache import ImageCache
 from .keyframes import SIM_STOP_THRESHOLD, keyframes, next_keyframe
 from .reader import (
     DEFAULT_CAMERAS,
+    DemoFileError,
     check_images,
     demo_names,
     read_episode,
@@ -92,6 +93,9 @@ class DemoDataset(Dataset):
                                           delta_frame=delta_frame)
                              for n in self.names]
             self.image_hw = {cam: check_images(f, self.names, cam, self.crop) for cam in self.cameras}
+            if len(set(self.image_hw.values())) > 1:  # the checkpoint and the bundle carry one size
+                raise DemoFileError(f"{self.path}: the cameras' images differ in size ({self.image_hw}); training "
+                                    "takes one size for every camera: resize them to one")
             # Normaliser statistics come from the training split (all demos if the file has no masks),
             # so that a validation split is normalised as training saw it; own_stats (training on
             # another split, or on every demo) takes them from the demos read here.
