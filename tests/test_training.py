@@ -320,6 +320,13 @@ def test_fresh_run_refuses_an_occupied_run_directory(demo_file, tmp_path):
     Trainer(smoke_cfg(demo_file, tmp_path / "o", max_steps=1), overwrite=True).fit()
     steps = [r["step"] for r in read_metrics(tmp_path / "o/metrics.jsonl") if "loss" in r]
     assert steps == [1] and read_meta(tmp_path / "o/latest")["step"] == 1
+    # two fresh trainings of one directory, both claiming it while it was empty: the one that
+    # reaches fit second finds the other's finished run and refuses, instead of mixing into it
+    late = Trainer(smoke_cfg(demo_file, tmp_path / "race", max_steps=1))
+    Trainer(smoke_cfg(demo_file, tmp_path / "race", max_steps=1)).fit()
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        late.fit()
+    assert [r["step"] for r in read_metrics(tmp_path / "race/metrics.jsonl") if "loss" in r] == [1]
 
 
 def test_resume_refuses_a_different_seed_or_data_set(demo_file, tmp_path):

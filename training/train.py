@@ -150,6 +150,9 @@ class Trainer:
         if not resume:
             with self._run_dir_lock():  # --overwrite must not delete a live run's files
                 self._claim_out_dir(overwrite)
+        # claimed again under fit's lock: the lock is let go while the data loads, and a
+        # second fresh training of this directory may have finished a run there meanwhile
+        self._claim_at_fit = not resume
         seed_all(cfg.seed)
 
         pcfg = cfg.policy
@@ -426,6 +429,9 @@ class Trainer:
         cfg = self.cfg
         stop_at = self.total_steps if until_step is None else min(until_step, self.total_steps)
         self.out.mkdir(parents=True, exist_ok=True)
+        if self._claim_at_fit:
+            self._claim_at_fit = False
+            self._claim_out_dir(overwrite=False)  # nothing of this run is written yet
         if self.rank == 0:
             (self.out / "config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
         self._log({"event": "data", "step": self.step, "attention_targets": self.target_report,
