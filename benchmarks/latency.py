@@ -324,9 +324,9 @@ def main() -> int:
             print(f"  {r['preset']}: bundle as shipped (new frame only, unrolled sampler) {r['ort'][0]:.1f} / "
                   f"{r['ort'][1]:.1f} ms; "
                   f"re-encoding both frames {r['ort_reencode'][0]:.1f} / {r['ort_reencode'][1]:.1f} ms")
-        print(f"  {r['preset']}: sampling only: unrolled graph {r['parts']['sample_ms'][0]:.1f} / "
-              f"{r['parts']['sample_ms'][1]:.1f} ms; numpy loop over a 1-step graph "
-              f"{r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
+            print(f"  {r['preset']}: sampling only: unrolled graph {r['parts']['sample_ms'][0]:.1f} / "
+                  f"{r['parts']['sample_ms'][1]:.1f} ms; numpy loop over a 1-step graph "
+                  f"{r['step_loop'][0]:.1f} / {r['step_loop'][1]:.1f} ms")
     if bundle_rows:
         print("\nexported bundles, timed the same way (runtime defaults), each against torch eager running its "
               "architecture with its sampler steps:")

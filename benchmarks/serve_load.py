@@ -319,6 +319,7 @@ def main(argv=None) -> int:
     server = ServerProcess(bundle, token=TOKEN, extra=args.server_args.split())
     ready_s = server.start()
     work = Path(tempfile.mkdtemp(prefix="focuspool-load-"))
+    load0 = os.getloadavg()
     stop_file = work / "stop"
     procs: list[subprocess.Popen] = []
     logs: list[Path] = []
@@ -387,6 +388,7 @@ def main(argv=None) -> int:
         rows += [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
     report, ok = analyse(rows, events, args)
     report["ok"] = ok
+    report["load_average"] = [load0[0], os.getloadavg()[0]]
     report["args"] = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
                       if not k.startswith("_") and k not in ("robot_id", "transport", "mode", "http_url",
                                                              "zenoh_endpoint", "stop_file", "out", "die_after",
@@ -410,6 +412,7 @@ def main(argv=None) -> int:
             print("    not ok:", ex)
     print("* outside the server-restart window, regular robots (must be 0)")
     print("during the restart window:", {k: report[k]["during_restart"] for k in report if "/" in k})
+    print(f"load average {report['load_average'][0]:.2f} before, {report['load_average'][1]:.2f} after")
     print("PASS" if ok else f"FAIL (per-request logs kept in {work})")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2, default=str))

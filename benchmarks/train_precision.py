@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import statistics
 import tempfile
 import time
@@ -70,7 +71,7 @@ def measure(args: argparse.Namespace, tmp: str) -> int:
                 trainer.optimizer.step()
                 times.append(time.perf_counter() - t)
             print(f"round {rnd}  {name:<9} median step {statistics.median(times[1:]):.3f} s  "
-                  f"(loss {losses['loss'].item():.4f})", flush=True)
+                  f"(loss {losses['loss'].item():.4f}; load average {os.getloadavg()[0]:.2f})", flush=True)
     return 0
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -51,6 +52,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
     args = ap.parse_args()
     results = []
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
         if data is None:
@@ -65,6 +67,7 @@ def main() -> int:
               f"{100 * r['data_wait']:>9.1f}%")
     worst = max(r["data_wait"] for r in results)
     print(f"\ndata-wait target (< 10% of step time): {'MET' if worst < 0.10 else 'NOT MET'} (worst {100 * worst:.1f}%)")
+    print(f"load average {load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after")
     return 0
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -66,6 +67,7 @@ def main(argv=None) -> int:
     ap.add_argument("--intra-op-threads", type=int, default=1)
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args(argv)
+    load0 = os.getloadavg()
 
     bundle = args.bundle or make_bundle(args.realistic)
     server = ServerProcess(bundle, token="overhead-token", extra=["--intra-op-threads", str(args.intra_op_threads)])
@@ -94,7 +96,9 @@ def main(argv=None) -> int:
         server.stop()
 
     ok = True
-    print(f"server ready in {results['ready_s']} s; bundle {bundle}")
+    results["load_average"] = [load0[0], os.getloadavg()[0]]
+    print(f"server ready in {results['ready_s']} s; bundle {bundle}; load average {load0[0]:.2f} before, "
+          f"{results['load_average'][1]:.2f} after")
     print(f"{'transport':<11}{'rtt p50':>9}{'infer p50':>11}{'overhead p50':>14}{'p90':>8}{'p99':>8}"
           f"{'wire p50':>10}  target")
     for name in ("zenoh", "http", "http_json"):

@@ -9,7 +9,7 @@ import pytest
 from clients.cli_support import EXIT_INTERRUPTED, EXIT_USAGE, run_cli
 
 COMMANDS = ["training.collect", "training.train", "training.evaluate", "training.export", "training.suite",
-            "service.cli", "clients.sim.cli"]
+            "service.cli", "clients.sim.cli", "clients.xarm.cli run", "clients.xarm.cli record"]
 
 
 def test_user_errors_are_one_line_and_exit_2(capsys):
@@ -41,7 +41,8 @@ def test_a_bug_is_not_swallowed(capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("module", COMMANDS)
 def test_every_command_takes_debug(module):
-    out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-m", *module.split(), "--help"], capture_output=True, text=True,
+                         timeout=120)
     assert out.returncode == 0 and "--debug" in out.stdout, out.stderr[-2000:]
 
 

@@ -1,5 +1,3 @@
-import time
-
 import h5py
 import numpy as np
 import pytest
@@ -155,20 +153,19 @@ def test_robomimic_delta_file_has_no_targets(tmp_path):
             torch.testing.assert_close(s["obs"]["images"][cam], r["obs"]["images"][cam])
 
 
-def test_hash_cache_dir_and_speed(coords_file, tmp_path):
+def test_hash_and_cache_dir(coords_file, tmp_path):
+    # the cache's speed is benchmarks/train_throughput.py's business; here, that it is used
+    # and serves what the file holds
     import hashlib
 
     ds = DemoDataset(coords_file, cache_dir=str(tmp_path / "c"))
     with open(coords_file, "rb") as f:
         assert ds.dataset_sha256 == hashlib.sha256(f.read()).hexdigest()
     assert isinstance(ds.cache.images["agentview"], np.memmap)
-    ds[0]
-    t0 = time.perf_counter()
-    n = 200
-    for i in range(n):
-        ds[i % len(ds)]
-    rate = n / (time.perf_counter() - t0)
-    assert rate > 200, f"{rate:.0f} samples/s"  # ~4-5k/s measured on the 2-core dev machine
+    plain = DemoDataset(coords_file)
+    for i in (0, len(ds) // 2, len(ds) - 1):
+        for cam in CAMS:
+            torch.testing.assert_close(ds[i]["obs"]["images"][cam], plain[i]["obs"]["images"][cam])
 
 
 def test_image_errors_name_the_key(tmp_path):

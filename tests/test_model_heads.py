@@ -54,11 +54,29 @@ def test_flow_matching_with_exact_velocity_recovers_target():
 
 
 def test_training_losses_have_zero_minimum_at_the_oracle():
+    # each sample draws its own timestep: the oracles invert the noising per sample, so a
+    # wrong target (noise vs x0, velocity sign) or a timestep off by one shows as a loss > 0
     sampler = DiffusionSampler(100)
-    x0 = _clean_target()
+    x0 = _clean_target(64)
+    abar = sampler.alphas_cumprod.to(x0.dtype)
+
+    def noise_oracle(x, t, cond):
+        a = abar[t.long()].view(-1, 1, 1)
+        return (x - a.sqrt() * x0) / (1 - a).sqrt()
+
     torch.manual_seed(1)
+    assert sampler.training_loss(noise_oracle, x0, None) < 1e-8
     bad = sampler.training_loss(lambda x, t, c: torch.zeros_like(x), x0, None)
     assert bad > 0.5  # predicting zero noise costs about E[eps^2] = 1
+
+    flow = FlowMatchingSampler()
+
+    def velocity_oracle(x, t, cond):  # x = (1 - s) noise + s x0, so x0 - noise = (x0 - x) / (1 - s)
+        s = (t / flow.time_scale).view(-1, 1, 1)
+        return (x0 - x) / (1 - s)
+
+    assert flow.training_loss(velocity_oracle, x0, None) < 1e-6
+    assert flow.training_loss(lambda x, t, c: torch.zeros_like(x), x0, None) > 0.5
 
 
 def test_unet_shapes_and_conditioning():

@@ -22,7 +22,7 @@ def test_transport_overhead_runs(tmp_path):
     res = json.loads(out.read_text())
     for name in ("zenoh", "http", "http_json"):
         assert res[name]["n"] >= 10 and res[name]["overhead_ms"]["p50"] is not None
-    assert "zenoh" in proc.stdout and "target" in proc.stdout
+    assert "zenoh" in proc.stdout and "target" in proc.stdout and "load average" in proc.stdout
 
 
 def test_serve_load_runs(tmp_path):
@@ -40,6 +40,7 @@ def test_serve_load_runs(tmp_path):
         assert r["not_ok_outside_restart"] == 0, (name, r["not_ok_examples"])
         assert r["all_resumed"], (name, r["recovery_after_kill_s"])
     assert report["events"]["victim_http_exit"] == -9 and report["events"]["victim_zenoh_exit"] == -9
+    assert len(report["load_average"]) == 2 and "load average" in proc.stdout
     assert proc.returncode == 0, proc.stdout[-2000:]
 
 

@@ -169,9 +169,8 @@ def test_cli_without_bundle_explains_the_default(tmp_path):
     assert "--bundle" in out.stderr
 
 
-def test_default_bundle_loads_when_shipped():
-    if not DEFAULT_BUNDLE_DIR.exists():
-        pytest.skip("no default bundle shipped yet (service/default_bundle/)")
+def test_the_shipped_default_bundle_loads():
+    assert DEFAULT_BUNDLE_DIR.is_dir(), "the trained default bundle ships in service/default_bundle/"
     out = subprocess.run([*cli_command(), "--check"], capture_output=True, text=True, timeout=300, env=clean_env())
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)

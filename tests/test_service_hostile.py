@@ -317,7 +317,10 @@ def test_a_timed_out_http_request_is_counted_once_and_does_not_advance_the_histo
             assert r.status_code == 504 and r.json()["error"]["code"] == "timeout"
         finally:
             core._batch_lock.release()
-        time.sleep(0.5)  # the worker now takes the cancelled job
+        deadline = time.monotonic() + 30  # until the worker has dealt with the cancelled job
+        while core.queue_depth() or core._running:
+            assert time.monotonic() < deadline, "the worker never finished the cancelled job"
+            time.sleep(0.02)
         text = c.get("/metrics").text
         assert metric_value(text, "focuspool_requests_total", transport="http", outcome="timeout") == 1
         assert 'outcome="ok"' not in text

@@ -224,6 +224,11 @@ def test_frame_cache_counts_over_http(tb, srv, client, rng):
 
 
 def test_probes_metrics_and_docs(tb, client, rng):
+    # this test's own traffic, so that the counters below exist whatever ran before it
+    data, _ = body(tb, rng, "metrics")
+    assert client.post("/v1/act", content=data, headers={"Content-Type": P.MSGPACK,
+                                                          "Authorization": f"Bearer {TOKEN}"}).status_code == 200
+    assert client.post("/v1/act", content=data, headers={"Content-Type": P.MSGPACK}).status_code == 401
     assert client.get("/healthz").json() == {"status": "ok"}
     ready = client.get("/readyz").json()
     assert ready["status"] == "ready" and ready["trained"] is False

@@ -135,13 +135,13 @@ def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(pro
                                  "Content-Type: application/msgpack\r\nContent-Length: 5000\r\n\r\n").encode(),
             "silent": b"",
         }
-        results: dict[str, float | None] = {}
+        results: dict[str, list[float | None]] = {name: [] for name in openings}
 
         def slow(name, data):
             s = socket.create_connection(("127.0.0.1", proxy.port))
             if data:
                 s.sendall(data)
-            results[name] = _closed_after(s, max(header_s, body_s) + 5)
+            results[name].append(_closed_after(s, max(header_s, body_s) + 5))  # every connection is checked
             s.close()
 
         threads = [threading.Thread(target=slow, args=kv) for kv in openings.items() for _ in range(5)]
@@ -152,9 +152,11 @@ def test_slow_clients_are_closed_within_the_timeouts_while_others_are_served(pro
             during.append(post_ok(c, tb))
         for t in threads:
             t.join()
-    for name, took in results.items():
+    for name, times in results.items():
         limit = body_s if name == "headers, no body" else header_s
-        assert took is not None and limit - 0.5 <= took <= limit + 1.5, (name, took)
+        assert len(times) == 5, (name, times)
+        for took in times:
+            assert took is not None and limit - 0.5 <= took <= limit + 1.5, (name, times)
     # the well-behaved client was served all along, at its usual speed
     assert len(during) >= 10
     # a proxy that stalled behind the slow clients would show whole seconds; the floor keeps

@@ -221,9 +221,19 @@ def test_liveliness_token_and_model_queryable(srv, session):
     assert info["trained"] is False and info["manifest"]["horizon"] == 16
 
 
-def test_zenoh_metrics_are_counted(srv):
+def test_zenoh_metrics_are_counted(tb, srv, session, rng):
     import httpx
 
+    # this test's own traffic: a query, a refused query and a streamed observation
+    assert query(session, P.encode_request(request(tb, rng, "counted"))).ok is not None
+    assert error_of(query(session, P.encode_request(request(tb, rng, "counted")), token="nope"))["code"] == \
+        "unauthorized"
+    c = ZenohPolicyClient(session=session, namespace=NS, token=TOKEN)
+    got = queue.Queue()
+    c.on_action("counted-arm", lambda resp, err: got.put((resp, err)))
+    wait_until_server_sees(srv, P.action_key(NS, "counted-arm"))
+    c.publish("counted-arm", request(tb, rng, None))
+    assert got.get(timeout=5)[1] is None
     text = httpx.get(srv.url + "/metrics").text
     assert metric_value(text, "focuspool_requests_total", transport="zenoh_query", outcome="ok") >= 1
     assert metric_value(text, "focuspool_requests_total", transport="zenoh_query", outcome="unauthorized") >= 1
