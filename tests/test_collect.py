@@ -186,17 +186,22 @@ def test_help_documents_every_flag():
         assert flag in text
 
 
-def test_inspect_dispatches_to_the_data_package(monkeypatch, tmp_path):
-    import types
+def test_inspect_draws_the_demo_it_is_given(tmp_path):
+    from PIL import Image
 
     from training import collect
+    from training.data.synthetic import write_synthetic_file
 
-    calls = []
-    fake = types.ModuleType("training.data.inspect")
-    fake.render_demo_targets = lambda path, demo, out, every=10: calls.append((path, demo, out, every))
-    monkeypatch.setitem(sys.modules, "training.data.inspect", fake)
-    assert collect.main(["inspect", "file.hdf5", "--demo", "2", "--out", str(tmp_path / "d.png"), "--every", "5"]) == 0
-    assert calls == [("file.hdf5", 2, str(tmp_path / "d.png"), 5)]
+    path = str(tmp_path / "demos.hdf5")
+    write_synthetic_file(path, n_demos=3, length=40, n_valid=0)
+    out = tmp_path / "d.png"
+    assert collect.main(["inspect", path, "--demo", "2", "--out", str(out), "--every", "5"]) == 0
+    with Image.open(out) as im:  # one column per shown frame: --every reached the drawing
+        wide = im.size[0]
+    assert collect.main(["inspect", path, "--demo", "2", "--out", str(out), "--every", "20"]) == 0
+    with Image.open(out) as im:
+        assert im.size[0] < wide
+    assert collect.main(["inspect", path, "--demo", "7", "--out", str(out)]) == 2  # no such demo: one line
 
 
 def test_refuses_to_clobber_and_reports_a_capped_run(tmp_path, capsys):
