@@ -6,7 +6,7 @@ import http.client
 import json
 
 from .errors import BadRequest, InternalError, NotReady, Overloaded, ServiceError, Timeout, Unauthorized
-from .protocol import JSON, MSGPACK, ActRequest, ActResponse, decode_error, decode_response, encode_request, media_type
+from .protocol import JSON, MSGPACK, ActRequest, ActResponse, decode_response, encode_request, media_type, parse_error
 
 __all__ = ["HttpPolicyClient", "ServiceError"]
 
@@ -18,11 +18,11 @@ _STATUS_ERRORS: dict[int, type[ServiceError]] = {401: Unauthorized, 429: Overloa
 
 def http_error(status: int, data: bytes, fmt: str) -> ServiceError:
     """The error a non-200 reply carries: the server's own, or one named by the status."""
-    try:
-        return decode_error(data, fmt)
-    except ServiceError:
-        cls = _STATUS_ERRORS.get(status) or (InternalError if status >= 500 else BadRequest)
-        return cls(f"HTTP {status} with a body that is not a focuspool error (a proxy in between?): {data[:120]!r}")
+    exc = parse_error(data, fmt)
+    if exc is not None:
+        return exc
+    cls = _STATUS_ERRORS.get(status) or (InternalError if status >= 500 else BadRequest)
+    return cls(f"HTTP {status} with a body that is not a focuspool error (a proxy in between?): {data[:120]!r}")
 
 
 class HttpPolicyClient:

@@ -550,6 +550,18 @@ def decode_error(body: bytes, fmt: str = "json") -> ServiceError:
     return ServiceError(f"unrecognised error body: {obj!r}"[:500])
 
 
+def parse_error(body: bytes, fmt: str = "json") -> ServiceError | None:
+    """The protocol's error object in ``body``, or None where the body is not one (not
+    decodable, or another shape: a proxy's JSON page, say)."""
+    try:
+        obj = _load(body, fmt)
+    except ServiceError:
+        return None
+    if isinstance(obj, dict) and isinstance(obj.get("error"), dict):
+        return error_from_dict(obj["error"])
+    return None
+
+
 def decode_response(body: bytes, fmt: str = "msgpack") -> ActResponse:
     """Parse a response; an error body raises the server's error as a ``ServiceError``."""
     obj = _load(body, fmt)

@@ -23,6 +23,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from clients import protocol as P
 from clients.errors import (
@@ -305,6 +306,8 @@ def add_act_route(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
             job = core.submit(req, "http", done, received=t_recv, received_wall=t_wall)
         except ServiceError as exc:
             core.count_error("http", exc)
+            raise
+        except ClientDisconnect:  # the robot went away mid-upload: nothing to answer, and not our bug
             raise
         except Exception as exc:  # a request the checks let through and the code could not take: a bug
             log.exception("http act request failed")

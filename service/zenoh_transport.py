@@ -203,12 +203,13 @@ class ZenohTransport:
         try:
             with self._pub_lock:
                 pair = self._publishers.get(robot_id)
+            session = self.session
             if pair is not None:
                 pair[1].put(self._err_bytes(exc))
-            else:
+            elif session is not None:  # None: stopped, with queued jobs failing after it
                 # no publisher declared for a sender that has had no chunk: a stream of refused
                 # messages (a peer without the token, on many ids) must not evict the robots' ones
-                self.session.put(P.error_key(self.ns, robot_id), self._err_bytes(exc), encoding=P.JSON)
+                session.put(P.error_key(self.ns, robot_id), self._err_bytes(exc), encoding=P.JSON)
         except Exception:
             log.exception("zenoh error publication failed")
 

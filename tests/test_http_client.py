@@ -64,10 +64,12 @@ def test_an_unparsable_reply_does_not_wedge_the_connection(peer):
 
 @pytest.mark.parametrize("peer", [[reply("502 Bad Gateway", "text/html", PAGE),
                                    reply("504 Gateway Time-out", "text/html", PAGE),
-                                   reply("404 Not Found", "text/plain", b"no such route"), GOOD]], indirect=True)
+                                   reply("404 Not Found", "text/plain", b"no such route"),
+                                   reply("404 Not Found", "application/json", b'{"detail": "Not Found"}'), GOOD]],
+                         indirect=True)
 def test_a_proxys_error_page_maps_to_the_status_and_502_504_are_retried(peer):
     c = HttpPolicyClient(f"http://127.0.0.1:{peer.port}", timeout=5)
-    for cls in (NotReady, Timeout, BadRequest):
+    for cls in (NotReady, Timeout, BadRequest, BadRequest):  # the last: JSON, but not the protocol's
         with pytest.raises(cls) as exc:
             c.model()
         assert "not a focuspool error" in str(exc.value)

@@ -133,12 +133,19 @@ def export_bundle(
         shutil.rmtree(tmp, ignore_errors=True)  # a failed export leaves nothing behind
         raise
     # Two renames, not delete-then-rename: a server reading `out` meanwhile finds the old
-    # bundle whole or the new one whole, never a directory half deleted (and one that reads
-    # across the swap is refused by its re-hash, service.bundle.load_bundle)
+    # bundle whole, the new one whole, or (between the renames, microseconds) none, never a
+    # directory half deleted; one that reads across the swap is refused by its re-hash
+    # (service.bundle.load_bundle)
     old = out.with_name(f".{out.name}.old-{os.getpid()}")
+    shutil.rmtree(old, ignore_errors=True)  # left by an export that died while deleting it
     if out.exists():
         out.rename(old)
-    tmp.rename(out)
+    try:
+        tmp.rename(out)
+    except BaseException:
+        if old.exists() and not out.exists():
+            old.rename(out)  # the old bundle stays served
+        raise
     shutil.rmtree(old, ignore_errors=True)
     return out
 

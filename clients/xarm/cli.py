@@ -247,6 +247,9 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
         policy.close()
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 3
+    except BaseException:  # Ctrl-C while connecting, a camera driver's own error: the server link goes too
+        policy.close()
+        raise
     summaries, code = [], 0
     try:
         if not args.dry_run:
