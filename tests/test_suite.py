@@ -363,3 +363,18 @@ def test_a_real_run_then_the_same_command_resumes(tmp_path, capsys):
     after = json.loads(summary.read_text())
     assert after["executor"]["jerk_mean"] == before["executor"]["jerk_mean"]
     assert after["executor"]["step_m_mean"] == before["executor"]["step_m_mean"]
+
+
+@pytest.mark.slow
+def test_a_failed_cell_is_named_and_the_suite_exits_3(tmp_path, capsys):
+    # a real training step that fails (the demo file is not HDF5): reported with its log,
+    # the grid goes on, and the exit status says "some cells failed", not "a bug" (1)
+    bad = tmp_path / "bad.hdf5"
+    bad.write_text("not hdf5")
+    out = tmp_path / "suite"
+    rc = suite.main(["--tasks", "lift", "--data", f"lift={bad}", "--methods", "focuspool:l2", "--preset", "smoke",
+                     "--episodes", "1", "--out", str(out)])
+    assert rc == suite.EXIT_CELLS_FAILED == 3
+    err = capsys.readouterr().err
+    assert "focuspool-suite: failed: train lift_panda/focuspool_l2_s0" in err and "exit 2" in err
+    assert (out / "results.md").is_file()
