@@ -366,12 +366,60 @@ def _dump(obj: Any, fmt: str) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
+# A body of the protocol is a handful of maps and short lists; its bulk is tensor bytes
+# (msgpack bin, JSON base64 strings). Without a bound on the structure, a body within the
+# size limit could still decode into many times its size in Python objects (8 MiB of
+# nested empty msgpack arrays is ~75x that), so both decoders count what they build.
+MAX_BODY_CONTAINERS = 4096  # arrays and maps, all levels together
+MAX_BODY_ITEMS = 1 << 16  # array elements and map entries, all levels together
+
+
+_TOO_NESTED = (f"body is nested too much: more than {MAX_BODY_CONTAINERS} arrays and maps or {MAX_BODY_ITEMS} "
+               "elements in all (tensors go as bytes or base64, not as lists)")
+
+
+class _StructureBudget:
+    """Counts what a decoder has built; refuses the body past either bound."""
+
+    def __init__(self) -> None:
+        self.containers = 0
+        self.items = 0
+
+    def _take(self, n: int) -> None:
+        self.containers += 1
+        self.items += n
+        if self.containers > MAX_BODY_CONTAINERS or self.items > MAX_BODY_ITEMS:
+            raise BadRequest(_TOO_NESTED)
+
+    def array(self, lst: list) -> list:
+        self._take(len(lst))
+        return lst
+
+    def mapping(self, d: dict) -> dict:
+        self._take(len(d))
+        return d
+
+
 def _load(body: bytes, fmt: str) -> Any:
     if fmt == "msgpack":
+        budget = _StructureBudget()
         try:
-            return msgpack.unpackb(body, raw=False, strict_map_key=True)
+            # the per-container caps stop one huge array before it is built; the hooks bound
+            # the total, firing as each container completes
+            return msgpack.unpackb(body, raw=False, strict_map_key=True, max_array_len=MAX_BODY_ITEMS,
+                                   max_map_len=MAX_BODY_ITEMS, list_hook=budget.array, object_hook=budget.mapping)
+        except BadRequest:
+            raise
+        except ValueError as exc:
+            if "exceeds max" in str(exc):  # msgpack's own per-container cap
+                raise BadRequest(_TOO_NESTED) from None
+            raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
         except Exception as exc:
             raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
+    # JSON has no list hook: counting brackets and commas bounds the same structure before
+    # parsing (the protocol's strings carry neither in bulk; base64 has none)
+    if body.count(b"[") + body.count(b"{") > MAX_BODY_CONTAINERS or body.count(b",") > MAX_BODY_ITEMS:
+        raise BadRequest(_TOO_NESTED)
     try:
         return json.loads(body)
     except Exception as exc:

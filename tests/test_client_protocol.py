@@ -106,6 +106,22 @@ def test_json_specific_errors():
     assert e.value.field == "images.agentview.data"
 
 
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_a_body_that_would_decode_into_far_more_objects_than_bytes_is_refused(fmt):
+    dump = (lambda o: msgpack.packb(o, use_bin_type=True)) if fmt == "msgpack" else (lambda o: json.dumps(o).encode())
+    # one byte per empty msgpack array (three in JSON), each a 56-byte list once decoded
+    many_containers = dump({"v": 1, "state": [[] for _ in range(P.MAX_BODY_CONTAINERS + 1)]})
+    many_items = dump({"v": 1, "state": [[0] * 4000 for _ in range(P.MAX_BODY_ITEMS // 4000 + 1)]})
+    one_long_list = dump({"v": 1, "state": [None] * (P.MAX_BODY_ITEMS + 1)})
+    for body in (many_containers, many_items, one_long_list):
+        with pytest.raises(BadRequest, match="nested too much"):
+            P.decode_request(body, fmt)
+    # a legitimately long state list is still a state list
+    req = sample_request()
+    req.state = np.zeros(5000)
+    assert P.decode_request(P.encode_request(req, fmt), fmt).state.shape == (5000,)
+
+
 def test_error_round_trip_and_response_decoding():
     err = InvalidField("bad shape", "images.agentview")
     for fmt in ("json", "msgpack"):

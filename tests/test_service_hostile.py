@@ -118,6 +118,15 @@ def test_huge_json_integers_are_range_checked(client, tb):
     assert_refused(client, tb, post(client, tb, obj), 422, "invalid_field", "state.eef_pos")
 
 
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_a_body_of_nested_empty_lists_is_refused_before_it_is_built(client, tb, fmt):
+    obj = body_dict(tb, fmt)
+    obj["state"] = [[] for _ in range(200_000)]  # ~200 KB on the wire, ~13 MB of lists if decoded
+    r = post(client, tb, obj, fmt)
+    assert_refused(client, tb, r, 400, "bad_request")
+    assert "nested too much" in r.json()["error"]["message"]
+
+
 def test_a_frame_id_beyond_int64_is_refused_before_inference(client, tb):
     # JSON in, msgpack out: a reply that msgpack could not encode is refused up front
     ok_before = metric(client, "ok")
