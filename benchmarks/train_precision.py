@@ -3,6 +3,7 @@ on the CPU, for a method and stage, on the same batch, in the same process.
 
     .venv/bin/python benchmarks/train_precision.py --data runs/suite/data/stack_panda.hdf5 \\
         --method focuspool --stage l2
+    .venv/bin/python benchmarks/train_precision.py --data ... --precisions float32   # one of the two
 
 Training runs float32 on the CPU unless ``precision: bfloat16`` is set (bfloat16 autocast
 is the default on CUDA). This measures what autocast buys on a CPU with bf16 matrix units
@@ -37,6 +38,8 @@ def main() -> int:
     ap.add_argument("--stage", default="l2")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=6, help="timed steps per round, at least 2 (the first is left out)")
+    ap.add_argument("--precisions", nargs="+", choices=("float32", "bfloat16"), default=["float32", "bfloat16"],
+                    help="which to time (default both; float32 alone on a CPU without bf16 units)")
     args = ap.parse_args()
     if args.steps < 2:
         ap.error("--steps must be at least 2 (the first step of each round is warm-up)")
@@ -57,8 +60,9 @@ def measure(args: argparse.Namespace, tmp: str) -> int:
                         sampler=trainer.order, drop_last=True)
     batch = _to_device(next(iter(loader)), trainer.device)
     modes = {"float32": contextlib.nullcontext, "bfloat16": lambda: torch.autocast("cpu", dtype=torch.bfloat16)}
+    modes = {k: v for k, v in modes.items() if k in args.precisions}
     print(f"{args.method}-{args.stage}, {args.preset} preset, batch {cfg.batch_size}, "
-          f"{torch.get_num_threads()} threads")
+          f"{torch.get_num_threads()} threads, CPU: {_cpu_name()}")
     for rnd in (1, 2):
         for name, ctx in modes.items():
             times = []
@@ -73,6 +77,18 @@ def measure(args: argparse.Namespace, tmp: str) -> int:
             print(f"round {rnd}  {name:<9} median step {statistics.median(times[1:]):.3f} s  "
                   f"(loss {losses['loss'].item():.4f}; load average {os.getloadavg()[0]:.2f})", flush=True)
     return 0
+
+
+def _cpu_name() -> str:
+    """The CPU model and its wide-vector units, since the step time depends on them."""
+    try:
+        info = open("/proc/cpuinfo").read()
+    except OSError:
+        return "unknown"
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
+    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
+    units = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"{name} ({', '.join(units) or 'no AVX2'})"
 
 
 if __name__ == "__main__":
