@@ -368,14 +368,14 @@ def _dump(obj: Any, fmt: str) -> bytes:
 
 # A body of the protocol is a handful of maps and short lists; its bulk is tensor bytes
 # (msgpack bin, JSON base64 strings). Without a bound on the structure, a body within the
-# size limit could still decode into many times its size in Python objects (8 MiB of
-# nested empty msgpack arrays is ~75x that), so both decoders count what they build.
+# size limit could still decode into many times its size in Python objects (1 MiB of
+# empty msgpack arrays decodes into ~65 MiB of lists), so both decoders count what they build.
 MAX_BODY_CONTAINERS = 4096  # arrays and maps, all levels together
 MAX_BODY_ITEMS = 1 << 16  # array elements and map entries, all levels together
 
 
-_TOO_NESTED = (f"body is nested too much: more than {MAX_BODY_CONTAINERS} arrays and maps or {MAX_BODY_ITEMS} "
-               "elements in all (tensors go as bytes or base64, not as lists)")
+_TOO_MUCH_STRUCTURE = (f"body has too much structure: more than {MAX_BODY_CONTAINERS} arrays and maps or "
+               f"{MAX_BODY_ITEMS} elements in all (tensors go as bytes or base64, not as lists)")
 
 
 class _StructureBudget:
@@ -389,7 +389,7 @@ class _StructureBudget:
         self.containers += 1
         self.items += n
         if self.containers > MAX_BODY_CONTAINERS or self.items > MAX_BODY_ITEMS:
-            raise BadRequest(_TOO_NESTED)
+            raise BadRequest(_TOO_MUCH_STRUCTURE)
 
     def array(self, lst: list) -> list:
         self._take(len(lst))
@@ -412,14 +412,14 @@ def _load(body: bytes, fmt: str) -> Any:
             raise
         except ValueError as exc:
             if "exceeds max" in str(exc):  # msgpack's own per-container cap
-                raise BadRequest(_TOO_NESTED) from None
+                raise BadRequest(_TOO_MUCH_STRUCTURE) from None
             raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
         except Exception as exc:
             raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
     # JSON has no list hook: counting brackets and commas bounds the same structure before
     # parsing (the protocol's strings carry neither in bulk; base64 has none)
     if body.count(b"[") + body.count(b"{") > MAX_BODY_CONTAINERS or body.count(b",") > MAX_BODY_ITEMS:
-        raise BadRequest(_TOO_NESTED)
+        raise BadRequest(_TOO_MUCH_STRUCTURE)
     try:
         return json.loads(body)
     except Exception as exc:

@@ -114,7 +114,7 @@ def test_a_body_that_would_decode_into_far_more_objects_than_bytes_is_refused(fm
     many_items = dump({"v": 1, "state": [[0] * 4000 for _ in range(P.MAX_BODY_ITEMS // 4000 + 1)]})
     one_long_list = dump({"v": 1, "state": [None] * (P.MAX_BODY_ITEMS + 1)})
     for body in (many_containers, many_items, one_long_list):
-        with pytest.raises(BadRequest, match="nested too much"):
+        with pytest.raises(BadRequest, match="too much structure"):
             P.decode_request(body, fmt)
     # a legitimately long state list is still a state list
     req = sample_request()

@@ -124,7 +124,7 @@ def test_a_body_of_nested_empty_lists_is_refused_before_it_is_built(client, tb, 
     obj["state"] = [[] for _ in range(200_000)]  # ~200 KB on the wire, ~13 MB of lists if decoded
     r = post(client, tb, obj, fmt)
     assert_refused(client, tb, r, 400, "bad_request")
-    assert "nested too much" in r.json()["error"]["message"]
+    assert "too much structure" in r.json()["error"]["message"]
 
 
 def test_a_frame_id_beyond_int64_is_refused_before_inference(client, tb):
