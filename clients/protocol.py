@@ -369,51 +369,70 @@ def _dump(obj: Any, fmt: str) -> bytes:
 # A body of the protocol is a handful of maps and short lists; its bulk is tensor bytes
 # (msgpack bin, JSON base64 strings). Without a bound on the structure, a body within the
 # size limit could still decode into many times its size in Python objects (1 MiB of
-# empty msgpack arrays decodes into ~65 MiB of lists), so both decoders count what they build.
+# empty msgpack arrays decodes into ~65 MiB of lists), so both formats are counted before
+# anything is built.
 MAX_BODY_CONTAINERS = 4096  # arrays and maps, all levels together
 MAX_BODY_ITEMS = 1 << 16  # array elements and map entries, all levels together
 
 
 _TOO_MUCH_STRUCTURE = (f"body has too much structure: more than {MAX_BODY_CONTAINERS} arrays and maps or "
-               f"{MAX_BODY_ITEMS} elements in all (tensors go as bytes or base64, not as lists)")
+                       f"{MAX_BODY_ITEMS} elements in all (tensors go as bytes or base64, not as lists)")
 
 
-class _StructureBudget:
-    """Counts what a decoder has built; refuses the body past either bound."""
+# msgpack type bytes: strings and bins -> width of their length field (their payload is
+# skipped); fixed-size scalars -> their size; the extension types, which the protocol has none of
+_MSGPACK_SIZED = {0xC4: 1, 0xC5: 2, 0xC6: 4, 0xD9: 1, 0xDA: 2, 0xDB: 4}
+_MSGPACK_FIXED = {0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8, 0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8}
+_MSGPACK_EXT = {0xC7, 0xC8, 0xC9, 0xD4, 0xD5, 0xD6, 0xD7, 0xD8}
 
-    def __init__(self) -> None:
-        self.containers = 0
-        self.items = 0
 
-    def _take(self, n: int) -> None:
-        self.containers += 1
-        self.items += n
-        if self.containers > MAX_BODY_CONTAINERS or self.items > MAX_BODY_ITEMS:
+def _check_msgpack_structure(body: bytes) -> None:
+    """Walk the headers of a msgpack body without building anything and refuse it past
+    the structure limits. A counter in msgpack's container hooks would fire only when a
+    container completes, after the scalars of the open ones were built. A truncated or
+    malformed body is left to the decoder to report."""
+    n, pos, pending, containers, items = len(body), 0, 1, 0, 0
+    while pending and pos < n:
+        b = body[pos]
+        pos += 1
+        pending -= 1
+        if b <= 0x7F or b >= 0xE0 or b in (0xC0, 0xC2, 0xC3):  # fixint, nil, booleans
+            continue
+        if 0xA0 <= b <= 0xBF:  # fixstr
+            pos += b & 0x1F
+            continue
+        if b in _MSGPACK_FIXED:
+            pos += _MSGPACK_FIXED[b]
+            continue
+        if b in _MSGPACK_SIZED:
+            width = _MSGPACK_SIZED[b]
+            pos += width + int.from_bytes(body[pos:pos + width], "big")
+            continue
+        if b in _MSGPACK_EXT:
+            raise BadRequest("body holds a msgpack extension type, which the protocol does not use")
+        if 0x80 <= b <= 0x8F or 0x90 <= b <= 0x9F:
+            count, is_map = b & 0x0F, b <= 0x8F
+        elif b in (0xDC, 0xDD, 0xDE, 0xDF):
+            width = 2 if b in (0xDC, 0xDE) else 4
+            count, is_map = int.from_bytes(body[pos:pos + width], "big"), b >= 0xDE
+            pos += width
+        else:  # 0xC1, never used: the decoder says so
+            return
+        containers += 1
+        items += count
+        if containers > MAX_BODY_CONTAINERS or items > MAX_BODY_ITEMS:
             raise BadRequest(_TOO_MUCH_STRUCTURE)
-
-    def array(self, lst: list) -> list:
-        self._take(len(lst))
-        return lst
-
-    def mapping(self, d: dict) -> dict:
-        self._take(len(d))
-        return d
+        pending += 2 * count if is_map else count
 
 
 def _load(body: bytes, fmt: str) -> Any:
     if fmt == "msgpack":
-        budget = _StructureBudget()
+        _check_msgpack_structure(body)
         try:
-            # the per-container caps stop one huge array before it is built; the hooks bound
-            # the total, firing as each container completes
-            return msgpack.unpackb(body, raw=False, strict_map_key=True, max_array_len=MAX_BODY_ITEMS,
-                                   max_map_len=MAX_BODY_ITEMS, list_hook=budget.array, object_hook=budget.mapping)
-        except BadRequest:
-            raise
-        except ValueError as exc:
-            if "exceeds max" in str(exc):  # msgpack's own per-container cap
-                raise BadRequest(_TOO_MUCH_STRUCTURE) from None
-            raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
+            # msgpack reserves room for an array as its header declares: keep its own caps
+            # (by default the body's length) so a truncated body cannot reserve more
+            return msgpack.unpackb(body, raw=False, strict_map_key=True, max_array_len=min(MAX_BODY_ITEMS, len(body)),
+                                   max_map_len=min(MAX_BODY_ITEMS, len(body) // 2))
         except Exception as exc:
             raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
     # JSON has no list hook: counting brackets and commas bounds the same structure before

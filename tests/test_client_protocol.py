@@ -2,6 +2,7 @@
 
 import base64
 import json
+import tracemalloc
 
 import msgpack
 import numpy as np
@@ -116,6 +117,19 @@ def test_a_body_that_would_decode_into_far_more_objects_than_bytes_is_refused(fm
     for body in (many_containers, many_items, one_long_list):
         with pytest.raises(BadRequest, match="too much structure"):
             P.decode_request(body, fmt)
+    # nothing is built first: not the scalars of arrays still open (a hook that fires when a
+    # container completes would see them too late), nor room for arrays a cut body declares
+    open_arrays = b"".join(b"\xdc\xff\xff" + b"\xa2AB" * 2000 for _ in range(40)) + b"\x90"
+    declared = b"\xdc\xff\xff" * 1023
+    for body in (open_arrays, declared):
+        tracemalloc.start()
+        with pytest.raises(BadRequest):
+            P.decode_request(body, "msgpack")
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert peak < 1_000_000, f"decoding reserved {peak} bytes"
+    with pytest.raises(BadRequest, match="extension type"):
+        P.decode_request(msgpack.packb({"v": 1, "state": msgpack.ExtType(5, b"x" * 8)}), "msgpack")
     # a legitimately long state list is still a state list
     req = sample_request()
     req.state = np.zeros(5000)
