@@ -95,12 +95,19 @@ class PolicySpec:
     action_dim: int = 10
     #: how the model takes a :class:`Prefix` (the manifest's ``sampler.prefix``), or None
     prefix_conditioning: str | None = None
+    #: the manifest's ``action.robot``, ``action.frame`` and ``action.rate_hz``: the robot
+    #: the model was trained for, the frame of its poses and its chunk rows' spacing
+    #: (robot and rate None where the bundle predates them)
+    robot: str | None = None
+    action_frame: str = "world"
+    rate_hz: float | None = None
 
     @classmethod
     def from_model_info(cls, info: Mapping[str, Any]) -> "PolicySpec":
         """From the JSON of ``GET /v1/model`` (or the ``focuspool/<ns>/model`` queryable)."""
         manifest = info.get("manifest") or {}
         model = info.get("model") or {}
+        action = manifest.get("action") or {}
         cams = manifest.get("cameras") or []
         return cls(
             name=str(model.get("name", manifest.get("name", "?"))),
@@ -112,8 +119,11 @@ class PolicySpec:
             n_action_steps=int(model.get("n_action_steps", manifest.get("n_action_steps", 0))),
             trained=info.get("trained", model.get("trained")),
             version=model.get("version"),
-            action_dim=int(model.get("action_dim", (manifest.get("action") or {}).get("dim", 10))),
+            action_dim=int(model.get("action_dim", action.get("dim", 10))),
             prefix_conditioning=model.get("prefix_conditioning") or (manifest.get("sampler") or {}).get("prefix"),
+            robot=action.get("robot"),
+            action_frame=str(action.get("frame") or "world"),
+            rate_hz=None if action.get("rate_hz") is None else float(action["rate_hz"]),
         )
 
 

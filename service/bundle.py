@@ -72,8 +72,14 @@ class KeyDim(_Model):
 class ActionSpec(_Model):
     dim: int = Field(gt=0)
     layout: list[KeyDim]
-    frame: str = "world"
+    #: the frame of the model's poses, in and out: ``world`` (robosuite's) or ``base`` (the arm's)
+    frame: Literal["world", "base"] = "world"
     gripper: str | None = None
+    #: the robot the demonstrations came from and the control rate (Hz) the chunk rows are
+    #: spaced at; None in bundles from before they were recorded (a robot client refuses
+    #: to guess: docs/bundle.md)
+    robot: str | None = Field(default=None, min_length=1)
+    rate_hz: float | None = Field(default=None, gt=0)
 
     @model_validator(mode="after")
     def _layout_sums(self):

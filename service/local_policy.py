@@ -37,7 +37,8 @@ class LocalBundlePolicy:
             crop_hw={c.name: tuple(c.crop_hw) for c in m.cameras},
             state=tuple((s.key, s.dim) for s in m.state), horizon=m.horizon, n_action_steps=m.n_action_steps,
             trained=m.trained, version=self.runtime.version, action_dim=m.action.dim,
-            prefix_conditioning=m.sampler.prefix if m.supports_prefix else None)
+            prefix_conditioning=m.sampler.prefix if m.supports_prefix else None,
+            robot=m.action.robot, action_frame=m.action.frame, rate_hz=m.action.rate_hz)
 
     def reset(self) -> None:
         self._reset_next = True

@@ -39,7 +39,8 @@ REPO = Path(__file__).resolve().parents[1]
 def bundle(tmp_path_factory):
     # an untrained test bundle: its actions are arbitrary, far from the arm, so every
     # tick exercises the safety layer
-    return write_test_bundle(tmp_path_factory.mktemp("xarm") / "bundle").path
+    return write_test_bundle(tmp_path_factory.mktemp("xarm") / "bundle", robot="XArm7", frame="base",
+                             rate_hz=10.0).path
 
 
 @pytest.fixture(scope="module")
@@ -271,13 +272,41 @@ def test_start_outside_the_box_is_refused_before_anything_moves(server, backend)
     backend.enable()
     steps = backend.steps
     policy = _policy(server.zenoh_endpoint)
-    limits = SafetyLimits(workspace_min=(-0.35, -0.4, 0.8), workspace_max=(0.35, 0.4, 1.0))  # the arm is at z 1.21
+    limits = SafetyLimits(workspace_min=(0.25, -0.3, -0.095), workspace_max=(0.68, 0.3, 0.25))  # the arm: z 0.30
     robot = XArmRobot(backend, backend.cameras(), SafetyLayer(limits), ServoStreamer(backend, limits, 10.0))
     try:
         result = run_policy(policy, robot, ExecutorConfig(rate_hz=10, low_water=3, clock="wall"), duration_s=5.0)
     finally:
         policy.close()
-    assert "starts outside the workspace box (z = 1.2" in result.reason and backend.steps == steps
+    assert "starts outside the workspace box (z = 0." in result.reason and "not in [-0.095, 0.250]" in result.reason
+    assert backend.steps == steps
+
+
+@pytest.mark.parametrize("action, refusal", [
+    ({"robot": "Panda", "frame": "world", "rate_hz": 20.0}, "was trained for the Panda (action.robot)"),
+    ({"robot": "XArm7", "frame": "world", "rate_hz": 20.0}, "acts in the 'world' frame (action.frame)"),
+    ({}, "does not say which robot it was trained for (action.robot is missing"),
+])
+def test_a_model_for_another_robot_or_frame_is_refused_before_the_arm_is_opened(tmp_path, capsys, action, refusal):
+    emb = {"robot": action.get("robot"), "frame": action.get("frame", "world"), "rate_hz": action.get("rate_hz")}
+    other = write_test_bundle(tmp_path / "other", **emb).path
+    opened = []
+    orig = SimXArmBackend.connect
+    SimXArmBackend.connect = lambda self: opened.append(self) or orig(self)
+    try:
+        with RunningServer(other, token=TOKEN) as srv:
+            rc = cli.main(["run", "--backend", "sim", "--server", srv.zenoh_endpoint, "--namespace", "test",
+                           "--token", TOKEN, "--duration", "2"])
+    finally:
+        SimXArmBackend.connect = orig
+    assert rc == 2 and refusal in capsys.readouterr().err
+    assert not opened  # refused before the (simulated) arm was reached
+
+
+def test_the_model_sets_the_control_rate_and_another_one_is_refused(server, capsys):
+    assert cli.main(["run", "--backend", "sim", "--server", server.zenoh_endpoint, "--namespace", "test",
+                     "--token", TOKEN, "--rate", "20", "--duration", "1"]) == 2
+    assert "--rate 20 Hz differs from the model's control rate (action.rate_hz 10 Hz" in capsys.readouterr().err
 
 
 def test_bad_configuration_fails_at_start_naming_the_field(capsys):

@@ -16,10 +16,10 @@ from clients.xarm.safety import RateLimiter, SafetyError, SafetyLayer, SafetyLim
 from clients.xarm.sdk import XArmSdkBackend
 from clients.xarm.streamer import ServoStreamer
 
-LIMITS = SafetyLimits(workspace_min=(-0.3, -0.3, 0.8), workspace_max=(0.3, 0.3, 1.3), max_step_m=0.03,
+LIMITS = SafetyLimits(workspace_min=(0.15, -0.3, -0.1), workspace_max=(0.75, 0.3, 0.4), max_step_m=0.03,
                       max_rot_step_rad=0.1, max_speed=0.2, max_accel=1.0, max_ang_speed=1.0,
                       gripper_min=-1.0, gripper_max=0.5)
-START = Target(np.array([0.0, 0.0, 1.0]), rotation.rpy_to_matrix([np.pi, 0.0, 0.0]), -1.0)
+START = Target(np.array([0.45, 0.0, 0.1]), rotation.rpy_to_matrix([np.pi, 0.0, 0.0]), -1.0)
 
 
 def action(pos, rot=START.rot, gripper=-1.0):
@@ -35,21 +35,21 @@ def layer():
 # ----------------------------------------------------------------------------- layer
 def test_out_of_box_target_is_clipped_into_the_workspace():
     s = layer()
-    s.last = Target(np.array([0.29, 0.0, 0.81]), START.rot, -1.0)
-    safe, reasons = s.filter(action([0.31, 0.0, 0.79]))  # 1.4 cm outside on two axes: within one step
+    s.last = Target(np.array([0.74, 0.0, -0.09]), START.rot, -1.0)
+    safe, reasons = s.filter(action([0.76, 0.0, -0.11]))  # 1.4 cm outside on two axes: within one step
     assert reasons == ["workspace"]
-    np.testing.assert_allclose(safe.pos, [0.3, 0.0, 0.8])
+    np.testing.assert_allclose(safe.pos, [0.75, 0.0, -0.1])
     assert s.stats.clipped["workspace"] == 1
 
 
 def test_a_too_large_step_is_shortened_to_max_step_along_the_same_direction():
     s = layer()
-    safe, reasons = s.filter(action([0.1, 0.0, 1.0]))
+    safe, reasons = s.filter(action([0.55, 0.0, 0.1]))
     assert reasons == ["step"]
-    np.testing.assert_allclose(safe.pos, [0.03, 0.0, 1.0])
+    np.testing.assert_allclose(safe.pos, [0.48, 0.0, 0.1])
     # the next tick starts from the safe target, not from the policy's wish
-    safe, _ = s.filter(action([0.1, 0.0, 1.0]))
-    np.testing.assert_allclose(safe.pos, [0.06, 0.0, 1.0])
+    safe, _ = s.filter(action([0.55, 0.0, 0.1]))
+    np.testing.assert_allclose(safe.pos, [0.51, 0.0, 0.1])
 
 
 def test_a_too_large_rotation_is_turned_part_way_and_the_gripper_is_clipped():
@@ -64,7 +64,7 @@ def test_a_too_large_rotation_is_turned_part_way_and_the_gripper_is_clipped():
 
 def test_a_target_within_every_limit_passes_unchanged():
     s = layer()
-    a = action([0.01, -0.01, 1.01], rotation.rpy_to_matrix([np.pi, 0.0, 0.05]), 0.2)
+    a = action([0.46, -0.01, 0.11], rotation.rpy_to_matrix([np.pi, 0.0, 0.05]), 0.2)
     safe, reasons = s.filter(a)
     assert reasons == []
     np.testing.assert_allclose(safe.action10(), a, atol=1e-12)
@@ -78,7 +78,7 @@ def test_non_finite_degenerate_or_misshapen_actions_are_refused(bad):
 
 @pytest.mark.parametrize("field,value,words", [
     ("max_speed", 0, "max_speed must be a positive number"),
-    ("workspace_min", (0.5, 0, 0), "must be below workspace_max"),
+    ("workspace_min", (0.7, 0, 0), "must be below workspace_max"),
     ("gripper_max", 2.0, "gripper_min/gripper_max"),
     ("max_sped", 1.0, "unknown safety setting(s) max_sped"),
 ])
@@ -103,23 +103,35 @@ def test_a_too_fast_move_is_slowed_to_max_speed_and_max_accel_and_does_not_overs
     r.reset(START.pos, START.rot)
     goal = START.pos + [0.1, 0.0, 0.0]
     path = [r.step(goal, START.rot)[0] for _ in range(200)]
+    end = START.pos[0] + 0.1
     steps = np.linalg.norm(np.diff(np.vstack([START.pos, *path]), axis=0), axis=1)
     assert steps.max() <= LIMITS.max_speed * dt + 1e-12
     accel = np.abs(np.diff(steps / dt)) / dt
     assert accel.max() <= LIMITS.max_accel * (1 + 1e-9)
     xs = np.array(path)[:, 0]
-    assert xs.max() <= 0.1 + 1e-9 and xs[-1] == pytest.approx(0.1, abs=1e-4)
+    assert xs.max() <= end + 1e-6 and xs[-1] == pytest.approx(end, abs=1e-4)  # Ruckig lands within a micron
     assert r.limited["speed"] > 0 and r.limited["accel"] > 0
     # 0.1 m at 0.2 m/s with 1 m/s^2 ramps takes about 0.7 s, not one servo tick
-    assert 0.6 <= dt * int(np.argmax(np.isclose(xs, 0.1, atol=1e-4))) <= 1.0
+    assert 0.6 <= dt * int(np.argmax(np.isclose(xs, end, atol=1e-4))) <= 1.0
 
 
-def test_rotation_speed_is_limited_per_servo_tick():
-    r = RateLimiter(LIMITS, 0.01)
+@pytest.mark.parametrize("turn", [1.0, 0.3, 2.5])
+def test_rotation_speed_and_its_change_are_limited_per_servo_tick(turn):
+    dt, lim = 0.01, SafetyLimits(max_ang_speed=0.8, max_ang_accel=4.0)
+    r = RateLimiter(lim, dt)
     r.reset(START.pos, START.rot)
-    goal = rotation.rpy_to_matrix([np.pi, 0.0, 1.0])
-    _, rot = r.step(START.pos, goal)
-    assert rotation.rotation_angle(START.rot, rot) == pytest.approx(0.01, abs=1e-9)
+    goal = rotation.rpy_to_matrix([np.pi, 0.0, turn])
+    rots = [START.rot] + [r.step(START.pos, goal)[1] for _ in range(500)]
+    speed = np.array([rotation.rotation_angle(a, b) for a, b in zip(rots, rots[1:])]) / dt
+    assert speed.max() <= lim.max_ang_speed * (1 + 1e-9)
+    assert np.abs(np.diff(speed)).max() <= lim.max_ang_accel * dt * (1 + 1e-6)
+    assert speed[0] == pytest.approx(lim.max_ang_accel * dt)  # from rest: accelerating, not at full speed
+    assert rotation.rotation_angle(rots[-1], goal) < 1e-4  # arrived, and stayed
+    # full speed reached only on a turn long enough for it (v^2 / a = 0.16 rad here)
+    assert (speed.max() == pytest.approx(lim.max_ang_speed)) == (turn > 0.2)
+    # the time it took: the turn at full speed, plus the ramps, minus nothing
+    took = dt * int(np.argmax([rotation.rotation_angle(x, goal) < 1e-3 for x in rots]))
+    assert took >= turn / lim.max_ang_speed
 
 
 # ---------------------------------------------------------------------------- streamer
@@ -469,8 +481,8 @@ def test_commands_never_leave_the_box_when_the_target_slides_along_a_wall():
 
 def test_the_layer_refuses_to_start_outside_the_box():
     s = SafetyLayer(LIMITS)
-    with pytest.raises(SafetyError, match=r"outside the workspace box \(z = 0.600 m not in \[0.800, 1.300\]\)"):
-        s.reset(Target(np.array([0.0, 0.0, 0.6]), START.rot, -1.0))
+    with pytest.raises(SafetyError, match=r"outside the workspace box \(z = -0.300 m not in \[-0.100, 0.400\]\)"):
+        s.reset(Target(np.array([0.45, 0.0, -0.3]), START.rot, -1.0))
 
 
 def test_a_late_servo_tick_never_sends_a_longer_step():

@@ -4,6 +4,7 @@ layout of docs/architecture.md.
     focuspool-collect --task lift --robot Panda --episodes 100 --workers 2 \\
         --out data/lift_panda.hdf5 [--seed-start 0] [--resume] [--full-quality]
     focuspool-collect inspect FILE --demo 0 --out demo0.png
+    focuspool-collect --through xarm --task lift --robot XArm7 --episodes 100 --out data/lift_xarm7.hdf5
 
 Each worker process (spawn context) builds one rendering environment and runs
 whole episodes, returning arrays; only the parent writes the file. Only
@@ -161,6 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="give up after this many episodes in this run (default: max(2 x episodes, episodes + 20))")
     add("--overwrite", action="store_true", help="replace an existing <out> or <out>.partial instead of refusing")
     add("-v", "--verbose", action="store_true", help="print a line for every demo written and every failed seed")
+    add("--through", choices=["sim", "xarm"], default="sim",
+        help="sim: step the robosuite env directly (default); xarm: record the XArm7 twin through "
+        "focuspool-xarm's recording path (safety layer, servo stream, the arm's base frame, --rate Hz; "
+        "training.xarm_collect)")
+    from training.xarm_collect import add_arguments
+
+    add_arguments(p)
     add_debug_flag(p)
     return p
 
@@ -330,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
         args = build_inspect_parser().parse_args(argv[1:])
         return run_cli("focuspool-collect inspect", lambda: inspect_main(args), args.debug)
     args = build_parser().parse_args(argv)
+    if args.through == "xarm":
+        from training.xarm_collect import collect_through_xarm
+
+        return run_cli("focuspool-collect", lambda: collect_through_xarm(args), args.debug)
     return run_cli("focuspool-collect", lambda: collect(args), args.debug)
 
 

@@ -110,6 +110,7 @@ def export_bundle(
     int8_calibration: list[dict[str, np.ndarray]] | None = None,
     int8_ops: tuple[str, ...] | None = None,
     prefix: bool = True,
+    embodiment: dict[str, Any] | None = None,
 ) -> Path:
     """Writes the bundle under a temporary name, checks onnxruntime against torch on a
     random frame, then renames it into place. With ``int8_calibration`` (encoder
@@ -128,7 +129,7 @@ def export_bundle(
     try:
         _write_bundle(policy, tmp, name=name, trained=trained, image_hw=image_hw, provenance=provenance,
                       normalizer_stats=normalizer_stats, int8_calibration=int8_calibration, int8_ops=int8_ops,
-                      prefix=prefix)
+                      prefix=prefix, embodiment=embodiment)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a failed export leaves nothing behind
         raise
@@ -153,7 +154,8 @@ def export_bundle(
 def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: bool, image_hw: tuple[int, int],
                   provenance: dict[str, Any] | None, normalizer_stats: dict[str, Any] | None,
                   int8_calibration: list[dict[str, np.ndarray]] | None,
-                  int8_ops: tuple[str, ...] | None = None, prefix: bool = True) -> None:
+                  int8_ops: tuple[str, ...] | None = None, prefix: bool = True,
+                  embodiment: dict[str, Any] | None = None) -> None:
     """Everything of :func:`export_bundle` that writes into the temporary directory."""
     cfg = policy.cfg
     cams = cfg.encoder.cameras
@@ -216,7 +218,8 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
         "n_obs_steps": cfg.n_obs_steps,
         "horizon": cfg.horizon,
         "n_action_steps": cfg.n_action_steps,
-        "action": {"dim": cfg.action_dim, "layout": ACTION_LAYOUT, "frame": "world", "gripper": "-1 open, +1 closed"},
+        "action": {"dim": cfg.action_dim, "layout": ACTION_LAYOUT, "gripper": "-1 open, +1 closed",
+                   **action_embodiment(embodiment)},
         "sampler": {"kind": cfg.head.sampler, "steps": cfg.head.inference_steps,
                     **({"prefix": policy.prefix_kind} if prefix else {})},
         "precision": precision,
@@ -236,6 +239,16 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
     # exporter bug fails here, naming the field, rather than at the server.
     verify_consistency(parse_manifest(json.loads(json.dumps(manifest))))
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+
+
+def action_embodiment(embodiment: dict[str, Any] | None) -> dict[str, Any]:
+    """The manifest's ``action.frame``, ``action.robot`` and ``action.rate_hz`` from a
+    checkpoint's ``embodiment`` (``training.data.reader.embodiment``); a checkpoint from
+    before it was recorded gives the world frame and no robot or rate."""
+    emb = embodiment or {}
+    out: dict[str, Any] = {"frame": emb.get("frame") or "world"}
+    out.update({k: emb[k] for k in ("robot", "rate_hz") if emb.get(k) is not None})
+    return out
 
 
 def _normalizer_stats(policy: FocusPoolPolicy, given: dict[str, Any] | None) -> dict[str, Any]:
@@ -417,6 +430,7 @@ def _export_cli(args: argparse.Namespace) -> int:
         int8_calibration=calibration,
         int8_ops=tuple(args.int8_ops),
         prefix=not args.no_prefix,
+        embodiment=meta.get("embodiment"),
     )
     print(f"wrote bundle {out}")
     return 0

@@ -120,6 +120,9 @@ def write_test_bundle(
     seed: int = 0,
     realistic: bool = False,
     realistic_steps: int = 10,
+    robot: str | None = None,
+    frame: str = "world",
+    rate_hz: float | None = None,
 ) -> TestBundle:
     """Write a complete bundle directory (graphs + manifest.json) and describe it."""
     from onnx import TensorProto, helper, numpy_helper
@@ -283,7 +286,8 @@ def write_test_bundle(
         "n_obs_steps": n_obs_steps,
         "horizon": horizon,
         "n_action_steps": min(8, horizon),
-        "action": {"dim": action_dim, "layout": layout, "frame": "world", "gripper": "-1 open, +1 closed"},
+        "action": {"dim": action_dim, "layout": layout, "frame": frame, "gripper": "-1 open, +1 closed",
+                   **({"robot": robot} if robot else {}), **({"rate_hz": rate_hz} if rate_hz else {})},
         "sampler": {"kind": "ddim", "steps": realistic_steps if realistic else 1},
         "model": {"pooling": "test-linear", "stage": "none", "feature_dim": feature_dim,
                   "attention_hw": list(grid) if grid is not None else None},

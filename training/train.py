@@ -35,7 +35,7 @@ from .checkpoint import (
 )
 from .config import TrainConfig, arithmetic, dotted_differences, normalised_train_config, stored_policy_config
 from .data.dataset import DemoDataset, describe_target_report
-from .data.reader import training_split
+from .data.reader import embodiment, training_split
 from .data.stats import stats_to_lists
 from .data.targets import stage_grid
 from .determinism import EpochOrder, SeededWindows, rng_state, seed_all, set_rng_state
@@ -158,8 +158,11 @@ class Trainer:
         pcfg = cfg.policy
         grid = stage_grid(pcfg.encoder.stage, pcfg.encoder.image_hw[0])
         split, note = cfg.data_split, None
+        #: the robot, frame and control rate of the demos (the bundle's ``action`` repeats them)
+        self.embodiment: dict[str, Any] = {}
         with contextlib.suppress(OSError), h5py.File(cfg.data, "r") as f:  # unreadable: the dataset says why
             split, note = training_split(f, cfg.data_split)
+            self.embodiment = embodiment(f)
         if note and self.rank == 0:
             print(f"focuspool-train: {note}", file=sys.stderr)
         self.dataset = DemoDataset(
@@ -255,6 +258,7 @@ class Trainer:
             "dataset_sha256": self.dataset.dataset_sha256,
             "image_hw": list(next(iter(self.dataset.image_hw.values()))),
             "normalizer_stats": stats_to_lists(self.dataset.stats),
+            "embodiment": self.embodiment,
             "evaluation": evaluation,
             "best_success": self.best_success,
             "code": self.code,

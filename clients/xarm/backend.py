@@ -35,6 +35,8 @@ class ArmState:
 class ArmBackend(Protocol):
     #: short name for logs and file metadata (``xarm7-sdk``, ``xarm7-sim``)
     name: str
+    #: the robot, as a bundle's ``action.robot`` names it (``XArm7``)
+    robot: str
     #: how often :meth:`servo` must be called while moving
     servo_rate_hz: float
     #: ``base`` or ``world``: the frame of every pose

@@ -18,6 +18,7 @@ watchdog, the policy or an error.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -26,6 +27,7 @@ from pathlib import Path
 from ..cli_support import add_debug_flag, run_cli
 from ..executor import ExecutorConfig
 from .backend import ArmError
+from .guards import check_model_fits, control_rate
 from .safety import SafetyLayer, SafetyLimits, Target
 from .streamer import ServoStreamer
 
@@ -43,7 +45,7 @@ def _value(text: str):
 def load_limits(backend: str, path: str | None, sets: list[str]) -> SafetyLimits:
     """The backend's default limits, then the file, then each ``--set``; a bad or
     unknown field fails here, naming it."""
-    data: dict = dict(REAL_WORKSPACE) if backend == "real" else {}
+    data: dict = dict(REAL_WORKSPACE) if backend == "real" else {}  # the defaults: the simulated twin's table
     if path:
         try:
             data.update(json.loads(Path(path).read_text()))
@@ -76,7 +78,9 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--limits", help="JSON file of safety limits (docs/xarm.md)")
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="one safety limit, e.g. --set max_speed=0.1 (repeatable)")
-        q.add_argument("--rate", type=float, default=10.0, help="control rate in Hz (default 10)")
+        q.add_argument("--rate", type=float, default=None,
+                       help="control rate in Hz (run: the model's own, action.rate_hz, and another one is refused; "
+                       "record: default 10)")
         q.add_argument("--task", default="lift", help="sim backend: the tabletop task (default lift)")
         q.add_argument("--seed", type=int, default=0, help="sim backend: first scene seed (default 0)")
         q.add_argument("--episodes", type=int, default=1, help="episodes (default 1)")
@@ -117,6 +121,16 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", required=True, help="the HDF5 file to write")
     rec.add_argument("--resume", action="store_true", help="go on with OUT.partial from an interrupted recording")
     return p
+
+
+def _backend_class(name: str):
+    if name == "sim":
+        from .sim import SimXArmBackend
+
+        return SimXArmBackend
+    from .sdk import XArmSdkBackend
+
+    return XArmSdkBackend
 
 
 def build_backend(args, image_hw: tuple[int, int]):
@@ -179,7 +193,9 @@ def _main(args: argparse.Namespace) -> int:
     config: ExecutorConfig | None = None
     try:
         limits = load_limits(args.backend, args.limits, args.set)
-        if args.episodes < 1 or not args.rate > 0:
+        if args.command == "record" and args.rate is None:
+            args.rate = 10.0
+        if args.episodes < 1 or not (args.rate is None or args.rate > 0):
             raise ValueError("--episodes must be at least 1 and --rate positive")
         if args.command == "record" and args.driver == "waypoints" and not args.waypoints:
             raise ValueError("--driver waypoints needs --waypoints FILE")
@@ -193,8 +209,9 @@ def _main(args: argparse.Namespace) -> int:
             check_address(args.server, args.stream)
             check_session_id(args.session)
             # the executor's settings too, before the arm and the cameras are opened
-            config = ExecutorConfig(rate_hz=args.rate, low_water=args.low_water, clock="wall", prefix=args.prefix,
-                                    rows=args.rows)
+            # (at the rate asked or 10 Hz; the model's own rate replaces it once the server has told it)
+            config = ExecutorConfig(rate_hz=args.rate or 10.0, low_water=args.low_water, clock="wall",
+                                    prefix=args.prefix, rows=args.rows)
     except ValueError as exc:
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 2
@@ -227,6 +244,14 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
         return 3
     if spec.trained is False:
         log(f"note: the server's model {spec.name!r} is an untrained placeholder")
+    try:
+        backend_class = _backend_class(args.backend)
+        check_model_fits(spec, backend_class.robot, backend_class.frame)
+        config = dataclasses.replace(config, rate_hz=control_rate(spec, args.rate))
+    except ValueError as exc:
+        policy.close()
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return 2
     sizes = {tuple(spec.image_hw[c]) for c in spec.cameras}
     try:
         if len(sizes) != 1:
@@ -257,7 +282,7 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
         for episode in range(args.episodes):
             if episode and args.backend == "sim":
                 backend.reset(args.seed + episode)
-            streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log, warn=_warn)
+            streamer = ServoStreamer(backend, limits, config.rate_hz, dry_run=args.dry_run, log=log, warn=_warn)
             robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
             result = run_policy(policy, robot, config, duration_s=args.duration,
                                 until=(lambda: backend.success) if args.backend == "sim" else None)
@@ -297,12 +322,11 @@ def _record(args, limits: SafetyLimits) -> int:
     from .record import (
         KeyboardGripper,
         WaypointDriver,
+        drive_episode,
         load_waypoints,
-        record_driven,
         record_guided,
         recording_env_args,
     )
-    from .robot import XArmRobot
     from .run import Interrupted
 
     log = _log(args)
@@ -342,16 +366,11 @@ def _record(args, limits: SafetyLimits) -> int:
             if args.driver == "teach":
                 buf = record_guided(backend, cameras, keys, args.rate, max_s=args.max_seconds)
             else:
-                streamer = ServoStreamer(backend, limits, args.rate, dry_run=args.dry_run, log=log, warn=_warn)
-                robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
                 state = backend.state()
                 start = Target(state.pos, state.rot, -1.0)
                 waypoints, speed = load_waypoints(args.waypoints, start)
-                try:
-                    buf = record_driven(robot, WaypointDriver(waypoints, speed, args.rate, start), args.rate,
-                                        max_s=args.max_seconds)
-                finally:
-                    streamer.stop("episode recorded")
+                buf = drive_episode(backend, cameras, limits, WaypointDriver(waypoints, speed, args.rate, start),
+                                    args.rate, max_s=args.max_seconds, dry_run=args.dry_run, log=log, warn=_warn)
                 if not args.dry_run:
                     backend.enable()
             if writer is None:

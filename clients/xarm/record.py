@@ -32,7 +32,8 @@ import numpy as np
 from .. import rotation
 from .backend import ArmBackend, ArmState, Camera, CameraFrame
 from .robot import XArmRobot
-from .safety import Target
+from .safety import SafetyLayer, SafetyLimits, Target
+from .streamer import ServoStreamer
 
 
 @dataclass
@@ -221,6 +222,21 @@ def record_driven(robot: XArmRobot, driver: WaypointDriver, rate_hz: float, *, m
         k += 1
         time.sleep(max(0.0, t0 + k * dt - time.monotonic()))
     return buf
+
+
+def drive_episode(backend: ArmBackend, cameras: dict[str, Camera], limits: SafetyLimits, driver, rate_hz: float, *,
+                  max_s: float = 60.0, dry_run: bool = False, log: Callable[[str], None] | None = None,
+                  warn: Callable[[str], None] | None = None) -> EpisodeBuffer:
+    """One driven episode through a fresh safety layer and servo streamer (the
+    backend already enabled); the streamer is stopped whatever happens. ``driver``:
+    anything with ``done`` and ``action()`` (``WaypointDriver``, or a scripted expert
+    for the simulated twin, ``training.xarm_collect``)."""
+    streamer = ServoStreamer(backend, limits, rate_hz, dry_run=dry_run, log=log, warn=warn)
+    robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
+    try:
+        return record_driven(robot, driver, rate_hz, max_s=max_s)
+    finally:
+        streamer.stop("episode recorded")
 
 
 def record_guided(backend: ArmBackend, cameras: dict[str, Camera], keys: KeyboardGripper, rate_hz: float, *,

@@ -8,12 +8,14 @@ talks to a policy: the executor (``clients.executor``) does, and the run loop
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .. import layout
 from ..policy import Observation
 from .backend import ArmBackend, ArmError, ArmState, Camera
-from .safety import SafetyLayer, Target
+from .safety import MotionMonitor, SafetyLayer, Target
 from .sdk import controller_text
 from .streamer import ServoStreamer
 
@@ -30,6 +32,8 @@ class XArmRobot:
         self.cameras = dict(cameras)
         self.safety = safety
         self.streamer = streamer
+        joint_limits = getattr(backend, "joint_limits", None)
+        self.monitor = MotionMonitor(safety.limits, joint_limits() if joint_limits is not None else None)
         self.last_state: ArmState | None = None
         self.last_frames: dict = {}
         self.last_target: Target | None = None
@@ -59,6 +63,7 @@ class XArmRobot:
             frames = {role: cam.read() for role, cam in self.cameras.items()}
             state = self.backend.state()
         self._check_codes(state)
+        self.monitor.check(state.pos, self.streamer.commanded(), state.joint_pos, time.monotonic())
         self.last_state, self.last_frames = state, frames
         self._frame_id += 1
         stamp = min([f.timestamp for f in frames.values()] + [state.timestamp])

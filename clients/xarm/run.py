@@ -119,5 +119,6 @@ def run_policy(policy: Policy, robot: XArmRobot, config: ExecutorConfig, *, dura
         after = streamer.stopped_at - last_chunk_t
     return RunResult(reason=reason, completed=completed,
                      ticks=ex.stats.ticks, seconds=time.monotonic() - t0, executor=ex.stats,
-                     safety=robot.safety.stats.summary(), streamer=streamer.stats.summary(),
+                     safety={**robot.safety.stats.summary(), **robot.monitor.summary()},
+                     streamer=streamer.stats.summary(),
                      stop_after_last_chunk_s=after)

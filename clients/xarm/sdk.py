@@ -72,6 +72,7 @@ def default_api_factory(ip: str) -> Any:
 
 class XArmSdkBackend(ArmBackend):
     name = "xarm7-sdk"
+    robot = "XArm7"
     frame = "base"
     gripper_state = "opening fraction of the xArm Gripper, 0 closed .. 1 open"
 

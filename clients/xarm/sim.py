@@ -25,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .. import rotation
+from ..frames import RigidFrame
 from ..sim.env import CAMERAS, CONTROL_FREQ, SimEnv, make_env, policy_state_dict
 from .backend import ArmBackend, ArmError, ArmState, CameraFrame
 
@@ -32,7 +33,8 @@ from .backend import ArmBackend, ArmError, ArmState, CameraFrame
 class SimXArmBackend(ArmBackend):
     name = "xarm7-sim"
     servo_rate_hz = float(CONTROL_FREQ)
-    frame = "world"
+    robot = "XArm7"
+    frame = "base"
     gripper_state = "sum of |finger joint positions| (robosuite XArm7 gripper)"
 
     def __init__(self, task: str = "lift", image_size: int = 84, seed: int = 0, horizon: int | None = None):
@@ -43,6 +45,8 @@ class SimXArmBackend(ArmBackend):
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="xarm-sim")
         self._lock = threading.Lock()
         self.env: SimEnv | None = None
+        #: the arm's base in robosuite's world (read from the scene at connect)
+        self.base = RigidFrame.identity()
         self._obs: dict | None = None
         self._geometry: dict = {}
         self._gripper = -1.0
@@ -54,11 +58,19 @@ class SimXArmBackend(ArmBackend):
     def _on_sim(self, fn, *args):
         return self._pool.submit(fn, *args).result()
 
+    def run_in_sim(self, fn, *args):
+        """``fn(*args)`` on the simulator's own thread, between two steps (a scripted
+        driver reading the scene must not race a step under way)."""
+        return self._on_sim(fn, *args)
+
     # -- ArmBackend --------------------------------------------------------------------------
     def connect(self) -> None:
         if self.env is None:
             self.env = self._on_sim(lambda: make_env(self.task, "XArm7", image_size=self.image_size,
                                                      horizon=self.horizon))
+            robot = self.env.raw.robots[0]
+            self.base = RigidFrame(np.array(robot.base_pos, dtype=np.float64),
+                                   np.array(robot.base_ori, dtype=np.float64))
         self.reset(self.seed)
 
     def reset(self, seed: int) -> None:
@@ -88,18 +100,28 @@ class SimXArmBackend(ArmBackend):
             self._frame_id += 1
 
     def state(self) -> ArmState:
+        return self._state_of(self.world_observation(), time.time())
+
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The arm's joint ranges (rad), from the simulated model."""
+        model, robot = self.env.raw.sim.model, self.env.raw.robots[0]
+        ranges = np.array([model.jnt_range[model.joint_name2id(n)] for n in robot.robot_joints], dtype=np.float64)
+        return ranges[:, 0], ranges[:, 1]
+
+    def world_observation(self) -> dict:
+        """The last step's observation as ``clients.sim.env`` gives it, in robosuite's
+        world frame (for a scripted driver that reads the scene; a policy gets
+        :meth:`state` and the cameras, in the base frame)."""
         with self._lock:
             obs = self._obs
         if obs is None:
             raise ArmError("connect() first")
-        return self._state_of(obs, time.time())
+        return obs
 
-    @staticmethod
-    def _state_of(obs: dict, stamp: float) -> ArmState:
+    def _state_of(self, obs: dict, stamp: float) -> ArmState:
         parts = policy_state_dict(obs)
-        return ArmState(pos=np.asarray(obs["robot0_eef_pos"], dtype=np.float64).copy(),
-                        rot=rotation.quat_to_matrix(obs["robot0_eef_quat"]),
-                        gripper=float(parts["gripper"][0]),
+        pos, rot = self.base.pose_to_child(obs["robot0_eef_pos"], rotation.quat_to_matrix(obs["robot0_eef_quat"]))
+        return ArmState(pos=pos, rot=rot, gripper=float(parts["gripper"][0]),
                         joint_pos=np.asarray(obs["robot0_joint_pos"]).copy(),
                         joint_vel=np.asarray(obs["robot0_joint_vel"]).copy(),
                         timestamp=stamp)
@@ -109,7 +131,8 @@ class SimXArmBackend(ArmBackend):
             if self._stopped:
                 raise ArmError("the arm is stopped; enable() it first")
             grip = self._gripper
-        action = np.concatenate([np.asarray(pos, dtype=np.float64), rotation.matrix_to_axis_angle(rot), [grip]])
+        pos, rot = self.base.pose_to_parent(pos, rot)
+        action = np.concatenate([pos, rotation.matrix_to_axis_angle(rot), [grip]])
 
         def run():
             obs, _, _, info = self.env.step_raw7(action)
@@ -160,7 +183,8 @@ class SimXArmBackend(ArmBackend):
         if obs is None:
             raise ArmError("connect() first")
         frames = {r: CameraFrame(image=obs[f"{r}_image"], timestamp=stamp, frame_id=frame_id,
-                                 intrinsics=geometry[r][0], extrinsics=geometry[r][1]) for r in roles}
+                                 intrinsics=geometry[r][0], extrinsics=self.base.extrinsics_to_child(geometry[r][1]))
+                  for r in roles}
         return frames, self._state_of(obs, stamp)
 
 

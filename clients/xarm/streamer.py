@@ -80,6 +80,7 @@ class ServoStreamer:
         self._last_target_t: float | None = None
         self._last_chunk_t: float | None = None
         self._gripper_sent: float | None = None
+        self._sent_pos: np.ndarray | None = None
         self._gripper_want: float | None = None
         self._gripper_event = threading.Event()
         self._stop = threading.Event()
@@ -110,6 +111,14 @@ class ServoStreamer:
             self._last_target_t = now
             if self._last_chunk_t is None:
                 self._last_chunk_t = now
+
+    def commanded(self) -> np.ndarray | None:
+        """The position last commanded (None before the first command, and in a dry run,
+        where the arm is not meant to follow), to compare with what the arm reports."""
+        if self.dry_run:
+            return None
+        with self._lock:
+            return None if self._sent_pos is None else self._sent_pos.copy()
 
     def chunk_arrived(self) -> None:
         """A fresh chunk came from the policy: re-arm the chunk deadline."""
@@ -199,6 +208,8 @@ class ServoStreamer:
                          f"rpy {np.round(rpy, 3).tolist()} rad")
         else:
             self.backend.servo(pos, rot)
+        with self._lock:
+            self._sent_pos = pos
         if self._gripper_sent is None or abs(grip - self._gripper_sent) > GRIPPER_DEADBAND:
             self._gripper_sent = grip
             with self._lock:

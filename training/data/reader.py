@@ -190,6 +190,22 @@ def env_args(f: h5py.File) -> dict:
     return parsed if isinstance(parsed, dict) else {}
 
 
+def embodiment(f: h5py.File) -> dict:
+    """The robot, the frame of the file's poses and actions, and the control rate they
+    were recorded at: ``{"robot", "frame", "rate_hz"}``, each None where the file does not
+    say. focuspool's own files say so in ``env_args["focuspool"]`` (a simulator
+    collection acts in the world at the simulator's rate); robomimic files name the robot
+    and control frequency in ``env_kwargs`` and act in the world."""
+    args = env_args(f)
+    fp = args.get("focuspool") if isinstance(args.get("focuspool"), dict) else {}
+    kwargs = args.get("env_kwargs") if isinstance(args.get("env_kwargs"), dict) else {}
+    robots = kwargs.get("robots")
+    robot = fp.get("robot") or (robots[0] if isinstance(robots, list) and robots else robots)
+    rate = fp.get("rate_hz", kwargs.get("control_freq"))
+    return {"robot": None if robot is None else str(robot), "frame": str(fp.get("frame", "world")),
+            "rate_hz": None if rate is None else float(rate)}
+
+
 def _controller_configs(args: dict) -> dict:
     kwargs = args.get("env_kwargs", {})
     ctrl = kwargs.get("controller_configs", {}) if isinstance(kwargs, dict) else {}
