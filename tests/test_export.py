@@ -171,14 +171,20 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
         for k in range(3):
             f.create_group(f"data/demo_{k}")
     policy = FocusPoolPolicy(PolicyConfig(head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2, sampler="ddim")))
-    ckpt = save_checkpoint(tmp_path / "best", policy, {"step": 5, "dataset_sha256": sha256_file(data)})
+    ckpt = save_checkpoint(tmp_path / "best", policy, {
+        "step": 5, "dataset_sha256": sha256_file(data),
+        "embodiment": {"robot": "XArm7", "frame": "base", "rate_hz": 10.0}})
     summary = {"task": "lift", "robot": "Panda", "transport": "zenoh_query", "episodes": 20, "successes": 17,
                "success_rate": 0.85, "ci95": [0.64, 0.95], "per_seed": [{"seed": 7}, {"seed": 26}]}
     (tmp_path / "summary.json").write_text(json.dumps(summary))
     out = tmp_path / "bundle"
     assert main(["--ckpt", str(ckpt), "--out", str(out), "--data", str(data), "--training-commit", "abc123",
                  "--evaluation", str(tmp_path / "summary.json")]) == 0
-    prov = json.loads((out / "manifest.json").read_text())["provenance"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    # the demos' robot, frame and control rate, from the checkpoint, for the robot client's checks
+    assert {k: manifest["action"][k] for k in ("robot", "frame", "rate_hz")} == {
+        "robot": "XArm7", "frame": "base", "rate_hz": 10.0}
+    prov = manifest["provenance"]
     assert prov["dataset"] == {"file": "demos.hdf5", "sha256": sha256_file(data), "demos": 3}
     assert prov["training_commit"] == "abc123" and prov["step"] == 5
     assert prov["closed_loop"]["successes"] == 17 and prov["closed_loop"]["seeds"] == [7, 26]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers.training import smoke_cfg
 from safetensors.torch import load_file
 
 from training.checkpoint import CheckpointError, load_policy, load_train_state, read_meta, save_checkpoint
@@ -28,11 +29,6 @@ def demo_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "syn.hdf5"
     write_synthetic_file(str(path), n_demos=4, length=40)
     return path
-
-
-def smoke_cfg(data, out, **extra):
-    overrides = [{"data": str(data), "out": str(out)}] + [parse_override(f"{k}={v}") for k, v in extra.items()]
-    return build_config("smoke", overrides=overrides)
 
 
 def test_the_crop_baseline_trains_its_heatmap_on_the_targets_throughout(demo_file, tmp_path, capsys):

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.xarm_api import FakeController
+from helpers.xarm_api import factory as xarm_api_factory
 
 from clients import rotation
 from clients.executor import ExecutorConfig
@@ -206,16 +208,12 @@ def test_dry_run_in_simulation_never_steps_or_stops_the_arm(server, backend):
 
 MOTION_CALLS = {"motion_enable", "set_mode", "set_state", "set_servo_cartesian", "set_gripper_position",
                 "set_gripper_enable", "set_gripper_mode", "set_gripper_speed", "clean_error", "clean_warn",
-                "emergency_stop"}
+                "emergency_stop", "set_position", "set_reduced_mode", "set_reduced_tcp_boundary",
+                "set_reduced_max_tcp_speed", "set_fence_mode", "set_collision_sensitivity"}
 
 
-def test_dry_run_on_the_real_backend_sends_no_motion_command(server, tmp_path, monkeypatch, capsys):
-    """focuspool-xarm run --backend real --dry-run, end to end: the SDK object is the
-    recording stand-in (no arm here), the cameras are OpenCV reading video files."""
+def _video_cameras(tmp_path):
     import imageio.v2 as imageio
-    from test_xarm_safety import RecordingXArmAPI
-
-    from clients.xarm import sdk
 
     cams = {}
     for role, colour in (("agentview", (200, 30, 30)), ("robot0_eye_in_hand", (30, 200, 30))):
@@ -223,19 +221,42 @@ def test_dry_run_on_the_real_backend_sends_no_motion_command(server, tmp_path, m
         imageio.mimwrite(path, [np.full((120, 160, 3), colour, np.uint8)] * 80, fps=10, macro_block_size=1)
         cams[role] = {"type": "opencv", "source": str(path)}
     (tmp_path / "cameras.json").write_text(json.dumps(cams))
-    apis = []
-    monkeypatch.setattr(sdk, "default_api_factory", lambda ip: apis.append(RecordingXArmAPI(ip)) or apis[-1])
-    rc = cli.main(["run", "--backend", "real", "--ip", "192.168.1.185", "--cameras", str(tmp_path / "cameras.json"),
+    return str(tmp_path / "cameras.json")
+
+
+def test_dry_run_on_the_real_backend_sends_no_motion_command(server, tmp_path, monkeypatch, capsys):
+    """focuspool-xarm run --backend real --dry-run, end to end: the SDK object is the
+    stand-in (no arm here), the cameras are OpenCV reading video files."""
+    from clients.xarm import sdk
+
+    c = FakeController(error_code=24)
+    monkeypatch.setattr(sdk, "default_api_factory", xarm_api_factory(c))
+    rc = cli.main(["run", "--backend", "real", "--ip", "192.168.1.185", "--cameras", _video_cameras(tmp_path),
                    "--server", server.zenoh_endpoint, "--namespace", "test", "--token", TOKEN, "--duration", "1.5",
                    "--dry-run", "--out", str(tmp_path / "run.json")])
     err = capsys.readouterr().err
     assert rc == 0, err[-2000:]
-    (api,) = apis
-    assert not MOTION_CALLS & set(api.names()), api.names()
-    assert "get_version" in api.names() and "dry run: servo #1 pos" in err
+    assert not MOTION_CALLS & set(c.names()), c.names()
+    assert "get_version" in c.names() and "dry run: servo #1 pos" in err
     assert "the arm reports controller error C24: Speed Exceeds Limit" in err  # reported, not cleared
+    assert "controller: firmware v2.3.0, serial number XI1304C2201A01, 7 axes, TCP offset [0.0, 0.0, 172.0]" in err
     s = json.loads((tmp_path / "run.json").read_text())
     assert s["dry_run"] is True and "C24" in s["arm_reported"][0] and s["episodes"][0]["executor"]["chunks"] >= 2
+    assert s["controller"]["tcp_offset_mm"] == [0.0, 0.0, 172.0] and s["controller"]["payload_kg"] == 0.82
+
+
+def test_a_tcp_left_at_the_flange_is_refused_before_anything_moves(server, tmp_path, monkeypatch, capsys):
+    """The xArm Gripper fitted, Studio's TCP still at the flange: every pose would be
+    the flange's, 172 mm above the fingertips. Refused at connect, naming the setting."""
+    from clients.xarm import sdk
+
+    c = FakeController(tcp_offset=(0, 0, 0, 0, 0, 0))
+    monkeypatch.setattr(sdk, "default_api_factory", xarm_api_factory(c))
+    rc = cli.main(["run", "--backend", "real", "--ip", "192.168.1.185", "--cameras", _video_cameras(tmp_path),
+                   "--server", server.zenoh_endpoint, "--namespace", "test", "--token", TOKEN, "--duration", "1.5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the controller's TCP offset is [0.0, 0.0, 0.0] mm" in err and "tcp_offset_mm" in err
+    assert not MOTION_CALLS & set(c.names()) and c.names().count("disconnect") == 3  # all three links closed
 
 
 def test_a_non_finite_action_stops_the_arm_and_is_reported(server, backend):
@@ -328,7 +349,7 @@ def test_bad_configuration_fails_at_start_naming_the_field(capsys):
 
 
 def test_a_recorded_demonstration_loads_in_the_reader_and_trains(tmp_path):
-    from test_training import smoke_cfg
+    from helpers.training import smoke_cfg
 
     from training.data.dataset import DemoDataset  # noqa: F401  (the trainer's dataset reads this file)
     from training.data.reader import read_episodes
@@ -419,30 +440,63 @@ def test_opencv_camera_reads_a_video_source_at_the_model_size(tmp_path):
 
 def test_a_controller_error_that_appears_while_running_stops_the_loop(tmp_path):
     import imageio.v2 as imageio
-    from test_xarm_safety import RecordingXArmAPI
 
     from clients.xarm.backend import ArmError
     from clients.xarm.sdk import XArmSdkBackend
 
     path = tmp_path / "cam.mp4"
     imageio.mimwrite(path, [np.zeros((84, 84, 3), np.uint8)] * 10, fps=10, macro_block_size=1)
-    apis = []
-    backend = XArmSdkBackend("192.168.1.185", clear_errors=True,
-                             api_factory=lambda ip: apis.append(RecordingXArmAPI(ip)) or apis[-1])
+    c = FakeController(error_code=24)
+    limits = SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5))
+    backend = XArmSdkBackend("192.168.1.185", limits=limits, clear_errors=True, api_factory=xarm_api_factory(c))
     backend.connect()
     backend.enable()
-    limits = SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5))
     lines = []
     streamer = ServoStreamer(backend, limits, 10.0, log=lines.append)
     robot = XArmRobot(backend, {"agentview": OpenCVCamera(str(path), (84, 84))}, SafetyLayer(limits), streamer)
     robot.start()
     try:
         robot.observe()
-        apis[0].warn_code = 11
+        c.warn_code = 11
         robot.observe()
         assert any(line.startswith("controller warning W11") for line in lines)
-        apis[0].error_code = 31
+        c.error_code = 31
         with pytest.raises(ArmError, match=r"error C31 \(Collision Caused Abnormal Current\) while running"):
             robot.observe()
     finally:
         streamer.stop("test over")
+
+
+# ------------------------------------------------------------------ the twin's demonstrations
+def test_expert_demonstrations_recorded_through_the_arm_path_are_in_the_base_frame(tmp_path):
+    """focuspool-collect --through xarm: the scripted expert drives the twin through the
+    safety layer and the servo stream; the file says its robot, frame and rate, its poses
+    are the base frame's and its actions the safety layer's targets."""
+    import h5py
+
+    from training.collect import main as collect_main
+    from training.data.reader import embodiment, read_episodes
+
+    out = tmp_path / "xarm.hdf5"
+    rc = collect_main(["--through", "xarm", "--task", "lift", "--robot", "XArm7", "--episodes", "2",
+                       "--seed-start", "40", "--out", str(out)])
+    assert rc == 0 and out.exists()
+    with h5py.File(out) as f:
+        assert embodiment(f) == {"robot": "XArm7", "frame": "base", "rate_hz": 10.0}
+    eps = read_episodes(str(out), split=None)
+    assert len(eps) == 2
+    box = SafetyLimits()
+    for e in eps:
+        # the twin starts 0.48 m in front of its base and 0.30 m above it; the cube lies on the
+        # table 0.112 m below the base plane, where the grasp goes
+        np.testing.assert_allclose(e.eef_pos[0], [0.476, 0.005, 0.30], atol=0.03)
+        assert e.action[:, 2].min() < -0.07 and set(np.unique(e.gripper_cmd)) == {-1.0, 1.0}
+        assert np.all(e.action[:, :3] >= np.array(box.workspace_min) - 1e-9)
+        assert np.all(e.action[:, :3] <= np.array(box.workspace_max) + 1e-9)
+        steps = np.linalg.norm(np.diff(e.action[:, :3], axis=0), axis=1)
+        assert steps.max() <= box.max_step_m + 1e-9  # the safety layer's targets, not the expert's wishes
+        # base -> camera extrinsics: the grip site projects into the wrist camera's lower half
+        K, E = e.intrinsics["robot0_eye_in_hand"], e.extrinsics["robot0_eye_in_hand"][0]
+        p = E @ np.r_[e.eef_pos[0], 1.0]
+        u, v = (K @ p[:3])[:2] / p[2]
+        assert p[2] > 0 and 0 <= u < 84 and 42 <= v < 84

@@ -1,8 +1,6 @@
-"""The xArm safety layer, rate limiter and servo streamer on their own, and the real
-backend's SDK call sequence against a recording stand-in for the SDK object (no arm
-is here). The stand-in's methods are checked against the real XArmAPI class."""
+"""The xArm safety layer, rate limiter and servo streamer on their own (the real
+backend against a stand-in for the SDK is in test_xarm_sdk.py)."""
 
-import inspect
 import threading
 import time
 
@@ -10,10 +8,9 @@ import numpy as np
 import pytest
 
 from clients import rotation
-from clients.xarm.backend import ArmError, ArmState
+from clients.xarm.backend import ArmState
 from clients.xarm.cli import load_limits
 from clients.xarm.safety import RateLimiter, SafetyError, SafetyLayer, SafetyLimits, Target
-from clients.xarm.sdk import XArmSdkBackend
 from clients.xarm.streamer import ServoStreamer
 
 LIMITS = SafetyLimits(workspace_min=(0.15, -0.3, -0.1), workspace_max=(0.75, 0.3, 0.4), max_step_m=0.03,
@@ -92,7 +89,7 @@ def test_limits_from_file_and_set_override_the_backend_defaults(tmp_path):
     f.write_text('{"max_speed": 0.1, "chunk_deadline_s": 0.5}')
     lim = load_limits("real", str(f), ["max_speed=0.05", "workspace_max=[0.6, 0.3, 0.4]"])
     assert lim.max_speed == 0.05 and lim.chunk_deadline_s == 0.5 and lim.workspace_max == (0.6, 0.3, 0.4)
-    assert lim.workspace_min == (0.20, -0.35, 0.03)  # the real arm's base-frame default box
+    assert lim.workspace_min == (0.20, -0.30, 0.03)  # the real arm's base-frame default box
     assert load_limits("sim", None, []) == SafetyLimits()
 
 
@@ -234,223 +231,6 @@ def test_dry_run_sends_nothing_and_records_the_commands_it_would_send():
 
 
 # ------------------------------------------------------------------- the SDK backend
-class RecordingXArmAPI:
-    """Records every SDK call with its arguments; answers like an idle, healthy arm
-    (with one uncleared controller error C24 until clean_error)."""
-
-    def __init__(self, ip):
-        self.ip = ip
-        self.calls: list[tuple] = []
-        self.connected = False
-        self.error_code, self.warn_code = 24, 0
-        self.pose = [300.0, 0.0, 200.0, np.pi, 0.0, 0.0]
-        self.servo_result = 0
-        self.mode = 0
-
-    def _rec(self, name, *args, **kwargs):
-        self.calls.append((time.monotonic(), name, args, kwargs))
-
-    def connect(self):
-        self._rec("connect")
-        self.connected = True
-
-    def get_version(self):
-        self._rec("get_version")
-        return 0, "v2.3.0"
-
-    def get_err_warn_code(self, show=False, lang="en"):
-        self._rec("get_err_warn_code")
-        return 0, [self.error_code, self.warn_code]
-
-    def clean_error(self):
-        self._rec("clean_error")
-        self.error_code = 0
-        return 0
-
-    def clean_warn(self):
-        self._rec("clean_warn")
-        return 0
-
-    def motion_enable(self, enable=True, servo_id=None):
-        self._rec("motion_enable", enable=enable)
-        return 0
-
-    def set_mode(self, mode=0, detection_param=0):
-        self._rec("set_mode", mode)
-        self.mode = mode
-        return 0
-
-    def set_state(self, state=0):
-        self._rec("set_state", state)
-        return 0
-
-    def get_state(self):
-        self._rec("get_state")
-        return 0, 2
-
-    def set_gripper_mode(self, mode, **kwargs):
-        self._rec("set_gripper_mode", mode)
-        return 0
-
-    def set_gripper_enable(self, enable, **kwargs):
-        self._rec("set_gripper_enable", enable)
-        return 0
-
-    def set_gripper_speed(self, speed, **kwargs):
-        self._rec("set_gripper_speed", speed)
-        return 0
-
-    def get_position(self, is_radian=None):
-        return 0, list(self.pose)
-
-    def get_joint_states(self, is_radian=None, num=3):
-        return 0, [[0.0] * 7, [0.0] * 7, [0.0] * 7]
-
-    def get_gripper_position(self, **kwargs):
-        return 0, 850.0
-
-    def set_servo_cartesian(self, mvpose, speed=None, mvacc=None, mvtime=0, is_radian=None, is_tool_coord=False,
-                            **kwargs):
-        self._rec("set_servo_cartesian", list(mvpose), is_radian=is_radian)
-        if self.servo_result:
-            self.error_code = 24
-        return self.servo_result
-
-    def set_gripper_position(self, pos, wait=False, speed=None, auto_enable=False, timeout=None, **kwargs):
-        self._rec("set_gripper_position", pos, wait=wait, **kwargs)
-        return 0
-
-    def emergency_stop(self):
-        self._rec("emergency_stop")
-
-    def disconnect(self):
-        self._rec("disconnect")
-
-    def names(self):
-        return [c[1] for c in self.calls]
-
-
-def test_the_stand_in_matches_the_real_sdk_class():
-    from xarm.wrapper import XArmAPI
-
-    for name, fn in inspect.getmembers(RecordingXArmAPI, inspect.isfunction):
-        if name.startswith("_") or name == "names":
-            continue
-        assert hasattr(XArmAPI, name), name
-        real = inspect.signature(getattr(XArmAPI, name)).parameters
-        for p in inspect.signature(fn).parameters:
-            assert p in real or p in ("self", "kwargs"), f"{name}({p})"
-
-
-def sdk_backend(clear_errors=True):
-    apis = []
-
-    def factory(ip):
-        apis.append(RecordingXArmAPI(ip))
-        return apis[-1]
-
-    return XArmSdkBackend("192.168.1.185", servo_rate_hz=100, api_factory=factory, clear_errors=clear_errors), apis
-
-
-def test_a_pending_controller_error_is_not_cleared_without_being_asked():
-    backend, apis = sdk_backend(clear_errors=False)
-    backend.connect()
-    with pytest.raises(ArmError, match="C24: Speed Exceeds Limit.*--clear-errors"):
-        backend.enable()
-    assert "clean_error" not in apis[0].names() and "motion_enable" not in apis[0].names()
-
-
-def test_real_backend_connects_clears_and_reports_errors_by_code_and_enters_servo_mode():
-    backend, apis = sdk_backend()
-    backend.connect()
-    api = apis[0]
-    assert api.names()[:2] == ["connect", "get_version"]
-    assert backend.reported and "C24" in backend.reported[0] and "Speed Exceeds Limit" in backend.reported[0]
-    backend.enable()
-    names = api.names()
-    i = names.index("clean_error")
-    assert names[i:i + 5] == ["clean_error", "motion_enable", "set_mode", "set_state", "get_state"]
-    assert [c[2] for c in api.calls if c[1] == "set_mode"] == [(1,)]
-    assert [c[2] for c in api.calls if c[1] == "set_state"] == [(0,)]
-    assert "cleared at enable" in backend.reported[-1]
-    state = backend.state()
-    np.testing.assert_allclose(state.pos, [0.3, 0.0, 0.2])  # mm -> m
-    np.testing.assert_allclose(state.rot, rotation.rpy_to_matrix([np.pi, 0, 0]))
-    assert state.gripper == 1.0  # 850 = fully open
-
-
-def test_teach_mode_sets_the_gripper_up_before_the_keyboard_can_move_it():
-    # the teach path never runs enable(), which is where the gripper used to be set up
-    backend, apis = sdk_backend()
-    backend.connect()
-    backend.teach(True)
-    names = apis[0].names()
-    assert names.index("set_mode") < names.index("set_gripper_mode") < names.index("set_gripper_enable")
-    assert [c[2] for c in apis[0].calls if c[1] == "set_mode"] == [(2,)]
-    backend.gripper(1.0)
-    assert names.index("set_gripper_enable") < apis[0].names().index("set_gripper_position")
-
-
-def test_real_backend_streams_servo_targets_at_the_servo_rate_within_limits_and_stops_on_watchdog():
-    backend, apis = sdk_backend()
-    backend.connect()
-    backend.enable()
-    api = apis[0]
-    lim = SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5), max_speed=0.1,
-                       max_accel=1.0, chunk_deadline_s=0.5, target_deadline_s=5.0)
-    st = ServoStreamer(backend, lim, control_rate_hz=10.0)
-    start = Target(backend.state().pos, backend.state().rot, -1.0)
-    st.start(start)
-    t0 = time.monotonic()
-    while st.stopped is None and time.monotonic() - t0 < 3.0:
-        st.set_target(Target(start.pos + [0.05, 0, 0], start.rot, 1.0))  # 5 cm away: far too fast in one tick
-        time.sleep(0.1)
-    servo = [c for c in api.calls if c[1] == "set_servo_cartesian"]
-    assert st.stopped and "no fresh chunk" in st.stopped  # only the first target counted as a chunk
-    times = np.array([c[0] for c in servo])
-    assert np.median(np.diff(times)) == pytest.approx(0.01, abs=0.004)
-    mm = np.array([c[2][0][:3] for c in servo])
-    assert np.all(np.linalg.norm(np.diff(mm, axis=0), axis=1) <= 0.1 * 0.01 * 1000 + 1e-6)
-    assert all(c[3]["is_radian"] is True for c in servo)
-    # the stop (set_state 4) comes about chunk_deadline_s in, and no servo target after it
-    stops = [c for c in api.calls if c[1] == "set_state" and c[2] == (4,)]
-    assert len(stops) == 1 and times[-1] <= stops[0][0]
-    assert 0.5 <= stops[0][0] - t0 <= 0.5 + 0.4  # late wake-ups allowed; no watchdog would run to 3 s
-    grips = [c for c in api.calls if c[1] == "set_gripper_position"]
-    # closed, and sent without waiting for motion to end (from the gripper thread)
-    assert len(grips) == 1 and grips[0][2] == (0.0,) and grips[0][3] == {"wait": False, "wait_motion": False}
-
-
-def test_a_servo_fault_stops_the_arm_and_reports_the_controller_code():
-    backend, apis = sdk_backend()
-    backend.connect()
-    backend.enable()
-    apis[0].servo_result = 1  # the controller faults (C24) at the first servo target
-    st = ServoStreamer(backend, SafetyLimits(workspace_min=(0.1, -0.3, 0.05), workspace_max=(0.6, 0.3, 0.5)),
-                       control_rate_hz=10.0)
-    st.start(Target(backend.state().pos, backend.state().rot, -1.0))
-    st.set_target(Target(backend.state().pos, backend.state().rot, -1.0))
-    t0 = time.monotonic()
-    while st.stopped is None and time.monotonic() - t0 < 2.0:
-        time.sleep(0.01)
-    assert "set_servo_cartesian failed with SDK code 1" in st.stopped and "C24: Speed Exceeds Limit" in st.stopped
-    names = apis[0].names()
-    assert names.count("set_servo_cartesian") == 1 and names[-1] == "set_state"
-
-
-def test_unreachable_arm_is_a_clear_error():
-    def refuse(ip):
-        class Api(RecordingXArmAPI):
-            def connect(self):
-                raise ConnectionRefusedError(111, "Connection refused")
-        return Api(ip)
-
-    with pytest.raises(ArmError, match="cannot connect to the xArm at 10.0.0.9.*subnet"):
-        XArmSdkBackend("10.0.0.9", api_factory=refuse).connect()
-    with pytest.raises(ValueError, match="servo_rate_hz"):
-        XArmSdkBackend("10.0.0.9", servo_rate_hz=10)
-
-
 def test_commands_never_leave_the_box_when_the_target_slides_along_a_wall():
     """Toward the x wall at full speed, then along it: the command brakes before the
     wall instead of carrying on through it (and likewise on the floor)."""
@@ -491,3 +271,94 @@ def test_a_late_servo_tick_never_sends_a_longer_step():
     p1, _ = r.step(START.pos + [1.0, 0, 0], START.rot, 0.01)
     p2, _ = r.step(START.pos + [1.0, 0, 0], START.rot, 0.05)  # 50 ms late: still one period's worth
     assert np.linalg.norm(p2 - p1) <= 0.2 * 0.01 + 1e-12
+
+
+# --------------------------------------------------------------------------- waypoints
+@pytest.mark.parametrize("point, words", [
+    ({"offset": [0, 0, 0], "rpy": [180, 0, 0]}, "is radians within \\+-pi; for degrees as Studio shows them"),
+    ({"pos": [300, 0, 200]}, "is metres in the arm's base frame"),
+    ({"offset": [0, 0, 0], "rpy": [3.1, 0, 0], "rpy_deg": [180, 0, 0]}, "has both rpy and rpy_deg"),
+    ({"offset": [0, 0, 0], "gripper": 2}, "gripper must be within -1..1"),
+])
+def test_waypoints_in_the_wrong_units_are_refused_naming_the_point(point, words):
+    from clients.xarm.record import load_waypoints
+
+    with pytest.raises(ValueError, match=words):
+        load_waypoints({"waypoints": [{"offset": [0, 0, 0]}, point]}, START)
+
+
+def test_waypoint_degrees_are_turned_into_the_same_rotation_as_radians():
+    from clients.xarm.record import load_waypoints
+
+    (deg, rad), _ = load_waypoints({"waypoints": [{"offset": [0, 0, 0], "rpy_deg": [180, 0, 90]},
+                                                  {"offset": [0, 0, 0], "rpy": [np.pi, 0, np.pi / 2]}]}, START)
+    np.testing.assert_allclose(deg.rot, rad.rot, atol=1e-12)
+
+
+# ----------------------------------------------------------------------- orientation
+def test_a_target_tilted_out_of_the_cone_is_turned_back_onto_it_keeping_its_yaw():
+    s = layer()
+    lim = s.limits
+    yaw = rotation.rpy_to_matrix([np.pi, 0.0, 0.05])
+    tilted = rotation.axis_angle_to_matrix([lim.max_tilt_rad + 0.1, 0.0, 0.0]) @ yaw  # 0.1 rad past the cone
+    s.last = Target(START.pos, tilted, -1.0)  # (the step limit is not what is tested here)
+    safe, reasons = s.filter(action(START.pos, tilted))
+    assert reasons == ["orientation"] and s.tilt(safe.rot) == pytest.approx(lim.max_tilt_rad, abs=1e-9)
+    assert rotation.rotation_angle(safe.rot, tilted) == pytest.approx(0.1, abs=1e-9)  # the smallest turn back
+    # inside the cone nothing changes
+    inside = rotation.axis_angle_to_matrix([lim.max_tilt_rad - 0.05, 0.0, 0.0]) @ yaw
+    s.last = Target(START.pos, inside, -1.0)
+    assert s.filter(action(START.pos, inside))[1] == []
+
+
+def test_the_arm_must_start_inside_the_orientation_cone():
+    s = SafetyLayer(LIMITS)
+    up = rotation.rpy_to_matrix([0.0, 0.0, 0.0])  # the tool axis pointing up, away from the table
+    with pytest.raises(SafetyError, match="tool axis 180.0 deg from cone_axis"):
+        s.reset(Target(START.pos, up, -1.0))
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("cone_axis", (0, 0, 0), "cone_axis must be a direction"),
+    ("tool_axis", (0, 1), "tool_axis must be three finite numbers"),
+    ("max_tilt_rad", 4.0, "max_tilt_rad must be at most pi"),
+    ("max_jerk", 0, "max_jerk must be a positive number"),
+    ("joint_margin_rad", -0.1, "joint_margin_rad must be a positive number"),
+])
+def test_a_bad_motion_limit_fails_at_start_naming_the_field(field, value, words):
+    with pytest.raises(ValueError, match=words):
+        SafetyLimits(**{field: value})
+
+
+# ------------------------------------------------------------------------------ model fit
+def _spec(**kw):
+    from clients.policy import PolicySpec
+
+    return PolicySpec("m", (), {}, {}, (), 16, 8, **kw)
+
+
+def test_the_control_rate_is_the_models_own_and_another_one_is_refused():
+    from clients.xarm.guards import GuardError, control_rate
+
+    assert control_rate(_spec(rate_hz=20.0), None) == 20.0
+    assert control_rate(_spec(rate_hz=20.0), 20.0) == 20.0
+    assert control_rate(_spec(), None) == 10.0 and control_rate(_spec(), 15.0) == 15.0  # an older bundle: as asked
+    with pytest.raises(GuardError, match="--rate 10 Hz differs from the model's control rate"):
+        control_rate(_spec(rate_hz=20.0), 10.0)
+
+
+def test_arm_settings_fail_at_start_naming_the_field(tmp_path):
+    from clients.xarm.arm_settings import ArmSettings
+
+    for data, words in (({"gripper": "vacuum"}, "gripper must be one of"),
+                        ({"tcp_offset": [0, 0, 172]}, "unknown arm setting\\(s\\) tcp_offset"),
+                        ({"start_pose": [0.3, 0, 0.2, 180, 0]}, "start_pose must be 6 finite numbers"),
+                        ({"start_pose": [0.3, 0, 0.2, 3.14, 0, 720]}, "degrees within \\+-360"),
+                        ({"start_speed": 0.5}, "start_speed must be at most 0.25"),
+                        ({"collision_sensitivity": 7}, "collision_sensitivity must be an integer 0..5")):
+        with pytest.raises(ValueError, match=words):
+            ArmSettings.from_dict(data)
+    f = tmp_path / "arm.json"
+    f.write_text('{"gripper": "g2", "tcp_offset_mm": [0, 0, 180], "payload_kg": 0.9}')
+    s = ArmSettings.load(str(f), servo_rate_hz=150.0)
+    assert s.expected_tool() == ((0.0, 0.0, 180.0), 0.9) and s.servo_rate_hz == 150.0

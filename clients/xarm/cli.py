@@ -22,17 +22,20 @@ import dataclasses
 import json
 import os
 import sys
+from collections import Counter
 from pathlib import Path
 
 from ..cli_support import add_debug_flag, run_cli
 from ..executor import ExecutorConfig
+from .arm_settings import GRIPPER_TYPES, ArmSettings
 from .backend import ArmError
 from .guards import check_model_fits, control_rate
 from .safety import SafetyLayer, SafetyLimits, Target
 from .streamer import ServoStreamer
 
-#: a conservative box in front of an xArm7 on a table, in its base frame (metres)
-REAL_WORKSPACE = {"workspace_min": (0.20, -0.35, 0.03), "workspace_max": (0.65, 0.35, 0.45)}
+#: a conservative box in front of an xArm7 on a table, in its base frame (metres); every
+#: corner within the arm's 0.7 m reach from its shoulder (0.267 m above the base)
+REAL_WORKSPACE = {"workspace_min": (0.20, -0.30, 0.03), "workspace_max": (0.55, 0.30, 0.40)}
 
 
 def _value(text: str):
@@ -68,9 +71,14 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--backend", choices=["sim", "real"], default="sim",
                        help="sim: robosuite's XArm7 on this machine (default); real: an arm through xarm-python-sdk")
         q.add_argument("--ip", help="the arm's address (real backend)")
-        q.add_argument("--servo-rate", type=float, default=100.0,
-                       help="servo targets per second on the real arm (default 100; the sim steps at 20)")
-        q.add_argument("--no-gripper", action="store_true", help="real arm without the xArm Gripper")
+        q.add_argument("--servo-rate", type=float, default=None,
+                       help="servo targets per second on the real arm (default 100, or servo_rate_hz in --arm; the "
+                       "sim steps at 20)")
+        q.add_argument("--arm", help="real arm: JSON file of arm settings (tool, start pose, controller limits; "
+                       "docs/xarm.md)")
+        q.add_argument("--gripper", choices=list(GRIPPER_TYPES), default=None,
+                       help="real arm: the gripper fitted (default xarm, or gripper in --arm)")
+        q.add_argument("--no-gripper", action="store_true", help="real arm without a gripper (--gripper none)")
         q.add_argument("--clear-errors", action="store_true",
                        help="real arm: clear a controller error at start (after you have found its cause); "
                        "without it a pending error stops the program, naming the code")
@@ -133,7 +141,19 @@ def _backend_class(name: str):
     return XArmSdkBackend
 
 
-def build_backend(args, image_hw: tuple[int, int]):
+def arm_settings(args) -> ArmSettings:
+    """The real arm's settings: the file, then the flags that override it."""
+    return ArmSettings.load(args.arm, gripper="none" if args.no_gripper else args.gripper,
+                            servo_rate_hz=args.servo_rate)
+
+
+def _controller_line(backend) -> str:
+    c = backend.controller
+    return (f"controller: firmware {c['firmware']}, serial number {c['serial_number']}, {c['axes']} axes, "
+            f"TCP offset {c['tcp_offset_mm']} mm rpy {c['tcp_rpy_deg']} deg, payload {c['payload_kg']:g} kg")
+
+
+def build_backend(args, image_hw: tuple[int, int], limits: SafetyLimits):
     """(backend, cameras) for the arguments."""
     if args.backend == "sim":
         if image_hw[0] != image_hw[1]:
@@ -154,9 +174,13 @@ def build_backend(args, image_hw: tuple[int, int]):
         spec = json.loads(Path(args.cameras).read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"--cameras {args.cameras}: {exc}") from None
-    backend = XArmSdkBackend(args.ip, servo_rate_hz=args.servo_rate, use_gripper=not args.no_gripper,
-                             clear_errors=args.clear_errors)
-    backend.connect()
+    backend = XArmSdkBackend(args.ip, arm_settings(args), limits=limits, clear_errors=args.clear_errors)
+    try:
+        backend.connect()
+    except BaseException:  # a refused controller check or a half-open link: every connection is closed
+        backend.close()
+        raise
+    print(f"focuspool-xarm: {_controller_line(backend)}", file=sys.stderr)
     for line in backend.reported:
         print(f"focuspool-xarm: the arm reports {line}", file=sys.stderr)
     cameras: dict = {}
@@ -203,6 +227,8 @@ def _main(args: argparse.Namespace) -> int:
             raise ValueError("--driver teach needs the real arm (--backend real)")
         if args.command == "record" and args.driver == "teach" and args.dry_run:
             raise ValueError("--dry-run cannot be combined with --driver teach (hand guiding releases the arm)")
+        if args.backend == "real":
+            arm_settings(args)  # a bad arm settings file fails here, naming the field
         if args.command == "run":  # malformed before anything is opened: exit 2, not "unreachable"
             from ..remote import check_address, check_session_id
 
@@ -256,7 +282,7 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
     try:
         if len(sizes) != 1:
             raise ValueError(f"the model's cameras have different sizes {sizes}; one size per run is supported")
-        backend, cameras = build_backend(args, sizes.pop())
+        backend, cameras = build_backend(args, sizes.pop(), limits)
         missing = [c for c in spec.cameras if c not in cameras]
         if missing:
             _release(backend, cameras)
@@ -307,14 +333,38 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
             backend.stop()
         policy.close()
         _release(backend, cameras)
+    totals = run_totals(summaries)
+    if summaries:
+        print(f"{totals['episodes']} episodes" + (f", {totals['successes']} succeeded" if "successes" in totals else "")
+              + f", {totals['stopped']} stopped; safety clips {totals['clipped'] or 'none'}, servo limits "
+              f"{totals['rate_limited'] or 'none'}, largest tracking error {totals['max_tracking_error_m']} m")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(args.out + ".partial")
         tmp.write_text(json.dumps({"server": args.server, "backend": args.backend, "dry_run": args.dry_run,
+                                   "model": spec.name, "rate_hz": config.rate_hz,
                                    "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
-                                   "episodes": summaries}, indent=2, default=str))
+                                   "controller": dict(getattr(backend, "controller", {})),
+                                   "totals": totals, "episodes": summaries}, indent=2, default=str))
         tmp.replace(args.out)
     return code
+
+
+def run_totals(summaries: list[dict]) -> dict:
+    """Counts over a run's episodes: successes (simulation), runs stopped, and every
+    clip and servo limit by reason, summed."""
+    clipped: Counter = Counter()
+    limited: Counter = Counter()
+    for s in summaries:
+        clipped.update(s["safety"].get("clipped", {}))
+        limited.update(s["streamer"].get("rate_limited", {}))
+    errors = [s["safety"].get("max_tracking_error_m") or 0.0 for s in summaries]
+    out = {"episodes": len(summaries), "stopped": sum(not s["completed"] for s in summaries),
+           "clipped": dict(clipped), "rate_limited": dict(limited),
+           "max_tracking_error_m": max(errors, default=0.0)}
+    if summaries and "success" in summaries[0]:
+        out["successes"] = sum(bool(s["success"]) for s in summaries)
+    return out
 
 
 def _record(args, limits: SafetyLimits) -> int:
@@ -331,7 +381,7 @@ def _record(args, limits: SafetyLimits) -> int:
 
     log = _log(args)
     try:
-        backend, cameras = build_backend(args, (args.image_size, args.image_size))
+        backend, cameras = build_backend(args, (args.image_size, args.image_size), limits)
     except ValueError as exc:
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 2

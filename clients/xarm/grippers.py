@@ -10,8 +10,9 @@ because each is a round trip over the tool's serial bus under the SDK's one
 command lock.
 
 Units (xarm-python-sdk 1.18): the xArm Gripper in pulses (``open`` 850 .. ``closed``
-0), the Gripper G2 in mm of opening (0..84), the BIO gripper in mm (71..150),
-the Robotiq 2F in register counts (0 open .. 255 closed).
+0), the xArm Gripper G2 in mm of opening (0..84), the BIO Gripper G2 in mm
+(71..150), the Robotiq 2F in register counts (0 open .. 255 closed). The first BIO
+gripper, which only opens and closes, is not driven here.
 """
 
 from __future__ import annotations
@@ -110,8 +111,8 @@ class XArmGripperG2(Gripper):
         return _value("get_gripper_g2_position", api.get_gripper_g2_position(), check)
 
 
-class BioGripper(Gripper):
-    kind = "bio"
+class BioGripperG2(Gripper):
+    kind = "bio_g2"
 
     def __init__(self, open: float = 150.0, closed: float = 71.0, speed: float = 2000.0, force: float = 100.0):
         super().__init__(open, closed, speed)
@@ -121,11 +122,11 @@ class BioGripper(Gripper):
         check("set_bio_gripper_enable", _code(api.set_bio_gripper_enable(True, wait=True)))
 
     def command(self, api, command, check) -> None:
-        check("set_bio_gripper_position", _code(api.set_bio_gripper_position(
+        check("set_bio_gripper_g2_position", _code(api.set_bio_gripper_g2_position(
             self.target(command), speed=self.speed, force=self.force, wait=False, wait_motion=False)))
 
     def position(self, api, check) -> float:
-        return _value("get_bio_gripper_position", api.get_bio_gripper_position(), check)
+        return _value("get_bio_gripper_g2_position", api.get_bio_gripper_g2_position(), check)
 
 
 class RobotiqGripper(Gripper):
@@ -152,7 +153,7 @@ class RobotiqGripper(Gripper):
 
 
 def make_gripper(kind: str, **settings) -> Gripper:
-    """A gripper by type (``xarm``, ``g2``, ``bio``, ``robotiq``); ``settings`` override
+    """A gripper by type (``xarm``, ``g2``, ``bio_g2``, ``robotiq``); ``settings`` override
     its ``open``/``closed``/``speed``/``force``."""
     if kind not in GRIPPERS:
         raise ValueError(f"gripper type {kind!r} is not one of {', '.join(sorted(GRIPPERS))} (or none)")

@@ -116,27 +116,46 @@ def load_waypoints(path_or_data, start: Target) -> tuple[list[Waypoint], float]:
 
     ``{"speed": 0.05, "waypoints": [{"offset": [0, 0, -0.05], "gripper": -1, "hold_s": 0.5},
     {"pos": [x, y, z], "rpy": [r, p, y], "gripper": 1}]}``; ``offset`` is metres from
-    the start position, ``pos`` absolute in the backend's frame; without ``rpy`` the
-    start orientation is kept. Returns the waypoints and the speed (m/s)."""
+    the start position, ``pos`` absolute in the backend's frame; ``rpy`` radians within
+    +-pi, or ``rpy_deg`` degrees as UFACTORY Studio shows them; without either the start
+    orientation is kept. Returns the waypoints and the speed (m/s, at most 0.25)."""
     data = path_or_data
     if not isinstance(data, dict):
         with open(path_or_data) as f:
             data = json.load(f)
     speed = float(data.get("speed", 0.05))
-    if not speed > 0:
-        raise ValueError(f"waypoints speed must be positive, got {speed}")
+    if not 0 < speed <= 0.25:
+        raise ValueError(f"waypoints speed must be within (0, 0.25] m/s, got {speed}")
     out = []
     for i, w in enumerate(data.get("waypoints") or []):
-        unknown = sorted(set(w) - {"pos", "offset", "rpy", "gripper", "hold_s"})
+        unknown = sorted(set(w) - {"pos", "offset", "rpy", "rpy_deg", "gripper", "hold_s"})
         if unknown:
             raise ValueError(f"waypoints[{i}]: unknown field(s) {', '.join(unknown)}")
         if ("pos" in w) == ("offset" in w):
             raise ValueError(f"waypoints[{i}] needs exactly one of pos or offset")
+        if "rpy" in w and "rpy_deg" in w:
+            raise ValueError(f"waypoints[{i}] has both rpy and rpy_deg; give one")
         pos = np.asarray(w["pos"], dtype=np.float64) if "pos" in w else start.pos + np.asarray(w["offset"], float)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValueError(f"waypoints[{i}]: pos/offset must be three finite numbers")
-        rot = rotation.rpy_to_matrix(np.asarray(w["rpy"], dtype=np.float64)) if "rpy" in w else None
-        out.append(Waypoint(pos, rot, float(w.get("gripper", -1.0)), float(w.get("hold_s", 0.0))))
+        if "pos" in w and np.abs(pos).max() > 1.5:
+            raise ValueError(f"waypoints[{i}].pos {pos.tolist()} is metres in the arm's base frame (the xArm7 "
+                             "reaches 0.7 m); millimetres as Studio shows them must be divided by 1000")
+        rot = None
+        if "rpy" in w or "rpy_deg" in w:
+            rpy = np.asarray(w.get("rpy", w.get("rpy_deg")), dtype=np.float64)
+            if rpy.shape != (3,) or not np.all(np.isfinite(rpy)):
+                raise ValueError(f"waypoints[{i}]: rpy/rpy_deg must be three finite numbers")
+            if "rpy_deg" in w:
+                rpy = np.radians(rpy)
+            elif np.abs(rpy).max() > np.pi + 1e-6:
+                raise ValueError(f"waypoints[{i}].rpy {rpy.tolist()} is radians within +-pi; for degrees as "
+                                 "Studio shows them write rpy_deg")
+            rot = rotation.rpy_to_matrix(rpy)
+        grip, hold = float(w.get("gripper", -1.0)), float(w.get("hold_s", 0.0))
+        if not (-1.0 <= grip <= 1.0) or not (0.0 <= hold <= 60.0):
+            raise ValueError(f"waypoints[{i}]: gripper must be within -1..1 and hold_s within 0..60 s")
+        out.append(Waypoint(pos, rot, grip, hold))
     if not out:
         raise ValueError("the waypoints file has no waypoints")
     return out, speed

@@ -15,7 +15,7 @@ import numpy as np
 from .. import layout
 from ..policy import Observation
 from .backend import ArmBackend, ArmError, ArmState, Camera
-from .safety import MotionMonitor, SafetyLayer, Target
+from .safety import MotionMonitor, SafetyError, SafetyLayer, Target
 from .sdk import controller_text
 from .streamer import ServoStreamer
 
@@ -47,7 +47,11 @@ class XArmRobot:
         (``SafetyError``) when the arm is outside the workspace box."""
         state = self.backend.state()
         pose = Target(np.asarray(state.pos, dtype=np.float64), np.asarray(state.rot, dtype=np.float64), -1.0)
-        self.safety.reset(pose)
+        self.safety.reset(pose)  # inside the box and the orientation cone, or SafetyError
+        reachable = getattr(self.backend, "reachable", None)
+        why = reachable(pose.pos, pose.rot) if reachable is not None else None
+        if why:
+            raise SafetyError(f"the arm's start pose {np.round(pose.pos, 3).tolist()} m is out of reach: {why}")
         self.streamer.start(pose)
         self.last_state = state
         # an error pending at start was reported then (and a real run refuses to enable

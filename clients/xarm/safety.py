@@ -260,6 +260,8 @@ class RateLimiter:
         self.acc = np.zeros(3)
         self.ang_vel = np.zeros(3)
         self.limited = Counter()
+        #: share of max_speed allowed now (the streamer ramps it up at the start of motion)
+        self.speed_scale = 1.0
         self._lo = np.array(limits.workspace_min)
         self._hi = np.array(limits.workspace_max)
         self._otg = Ruckig(3, self.dt)
@@ -302,7 +304,8 @@ class RateLimiter:
         inp.current_position, inp.current_velocity = self.pos.tolist(), self.vel.tolist()
         inp.current_acceleration = self.acc.tolist()
         inp.target_position, inp.target_velocity, inp.target_acceleration = target.tolist(), [0.0] * 3, [0.0] * 3
-        inp.max_velocity = (lim.max_speed * share).tolist()
+        max_speed = lim.max_speed * min(1.0, max(1e-3, self.speed_scale))
+        inp.max_velocity = (max_speed * share).tolist()
         inp.max_acceleration = (lim.max_accel * share).tolist()
         inp.max_jerk = (lim.max_jerk * share).tolist()
         try:
@@ -316,10 +319,10 @@ class RateLimiter:
             vel = self.vel * max(0.0, 1.0 - lim.max_accel * dt / max(float(np.linalg.norm(self.vel)), 1e-9))
             acc = (vel - self.vel) / dt
         speed = float(np.linalg.norm(vel))
-        if speed >= lim.max_speed * (1 - 1e-6):
+        if speed >= max_speed * (1 - 1e-6):
             self.limited["speed"] += 1
-            if speed > lim.max_speed:  # Ruckig braking from an earlier direction: still never faster
-                vel *= lim.max_speed / speed
+            if speed > max_speed:  # Ruckig braking from an earlier direction: still never faster
+                vel *= max_speed / speed
         if float(np.linalg.norm(acc)) >= lim.max_accel * (1 - 1e-6):
             self.limited["accel"] += 1
         # toward each face of the box, no faster than what can still stop before it

@@ -102,6 +102,21 @@ class SimXArmBackend(ArmBackend):
     def state(self) -> ArmState:
         return self._state_of(self.world_observation(), time.time())
 
+    #: the xArm7's reach (m) from its shoulder, joint 2's axis SHOULDER_M above the base
+    REACH_M, SHOULDER_M = 0.70, 0.267
+
+    @property
+    def controller(self) -> dict:
+        """What the twin reports in place of a controller's identity."""
+        import robosuite
+
+        return {"firmware": f"simulated (robosuite {robosuite.__version__})", "serial_number": "sim", "axes": 7}
+
+    def reachable(self, pos: np.ndarray, rot: np.ndarray) -> str | None:
+        """Why a pose is out of reach (None when it is not): beyond REACH_M of the shoulder."""
+        dist = float(np.linalg.norm(np.asarray(pos) - [0.0, 0.0, self.SHOULDER_M]))
+        return None if dist <= self.REACH_M else f"{dist:.3f} m from the shoulder, beyond {self.REACH_M:g} m"
+
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         """The arm's joint ranges (rad), from the simulated model."""
         model, robot = self.env.raw.sim.model, self.env.raw.robots[0]

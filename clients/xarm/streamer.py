@@ -8,17 +8,25 @@ backend's servo rate:
    period (linear in position, along the shortest arc in rotation), so the arm
    gets a dense, smooth path instead of one jump per tick (in servo mode only the
    latest command counts and the controller goes there as fast as it can);
-2. runs the rate limiter (speed, acceleration, angular speed);
-3. sends the command, or in a dry run records and prints it instead;
-4. enforces two deadlines, armed by the first target: no target from the control
-   loop for ``target_deadline_s`` (the loop hung or died) and no fresh chunk for
-   ``chunk_deadline_s`` (the policy server is gone or stalled). Either stops the
-   arm (:meth:`ArmBackend.stop`) and ends the thread; ``stopped`` says why.
+2. runs the rate limiter (Ruckig: speed, acceleration, jerk; angular speed and
+   acceleration), whose speed limit ramps up from ``START_RAMP_FLOOR`` of itself
+   over the first ``start_ramp_s`` of motion, so the first move is slow;
+3. sends the command, or in a dry run records and prints it instead.
 
-Gripper commands go out on change only (at most once per control tick), from a
-thread of their own that always sends the latest command: on the arm a gripper
-command is a slow round trip over the tool's serial bus, and the servo stream must
-not wait for it.
+A watchdog thread of its own enforces two deadlines, armed by the first target: no
+target from the control loop for ``target_deadline_s`` (the loop hung or died) and
+no fresh chunk for ``chunk_deadline_s`` (the policy server is gone or stalled).
+Either stops the arm (:meth:`ArmBackend.stop`) and ends the threads; ``stopped``
+says why. It is not the servo thread, so it fires on time even while a servo call
+blocks (the SDK holds its one command lock until the controller answers); the real
+backend sends the stop over a connection of its own (``clients.xarm.sdk``).
+
+Gripper commands are binarised with hysteresis (closed above +``GRIPPER_HYSTERESIS``,
+open below -``GRIPPER_HYSTERESIS``, unchanged between), sent on change only and at
+most once per ``GRIPPER_MIN_INTERVAL_S``, from a thread of their own that always
+sends the latest: on the arm a gripper command is a slow round trip over the
+tool's serial bus under the same command lock, and the servo stream must not wait
+for it, nor share the lock with a command per servo tick.
 
 Stopping: :meth:`ServoStreamer.stop` first tells the servo and gripper threads to
 send nothing more (each checks right before every command), then stops the arm,
@@ -39,8 +47,14 @@ from .. import rotation
 from .backend import ArmBackend
 from .safety import RateLimiter, SafetyLimits, Target
 
-#: a gripper command that moved less than this (of the -1..1 range) is not sent again
-GRIPPER_DEADBAND = 0.02
+#: the policy's gripper command closes above +this and opens below -this (-1..1)
+GRIPPER_HYSTERESIS = 0.3
+#: at most one gripper command per this many seconds (the latest wins)
+GRIPPER_MIN_INTERVAL_S = 0.25
+#: the speed limit at the start of motion, as a share of max_speed
+START_RAMP_FLOOR = 0.2
+#: how often the watchdog thread checks the deadlines
+WATCHDOG_PERIOD_S = 0.005
 
 
 @dataclass
@@ -60,9 +74,14 @@ class StreamerStats:
 class ServoStreamer:
     def __init__(self, backend: ArmBackend, limits: SafetyLimits, control_rate_hz: float, *,
                  dry_run: bool = False, log: Callable[[str], None] | None = None,
-                 warn: Callable[[str], None] | None = None, clock: Callable[[], float] = time.monotonic):
+                 warn: Callable[[str], None] | None = None, clock: Callable[[], float] = time.monotonic,
+                 start_ramp_s: float = 1.0):
         """``log`` takes the dry run's per-command lines; ``warn`` (default ``log``) what
         must be seen even when those are silenced: why the arm stopped, controller warnings."""
+        if not start_ramp_s >= 0:
+            raise ValueError(f"start_ramp_s must be zero or positive, got {start_ramp_s}")
+        self.start_ramp_s = float(start_ramp_s)
+        self._first_sent: float | None = None
         self.backend = backend
         self.limits = limits
         self.control_dt = 1.0 / float(control_rate_hz)
@@ -86,6 +105,8 @@ class ServoStreamer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._gripper_thread: threading.Thread | None = None
+        self._watchdog_thread: threading.Thread | None = None
+        self._gripper_state: float | None = None  # the binarised command last decided (-1 or 1)
         #: why the streamer stopped the arm (None while it runs)
         self.stopped: str | None = None
         self.stopped_at: float | None = None
@@ -94,11 +115,12 @@ class ServoStreamer:
     def start(self, pose: Target) -> None:
         """Begin at the arm's measured ``pose``; nothing is sent until the first target."""
         self.limiter.reset(pose.pos, pose.rot)
-        self._gripper_sent = None
+        self._gripper_sent = self._gripper_state = None
         self._thread = threading.Thread(target=self._run, name="xarm-servo", daemon=True)
         self._gripper_thread = threading.Thread(target=self._run_gripper, name="xarm-gripper", daemon=True)
-        self._thread.start()
-        self._gripper_thread.start()
+        self._watchdog_thread = threading.Thread(target=self._run_watchdog, name="xarm-watchdog", daemon=True)
+        for t in (self._thread, self._gripper_thread, self._watchdog_thread):
+            t.start()
 
     def set_target(self, target: Target) -> None:
         now = self.clock()
@@ -140,7 +162,7 @@ class ServoStreamer:
                 self.warn(f"stopping the arm: {reason}")
             except Exception:
                 pass
-        for t in (self._thread, self._gripper_thread):
+        for t in (self._thread, self._gripper_thread, self._watchdog_thread):
             if t is not None and t is not threading.current_thread():
                 t.join(timeout=2.0)
 
@@ -165,6 +187,14 @@ class ServoStreamer:
                     f"(chunk_deadline_s {lim.chunk_deadline_s})")
         return None
 
+    def _run_watchdog(self) -> None:
+        while not self._stop.wait(min(WATCHDOG_PERIOD_S, self.servo_dt)):
+            with self._lock:
+                late = self._deadline_passed(self.clock())
+            if late:
+                self.stop(late)
+                return
+
     def _run(self) -> None:
         next_t = self.clock()
         last_sent: float | None = None
@@ -172,11 +202,7 @@ class ServoStreamer:
             while not self._stop.is_set():
                 now = self.clock()
                 with self._lock:
-                    late = self._deadline_passed(now)
                     desired = None if self._new is None else self._current_desired(now)
-                if late:
-                    self.stop(late)
-                    return
                 if desired is not None:
                     # the limiter moves by the time since the last command, at most one
                     # servo period: a late tick never sends a longer step
@@ -192,10 +218,32 @@ class ServoStreamer:
         except Exception as exc:  # a failed command must stop the arm, not just end the thread
             self.stop(f"servo command failed: {type(exc).__name__}: {exc}")
 
+    def _ramp(self, now: float) -> float:
+        """The share of max_speed allowed now: START_RAMP_FLOOR at the first command,
+        rising linearly to 1 over start_ramp_s."""
+        if self._first_sent is None:
+            self._first_sent = now
+        if self.start_ramp_s == 0:
+            return 1.0
+        return min(1.0, START_RAMP_FLOOR + (1.0 - START_RAMP_FLOOR) * (now - self._first_sent) / self.start_ramp_s)
+
+    def _gripper_decision(self, command: float) -> float:
+        """The binarised command, with hysteresis: ``gripper_max`` (as closed as the
+        limits allow) or ``gripper_min`` (as open), switching only past the middle of
+        that range by GRIPPER_HYSTERESIS of its half width."""
+        lo, hi = self.limits.gripper_min, self.limits.gripper_max
+        mid, band = (lo + hi) / 2.0, GRIPPER_HYSTERESIS * (hi - lo) / 2.0
+        if command >= mid + band or (self._gripper_state is None and command > mid):
+            self._gripper_state = hi
+        elif command <= mid - band or self._gripper_state is None:
+            self._gripper_state = lo
+        return self._gripper_state
+
     def _send(self, desired: Target, elapsed: float | None) -> None:
+        self.limiter.speed_scale = self._ramp(self.clock())
         pos, rot = self.limiter.step(desired.pos, desired.rot, elapsed)
         self.stats.limited = self.limiter.limited
-        grip = desired.gripper
+        grip = self._gripper_decision(desired.gripper)
         if self._stop.is_set():
             return
         self.stats.servo_ticks += 1
@@ -210,24 +258,30 @@ class ServoStreamer:
             self.backend.servo(pos, rot)
         with self._lock:
             self._sent_pos = pos
-        if self._gripper_sent is None or abs(grip - self._gripper_sent) > GRIPPER_DEADBAND:
+        if grip != self._gripper_sent:
             self._gripper_sent = grip
             with self._lock:
                 self._gripper_want = grip
             self._gripper_event.set()
 
     def _run_gripper(self) -> None:
+        last: float | None = None
         try:
             while True:
                 self._gripper_event.wait()
                 if self._stop.is_set():
                     return
+                if last is not None:  # rate limit: the latest command waits out the interval
+                    wait = last + GRIPPER_MIN_INTERVAL_S - self.clock()
+                    if wait > 0 and self._stop.wait(wait):
+                        return
                 with self._lock:
                     grip, self._gripper_want = self._gripper_want, None
                     self._gripper_event.clear()
                 if grip is None:
                     continue
                 self.stats.gripper_commands += 1
+                last = self.clock()
                 if self.dry_run:
                     self.stats.commands.append(("gripper", grip))
                     self.log(f"dry run: gripper {grip:+.3f}")
