@@ -183,3 +183,20 @@ def test_local_bundle_and_served_bundle_agree_given_the_same_noise(server):
     finally:
         for p in (local, http, zq):
             p.close()
+
+
+def test_a_run_prints_no_third_party_noise_at_default_verbosity(server, tmp_path):
+    """robosuite's import-time and per-env lines (macro file, optional robot models, IK,
+    controller file) mean nothing to a user: focuspool-sim drops them, in its workers too."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "FOCUSPOOL_DEBUG"}
+    cmd = [sys.executable, "-m", "clients.sim.cli", "--server", server.zenoh_endpoint, "--namespace", "test",
+           "--token", TOKEN, "--episodes", "2", "--workers", "2", "--max-steps", "6", "--no-progress",
+           "--out", str(tmp_path / "sim")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode in (0, 3), proc.stderr[-2000:]  # 3: the episodes failed, as 6 steps must
+    assert "[robosuite" not in proc.stderr and "Warning" not in proc.stderr, proc.stderr[-2000:]
+    noisy = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**env, "FOCUSPOOL_DEBUG": "1"})
+    assert "No private macro file found" in noisy.stderr  # the filter, not a robosuite without the lines

@@ -103,8 +103,11 @@ def test_a_too_fast_move_is_slowed_to_max_speed_and_max_accel_and_does_not_overs
     end = START.pos[0] + 0.1
     steps = np.linalg.norm(np.diff(np.vstack([START.pos, *path]), axis=0), axis=1)
     assert steps.max() <= LIMITS.max_speed * dt + 1e-12
-    accel = np.abs(np.diff(steps / dt)) / dt
-    assert accel.max() <= LIMITS.max_accel * (1 + 1e-9)
+    accel = np.diff(steps / dt) / dt
+    assert np.abs(accel).max() <= LIMITS.max_accel * (1 + 1e-6)
+    # Ruckig's jerk limit: the acceleration ramps, it does not jump (a rate limiter without
+    # it would go from 0 to max_accel in one servo tick, a jerk of 100 m/s^3 here)
+    assert np.abs(np.diff(accel)).max() / dt <= LIMITS.max_jerk * 1.05
     xs = np.array(path)[:, 0]
     assert xs.max() <= end + 1e-6 and xs[-1] == pytest.approx(end, abs=1e-4)  # Ruckig lands within a micron
     assert r.limited["speed"] > 0 and r.limited["accel"] > 0
@@ -231,11 +234,13 @@ def test_dry_run_sends_nothing_and_records_the_commands_it_would_send():
 
 
 # ------------------------------------------------------------------- the SDK backend
-def test_commands_never_leave_the_box_when_the_target_slides_along_a_wall():
+@pytest.mark.parametrize("accel", [1.0, 2.5])
+def test_commands_never_leave_the_box_when_the_target_slides_along_a_wall(accel):
     """Toward the x wall at full speed, then along it: the command brakes before the
-    wall instead of carrying on through it (and likewise on the floor)."""
+    wall instead of carrying on through it (and likewise on the floor), within the
+    acceleration limit: not by hitting the box's last-line clip."""
     for axis, side in ((0, 1), (2, -1)):
-        lim = SafetyLimits()
+        lim = SafetyLimits(max_accel=accel)
         lo, hi = np.array(lim.workspace_min), np.array(lim.workspace_max)
         start = (lo + hi) / 2
         start[axis] = (hi if side > 0 else lo)[axis] - side * 0.05
@@ -257,6 +262,9 @@ def test_commands_never_leave_the_box_when_the_target_slides_along_a_wall():
         assert abs(path[-1, axis] - (hi if side > 0 else lo)[axis]) < 1e-3  # it did reach the wall
         steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
         assert steps.max() <= lim.max_speed * 0.01 + 1e-12
+        toward = np.diff(path[:, axis]) * side / 0.01  # the speed toward the wall, per servo tick
+        assert toward.max() > 0.5 * lim.max_speed  # it did come at speed (5 cm out: no room for full speed)
+        assert np.abs(np.diff(toward)).max() / 0.01 <= accel * 1.05  # and braked, not stopped dead
 
 
 def test_the_layer_refuses_to_start_outside_the_box():
@@ -362,3 +370,66 @@ def test_arm_settings_fail_at_start_naming_the_field(tmp_path):
     f.write_text('{"gripper": "g2", "tcp_offset_mm": [0, 0, 180], "payload_kg": 0.9}')
     s = ArmSettings.load(str(f), servo_rate_hz=150.0)
     assert s.expected_tool() == ((0.0, 0.0, 180.0), 0.9) and s.servo_rate_hz == 150.0
+
+
+def test_the_servo_stream_refuses_to_start_outside_the_box():
+    r = RateLimiter(LIMITS, 0.01)
+    with pytest.raises(SafetyError, match="would start outside the workspace box"):
+        r.reset(np.array([0.45, 0.0, 0.45]), START.rot)
+
+
+def test_the_documented_defaults_are_the_ones_in_force():
+    """docs/xarm.md's parameter table against SafetyLimits(): a default changed in one
+    place and not the other (say max_speed doubled) fails here."""
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "xarm.md").read_text()
+    table = doc[doc.index("| parameter | default | what it bounds |"):]
+    lim = SafetyLimits()
+    checked = 0
+    for line in table.splitlines()[2:]:
+        if not line.startswith("| `"):
+            break
+        names = re.findall(r"`(\w+)`", line.split("|")[1])
+        values = line.split("|")[2]
+        if names[0].startswith("workspace"):
+            want = [float(x) for x in re.search(r"sim `\[([^\]]+)\]`", values).group(1).split(",")]
+            assert list(getattr(lim, names[0])) == want, names[0]
+            checked += 1
+            continue
+        if "`[" in values:  # vector defaults, one per name
+            vecs = [[float(x) for x in v.split(",")] for v in re.findall(r"`\[([^\]]+)\]`", values)]
+            for name, vec in zip(names, vecs):
+                assert list(getattr(lim, name)) == vec, name
+                checked += 1
+            continue
+        nums = [float(x) for x in re.findall(r"(-?\d+(?:\.\d+)?)", values.split("(")[0])]
+        for name, num in zip(names, nums):
+            assert getattr(lim, name) == pytest.approx(num), name
+            checked += 1
+    from dataclasses import fields
+
+    assert checked == len(fields(SafetyLimits))  # every limit is in the table
+
+
+@pytest.mark.parametrize("accel", [1.0, 2.5])
+def test_a_target_that_turns_along_the_wall_does_not_carry_the_command_into_it(accel):
+    """Coming at the upper x face, the target turns to run along it: the per-axis limits
+    that keep the path straight leave little braking toward the face, so the box brake
+    must slow the command there within max_accel, not the last-line clip stop it dead."""
+    lim = SafetyLimits(max_accel=accel)
+    lo, hi = np.array(lim.workspace_min), np.array(lim.workspace_max)
+    start = (lo + hi) / 2
+    start[0] = hi[0] - 0.06
+    r = RateLimiter(lim, 0.01)
+    r.reset(start, START.rot)
+    wall = start.copy()
+    wall[0] = hi[0]
+    path = [r.step(wall, START.rot)[0] for _ in range(18)]
+    side = wall + [0.0, 0.25, 0.0]
+    path = np.array(path + [r.step(side, START.rot)[0] for _ in range(150)])
+    toward = np.diff(path[:, 0]) / 0.01
+    assert toward.max() > 0.2 and path[:, 0].max() <= hi[0]
+    assert np.abs(np.diff(toward)).max() / 0.01 <= accel * 1.05
+    assert r.limited["workspace_brake"] > 0

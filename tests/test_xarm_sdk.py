@@ -295,3 +295,33 @@ def test_unreachable_arm_is_a_clear_error():
         XArmSdkBackend("10.0.0.9", api_factory=lambda ip, **kw: Refusing(FakeController(), ip, "servo", None)).connect()
     with pytest.raises(ValueError, match="servo_rate_hz"):
         ArmSettings(servo_rate_hz=10)
+
+
+def test_through_the_whole_loop_the_tool_stays_in_its_cone_and_turns_within_the_angular_limits():
+    """A policy that asks for the tool turned 1.2 rad away from pointing down, and back
+    and forth about its axis: every servo command stays within max_tilt_rad of down, and
+    turns no faster than max_ang_speed, its angular speed changing by at most max_ang_accel."""
+    limits = SafetyLimits(**{**BOX.as_dict(), "chunk_deadline_s": 5.0, "max_tilt_rad": 0.5,
+                             "max_ang_speed": 0.8, "max_ang_accel": 4.0})
+    b, c = backend(limits=limits)
+    b.enable()
+    start = b.state()
+    tilted = rotation.axis_angle_to_matrix([1.2, 0.0, 0.0]) @ start.rot
+
+    def pose(k):
+        yaw = rotation.axis_angle_to_matrix([0.0, 0.0, 0.6 if k % 2 else -0.6])
+        return start.pos, (tilted if k < 3 else yaw @ start.rot), -1.0
+
+    robot = XArmRobot(b, {"agentview": StillCamera()}, SafetyLayer(limits), ServoStreamer(b, limits, 10.0))
+    result = run_policy(PosePolicy(pose, n_steps=4), robot, ExecutorConfig(rate_hz=10, low_water=1, clock="wall"),
+                        duration_s=3.0)
+    assert result.completed and result.safety["clipped"].get("orientation", 0) > 0
+    rots = [rotation.rpy_to_matrix(np.asarray(call[3][0][3:6])) for call in c.of("set_servo_cartesian")]
+    down = np.array([0.0, 0.0, -1.0])
+    tilt = np.degrees([np.arccos(np.clip(r[:, 2] @ down, -1, 1)) for r in rots])
+    assert tilt.max() <= np.degrees(0.5) + 1e-6 and tilt.max() > np.degrees(0.4)  # it went to the cone, not past
+    dt = 1.0 / b.servo_rate_hz
+    speed = np.array([rotation.rotation_angle(p, q) for p, q in zip(rots, rots[1:])]) / dt
+    assert speed.max() <= 0.8 * (1 + 1e-6) and speed.max() > 0.5
+    assert np.abs(np.diff(speed)).max() <= 4.0 * dt * (1 + 1e-3) + 1e-9
+    assert result.streamer["rate_limited"].get("angular_speed", 0) > 0

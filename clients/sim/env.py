@@ -22,6 +22,25 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import copy  # noqa: E402
 import json  # noqa: E402
+import logging  # noqa: E402
+
+#: what robosuite says on every import and every env built that means nothing to a user
+#: of this project (a private macro file, optional robot models and IK it does not use,
+#: the controller file it loads): dropped unless FOCUSPOOL_DEBUG=1 (the commands' --debug
+#: shows tracebacks; this needs the variable, since robosuite logs it at import). Its other
+#: warnings still show.
+ROBOSUITE_NOISE = ("No private macro file found", "It is recommended to use a private macro file",
+                   "To setup, run:", "Could not import robosuite_models", "Could not load the mink-based",
+                   "Loading controller configuration from")
+
+
+def _quiet_robosuite(record: logging.LogRecord) -> bool:
+    debug = os.environ.get("FOCUSPOOL_DEBUG", "") not in ("", "0")
+    return debug or not str(record.msg).startswith(ROBOSUITE_NOISE)
+
+
+# a filter on robosuite's own logger, set before its import logs anything
+logging.getLogger("robosuite_logs").addFilter(_quiet_robosuite)
 from typing import Any  # noqa: E402
 
 import mujoco  # noqa: E402
