@@ -349,3 +349,23 @@ def test_base_frame_deltas_are_rotated_out_of_that_frame():
     # the identity frame is the world's: the same as no frame
     np.testing.assert_allclose(delta_to_absolute(delta, eef_pos, eef_quat, 0.05, 0.5, np.eye(3)[None]),
                                delta_to_absolute(delta, eef_pos, eef_quat, 0.05, 0.5), atol=1e-12)
+
+
+@pytest.mark.parametrize("key, index, value", [
+    ("actions", (7, 4), np.nan),
+    ("obs/robot0_eef_pos", (3, 2), np.inf),
+    ("obs/robot0_joint_vel", (0, 1), -np.inf),
+    ("camera/agentview/extrinsics", (5, 0, 3), np.nan),
+])
+def test_a_non_finite_value_anywhere_in_a_demo_is_refused_naming_where(tmp_path, key, index, value):
+    """A NaN in one action row used to train as a NaN loss from step 1 (and still exit 0)."""
+    path = str(tmp_path / "nan.hdf5")
+    write_synthetic_file(path, n_demos=3, length=20)
+    with h5py.File(path, "a") as f:
+        arr = f[f"data/demo_1/{key}"][()]
+        arr[index] = value
+        del f[f"data/demo_1/{key}"]
+        f[f"data/demo_1/{key}"] = arr
+    want = rf"'/data/demo_1/{key}' has a non-finite value \({value}\) at index \({', '.join(map(str, index))}\)"
+    with pytest.raises(DemoFileError, match=want):
+        read_episodes(path, split=None)

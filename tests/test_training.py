@@ -578,3 +578,33 @@ def test_bfloat16_on_the_cpu_trains_under_autocast_keeps_float32_weights_and_res
     meta_file.write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"precision=auto on cuda \(bfloat16 autocast\)"):
         Trainer(smoke_cfg(demo_file, tmp_path / "float32", precision="auto"), resume=True)
+
+
+@pytest.mark.parametrize("what", ["loss", "gradient"])
+def test_a_non_finite_loss_or_gradient_stops_training_and_writes_no_checkpoint(demo_file, tmp_path, what):
+    """Before, a NaN trained on: the loss was NaN from there on and the run still exited 0,
+    writing best/ and latest/. Now it stops with latest/ at the last finite checkpoint."""
+    from training.train import NonFiniteLoss
+
+    out = tmp_path / "nan"
+    trainer = Trainer(smoke_cfg(demo_file, out, max_steps=8))  # smoke: a checkpoint every 3 steps
+    forward = trainer.model.forward
+
+    def poisoned(batch, **kwargs):
+        losses = forward(batch, **kwargs)
+        if trainer.step >= 4:
+            if what == "loss":
+                losses["loss"] = losses["loss"] * float("nan")
+            else:  # a finite loss whose backward pass gives a NaN
+                next(trainer.model.parameters()).register_hook(lambda g: g * float("nan"))
+        return losses
+
+    trainer.model.forward = poisoned
+    with pytest.raises(NonFiniteLoss, match=f"training stopped at step 4: the {what} is not finite"):
+        trainer.fit()
+    assert read_meta(out / "latest")["step"] == 3 and not (out / "best").exists()
+    events = [r for r in read_metrics(out / "metrics.jsonl") if r.get("event") == "non_finite"]
+    assert [(e["what"], e["step"]) for e in events] == [(what, 4)]
+    # the saved weights are the finite ones
+    policy, _ = load_policy(out / "latest")
+    assert all(torch.isfinite(p).all() for p in policy.parameters())

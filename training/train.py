@@ -103,6 +103,11 @@ def _write_json_atomic(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+class NonFiniteLoss(ValueError):
+    """The loss or a gradient became NaN or infinite: training stops, and no checkpoint
+    is written from that state (``latest``/``best`` keep the last finite one)."""
+
+
 class RunDirectoryBusy(OSError):
     """Another process is training into the same run directory."""
 
@@ -571,8 +576,10 @@ class Trainer:
                 weight = prior_weight(cfg, self.step) if self.prior_active else 0.0
                 with autocast:
                     losses = self.model(batch, prior_weight=weight)
+                self._require_finite(losses, "loss")
                 self.optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
+                self._require_finite(losses, "gradient")
                 lr = self.optimizer.param_groups[0]["lr"]  # the rate this step trains with, logged below
                 self.optimizer.step()
                 self.scheduler.step()
@@ -624,6 +631,24 @@ class Trainer:
                     self._stopped = True
                     break
         return last
+
+    def _require_finite(self, losses: dict[str, torch.Tensor], what: str) -> None:
+        """Stop (NonFiniteLoss) before a NaN or infinity reaches the weights: checked on
+        the loss before the backward pass and on every gradient after it."""
+        if what == "loss":
+            finite = bool(torch.isfinite(losses["loss"].detach()))
+        else:
+            grads = [p.grad.detach() for p in self.model.parameters() if p.grad is not None]
+            finite = not grads or bool(torch.isfinite(torch.stack([g.abs().max() for g in grads])).all())
+        if finite:
+            return
+        values = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
+        self._log({"event": "non_finite", "what": what, "step": self.step,
+                   **{k: float(v.detach()) for k, v in losses.items()}})
+        raise NonFiniteLoss(
+            f"training stopped at step {self.step}: the {what} is not finite ({values}); nothing was saved from "
+            f"this state, and latest/ and best/ in {self.out} are as they were. Check the data and the learning "
+            "rate (optim.lr), then --resume from the last checkpoint")
 
     def _end_of_epoch(self, epochs_done: int) -> None:
         if not self._eval_due(epochs_done):

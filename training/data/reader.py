@@ -126,6 +126,17 @@ def _read(group: h5py.Group, key: str, shape: tuple, dtype=None) -> np.ndarray:
         raise DemoFileError(f"'{group.name}/{key}' has shape {arr.shape}, expected {want}")
     if dtype is not None:
         arr = arr.astype(dtype, copy=False)
+    return require_finite(arr, f"{group.name}/{key}")
+
+
+def require_finite(arr: np.ndarray, where: str) -> np.ndarray:
+    """``arr`` unchanged, or a DemoFileError naming ``where`` and the first non-finite
+    element's index and value: a NaN would otherwise train as a NaN loss from step 1."""
+    if np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr)):
+        index = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        bad = int((~np.isfinite(arr)).sum())
+        raise DemoFileError(f"'{where}' has a non-finite value ({arr[index]}) at index {index}"
+                            + (f" and {bad - 1} more" if bad > 1 else "") + "; the demo cannot be trained on")
     return arr
 
 
@@ -439,7 +450,8 @@ def read_episode(
         else:
             hws = {c: hw for c in cameras if (hw := _image_hw(obs, c)) is not None} if need_geometry else {}
             try:
-                replay = replay_cached(xml, demo["states"][()], hws, cache_dir)
+                replay = replay_cached(xml, require_finite(demo["states"][()], f"{demo.name}/states"), hws,
+                                       cache_dir)
             except ReplayError as exc:
                 if need_site or need_origin:  # the actions cannot be put in the controller's frame without it
                     raise DemoFileError(f"'{demo.name}': cannot replay its MuJoCo states: {exc}"
@@ -485,7 +497,7 @@ def read_episode(
 
     if "actions" not in demo:
         raise DemoFileError(f"missing key '{demo.name}/actions'")
-    raw = demo["actions"][()]
+    raw = require_finite(demo["actions"][()], f"{demo.name}/actions")
     if action_mode == "absolute":
         if raw.shape != (T, ACTION_DIM):
             hint = " (7-d delta OSC actions: use action_mode='delta')" if raw.shape == (T, DELTA_ACTION_DIM) else ""
