@@ -27,6 +27,8 @@ from pydantic_settings import (
 )
 
 DEFAULT_BUNDLE_DIR = Path(__file__).resolve().parent / "default_bundle"
+#: the xArm7 policy shipped beside it (docs/xarm.md): serve it with --bundle
+XARM7_BUNDLE_DIR = Path(__file__).resolve().parent / "xarm7_bundle"
 _CONFIG_FILE: contextvars.ContextVar[Path | None] = contextvars.ContextVar("focuspool_config_file", default=None)
 
 

@@ -341,7 +341,8 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(args.out + ".partial")
-        tmp.write_text(json.dumps({"server": args.server, "backend": args.backend, "dry_run": args.dry_run,
+        tmp.write_text(json.dumps({"kind": "focuspool-xarm run", "task": args.task if args.backend == "sim" else None,
+                                   "server": args.server, "backend": args.backend, "dry_run": args.dry_run,
                                    "model": spec.name, "rate_hz": config.rate_hz,
                                    "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
                                    "controller": dict(getattr(backend, "controller", {})),
@@ -363,7 +364,12 @@ def run_totals(summaries: list[dict]) -> dict:
            "clipped": dict(clipped), "rate_limited": dict(limited),
            "max_tracking_error_m": max(errors, default=0.0)}
     if summaries and "success" in summaries[0]:
+        from ..stats import wilson_interval
+
         out["successes"] = sum(bool(s["success"]) for s in summaries)
+        out["success_rate"] = out["successes"] / len(summaries)
+        out["ci95"] = list(wilson_interval(out["successes"], len(summaries)))
+        out["seeds"] = [summaries[0]["seed"], summaries[-1]["seed"]]
     return out
 
 
