@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import FastAPI, Request
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
@@ -221,8 +222,11 @@ class Auth:
         if not path.is_absolute():
             raise InvalidField("bundle must be an absolute path", "bundle")
         resolved = Path(os.path.normpath(path))
-        if not any(resolved == r or r in resolved.parents for r in self.reload_roots):
-            raise Forbidden("bundle is not under a configured bundle root (bundle_roots)", "bundle")
+        # and where it really leads: a symbolic link under a root may point anywhere (the
+        # answer is the same, so it says no more than the path check about the disk)
+        for candidate in (resolved, resolved.resolve()):
+            if not any(candidate == r or r in candidate.parents for r in self.reload_roots):
+                raise Forbidden("bundle is not under a configured bundle root (bundle_roots)", "bundle")
         return resolved
 
 
@@ -340,7 +344,10 @@ def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
 
     @app.post("/v1/sessions/{session_id}/reset", summary="Forget a session's observation history",
               responses={401: _ERR, 422: _ERR, 503: _ERR})
-    async def reset(session_id: str, request: Request):
+    async def reset(request: Request, session_id: str = PathParam(
+            # the rule documented in the spec, checked in the handler after the token (a bad id
+            # from a client without the token gets 401, as every other request does)
+            json_schema_extra={"pattern": P.SESSION_ID_RE.pattern})):
         auth.robot(request)
         if not P.SESSION_ID_RE.fullmatch(session_id):
             raise InvalidField("session_id must be 1-128 characters of A-Z a-z 0-9 _ . : -", "session_id")
@@ -369,7 +376,11 @@ def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
                 raise InvalidField("bundle must be a path string", "bundle")
             path = obj.get("bundle") or None
             if path is not None:
-                path = auth.reload_path(path)
+                try:
+                    path = auth.reload_path(path)
+                except InvalidField as exc:  # a reload that could not start: the reload reply's own shape
+                    return JSONResponse({"ok": False, "error": str(exc), "serving": _serving(core)},
+                                        status_code=422)
         try:
             result = await run_in_threadpool(server.reload, path)
         except ReloadInProgress as exc:

@@ -21,7 +21,7 @@ import yaml
 
 from clients import protocol as P
 from clients.http_client import HttpPolicyClient
-from service.config import DEFAULT_BUNDLE_DIR, SettingsError, load_settings
+from service.config import DEFAULT_BUNDLE_DIR, XARM7_BUNDLE_DIR, SettingsError, load_settings
 from service.testing import free_port
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
@@ -175,6 +175,18 @@ def test_the_shipped_default_bundle_loads():
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)
     assert info["path"] == str(DEFAULT_BUNDLE_DIR) and isinstance(info["trained"], bool)
+
+
+def test_the_shipped_xarm7_bundle_loads_names_its_arm_and_carries_its_closed_loop_record():
+    from service.bundle import verify_bundle
+
+    m = verify_bundle(XARM7_BUNDLE_DIR)
+    assert (m.action.robot, m.action.frame, m.action.rate_hz) == ("XArm7", "base", 10.0) and m.trained
+    size = sum(p.stat().st_size for p in XARM7_BUNDLE_DIR.iterdir())
+    assert size < 40 * 2**20  # the design card's bundle budget
+    record = m.provenance["closed_loop"]
+    assert record["kind"] == "xarm_run" and record["episodes"] == 50 and record["stopped"] == 0
+    assert record["successes"] == round(record["success_rate"] * 50)
 
 
 def test_cli_check_refuses_a_tampered_bundle(tmp_path):

@@ -244,7 +244,15 @@ def test_the_admin_api_takes_the_admin_token_only_and_reloads_only_under_the_roo
             r = c.post("/v1/admin/reload", headers=admin, json={"bundle": probe})
             # the same answer whether the directory exists or not: no probing of the file system
             assert r.status_code == 403 and r.json()["error"]["field"] == "bundle", (probe, r.text)
-        assert c.post("/v1/admin/reload", headers=admin, json={"bundle": "relative/dir"}).status_code == 422
+        r = c.post("/v1/admin/reload", headers=admin, json={"bundle": "relative/dir"})
+        # the reload reply's documented shape, not the protocol's error object
+        assert r.status_code == 422 and r.json()["ok"] is False and "absolute path" in r.json()["error"]
+        assert r.json()["serving"]["name"] == "service_test_bundle"  # the old model, still serving
+        # a symbolic link under the root that leads outside it: refused like the outside path itself
+        (roots / "link").symlink_to(outside.path, target_is_directory=True)
+        r = c.post("/v1/admin/reload", headers=admin, json={"bundle": str(roots / "link")})
+        assert r.status_code == 403 and r.json()["error"]["field"] == "bundle", r.text
+        assert c.get("/v1/model", headers=robot).json()["model"]["name"] != "outside_model"
         r = c.post("/v1/admin/reload", headers=admin, json={"bundle": str(inside.path)})
         assert r.status_code == 200 and r.json()["ok"] is True
         assert c.get("/v1/model", headers=robot).json()["model"]["name"] == "next_model"

@@ -254,6 +254,8 @@ def test_probes_metrics_and_docs(tb, client, rng):
     assert "ActRequestJSON" in spec["components"]["schemas"]
     assert "TensorJSON" in spec["components"]["schemas"]
     assert "/v1/admin/reload" in spec["paths"] and "/v1/sessions/{session_id}/reset" in spec["paths"]
+    (param,) = spec["paths"]["/v1/sessions/{session_id}/reset"]["post"]["parameters"]
+    assert param["schema"]["pattern"] == P.SESSION_ID_RE.pattern  # the id's rule is in the spec
     assert client.get("/docs").status_code == 200
 
 
