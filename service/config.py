@@ -170,6 +170,11 @@ class ServeSettings(BaseSettings):
     http_enabled: bool = Field(True, description="Serve HTTP")
     http_host: str = Field("127.0.0.1", description="HTTP bind address")
     http_port: int = Field(8000, ge=0, le=65535, description="HTTP port")
+    http_request_deadline_s: float = Field(10.0, gt=0, le=600, description="HTTP: a client must send each whole "
+                                           "request (headers and body) within this long of opening the "
+                                           "connection or starting the request, or it is closed")
+    http_max_connections: int = Field(512, ge=1, le=100000, description="HTTP: most connections open at once "
+                                      "(beyond it: 503 and close)")
     allowed_hosts: Annotated[list[str], NoDecode] = Field(
         [], description="Host headers HTTP answers besides loopback names (names, addresses or *.suffix "
                         "patterns; * for any). Empty: loopback names only when http_host is a loopback "

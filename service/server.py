@@ -153,8 +153,12 @@ class PolicyServer:
         import uvicorn
 
         s = self.settings
+        from .http_guard import guarded_protocol
+
+        self.http_protocol = guarded_protocol(s.http_request_deadline_s)
         cfg = uvicorn.Config(self.app, host=s.http_host, port=s.http_port, log_level=s.log_level,
-                             access_log=False, lifespan="off", server_header=False, timeout_keep_alive=30)
+                             access_log=False, lifespan="off", server_header=False, timeout_keep_alive=30,
+                             http=self.http_protocol, limit_concurrency=s.http_max_connections)
         return _DrainingServer(cfg, self)
 
     def run(self) -> None:

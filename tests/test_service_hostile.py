@@ -475,3 +475,31 @@ def test_a_decompression_bomb_costs_the_server_no_memory_and_others_are_served(t
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def test_slow_and_idle_clients_are_closed_on_the_direct_port_and_others_keep_being_served(tb):
+    """Before, a half-sent request stayed open indefinitely and idle connections were
+    never closed: a few hundred of them held the server's descriptors."""
+    import socket
+    import time
+
+    with RunningServer(tb.path, zenoh_enabled=False, http_request_deadline_s=1.0) as s:
+        idle = socket.create_connection(("127.0.0.1", s.http_port))
+        half = socket.create_connection(("127.0.0.1", s.http_port))
+        half.sendall(b"POST /v1/act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100\r\n")  # no end of headers
+        body_short = socket.create_connection(("127.0.0.1", s.http_port))
+        body_short.sendall(b"POST /v1/act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/msgpack\r\n"
+                           b"Content-Length: 100\r\n\r\n" + b"x" * 10)  # 10 of the 100 bytes
+        t0 = time.monotonic()
+        for sock in (idle, half, body_short):
+            sock.settimeout(5.0)
+            assert sock.recv(1024) == b""  # closed by the server
+            sock.close()
+        assert 0.9 <= time.monotonic() - t0 <= 4.0  # at the deadline, not at once, not never
+        assert s.server.http_protocol.timed_out == 3
+        # a client that sends its request in time is served, also on a kept-alive connection
+        with httpx.Client(base_url=s.url, timeout=10) as c:
+            for _ in range(2):
+                assert c.post("/v1/act", content=good_body(tb), headers=MSG).status_code == 200
+                time.sleep(1.2)  # longer than the deadline, between requests: keep-alive is uvicorn's 30 s
+        assert s.server.http_protocol.timed_out == 3
