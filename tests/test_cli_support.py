@@ -8,7 +8,7 @@ import pytest
 
 from clients.cli_support import EXIT_INTERRUPTED, EXIT_USAGE, run_cli
 
-COMMANDS = ["training.collect", "training.train", "training.evaluate", "training.export", "training.suite",
+COMMANDS = ["training.collect", "training.train_cli", "training.train", "training.evaluate", "training.export", "training.suite",
             "service.cli", "clients.sim.cli", "clients.xarm.cli run", "clients.xarm.cli record"]
 
 
@@ -55,3 +55,16 @@ def test_a_real_command_reports_a_user_error_in_one_line_and_a_traceback_with_de
     assert out.stderr.strip().splitlines()[-1].startswith("focuspool-train: error: data file not found")
     out = subprocess.run([*args, "--debug"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "Traceback" in out.stderr and "FileNotFoundError" in out.stderr
+
+
+@pytest.mark.slow
+def test_python_m_training_train_loads_the_trainer_once():
+    """Run as __main__, training.train used to import its CLI, which imported training.train
+    again: two Trainer classes, so an isinstance check or a patch on one missed the other."""
+    code = ("import runpy, sys\nsys.argv = ['training.train', '--help']\n"
+            "try:\n    runpy._run_module_as_main('training.train')\nexcept SystemExit:\n    pass\n"
+            "import training.train_cli as cli\n"
+            "print('one Trainer:', sys.modules['__main__'].Trainer is cli.Trainer)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "one Trainer: True" in out.stdout, out.stdout[-500:]

@@ -224,7 +224,7 @@ def test_ddp_two_gloo_processes_run_two_steps(demo_file, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_port()),
-        "-m", "training.train", "--preset", "smoke", "--data", str(demo_file), "--out", str(out),
+        "-m", "training.train_cli", "--preset", "smoke", "--data", str(demo_file), "--out", str(out),
         "--set", "max_steps=2", "--batch-size", "4", "--pooling", "rcp",
     ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
@@ -241,7 +241,7 @@ def test_ddp_two_gloo_processes_run_two_steps(demo_file, tmp_path):
 
 def test_cli_reports_bad_config_naming_the_field(demo_file, tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "training.train", "--preset", "smoke", "--data", str(demo_file),
+        [sys.executable, "-m", "training.train_cli", "--preset", "smoke", "--data", str(demo_file),
          "--out", str(tmp_path / "x"), "--set", "optim.lr=-1"],
         cwd=REPO, capture_output=True, text=True, timeout=120,
     )

@@ -695,7 +695,11 @@ class Trainer:
         plot_metrics(self.out / "metrics.jsonl", self.out / "plots")
 
 
-if __name__ == "__main__":  # python -m training.train / torchrun -m training.train: the CLI
-    from .train_cli import main
+if __name__ == "__main__":  # python -m training.train, as older docs and scripts say it
+    # The entry point is training.train_cli. Run as __main__, this module is not
+    # "training.train" in sys.modules, so importing the CLI would load it a second time
+    # (two Trainer classes); registering it under its name first keeps one.
+    sys.modules.setdefault("training.train", sys.modules[__name__])
+    from training.train_cli import main
 
     sys.exit(main())

@@ -111,3 +111,7 @@ def _train(args: argparse.Namespace) -> int:
         )
         return 130
     return 0
+
+
+if __name__ == "__main__":  # python -m training.train_cli / torchrun -m training.train_cli
+    sys.exit(main())
