@@ -219,7 +219,11 @@ def test_dry_run_sends_nothing_and_records_the_commands_it_would_send():
     st = ServoStreamer(arm, SafetyLimits(), control_rate_hz=10.0, dry_run=True, log=lines.append)
     st.start(START)
     st.set_target(Target(START.pos + [0.01, 0, 0], START.rot, 1.0))
-    time.sleep(0.15)
+    t0 = time.monotonic()  # about 0.1 s at 100 Hz; longer on a loaded machine, never forever
+    while sum(c[0] == "servo" for c in list(st.stats.commands)) < 10 and time.monotonic() - t0 < 5.0:
+        st.chunk_arrived()
+        st.set_target(Target(START.pos + [0.01, 0, 0], START.rot, 1.0))
+        time.sleep(0.02)
     st.stop("done")
     assert arm.calls == []  # not even the stop: nothing reaches the arm
     kinds = [c[0] for c in st.stats.commands]
