@@ -437,3 +437,43 @@ def test_a_target_that_turns_along_the_wall_does_not_carry_the_command_into_it(a
     assert toward.max() > 0.2 and path[:, 0].max() <= hi[0]
     assert np.abs(np.diff(toward)).max() / 0.01 <= accel * 1.05
     assert r.limited["workspace_brake"] > 0
+
+
+# --------------------------------------------------------------------------- monitor
+def test_the_tracking_watchdog_fires_only_after_the_error_has_lasted():
+    from clients.xarm.safety import MotionMonitor
+
+    lim = SafetyLimits(max_tracking_error_m=0.02, tracking_error_s=0.5)
+    m = MotionMonitor(lim, None)
+    cmd, q = np.zeros(3), np.zeros(7)
+    m.check(np.array([0.019, 0, 0]), cmd, q, 0.0)  # within: nothing
+    m.check(np.array([0.03, 0, 0]), cmd, q, 1.0)  # over, from t = 1.0
+    m.check(np.array([0.03, 0, 0]), cmd, q, 1.49)  # over for 0.49 s: still running
+    m.check(np.array([0.0, 0, 0]), cmd, q, 1.6)  # back within: the clock starts afresh
+    m.check(np.array([0.0, 0.03, 0]), cmd, q, 2.0)
+    m.check(np.array([0.0, 0.03, 0]), cmd, q, 2.4)
+    with pytest.raises(SafetyError, match=r"tracking error: the tool is 30 mm from the command.*for 0.50 s"):
+        m.check(np.array([0.0, 0.03, 0]), cmd, q, 2.5)
+    assert m.summary()["max_tracking_error_m"] == pytest.approx(0.03)
+    m.check(np.array([5.0, 0, 0]), None, q, 9.0)  # nothing commanded yet (or a dry run): not compared
+
+
+def test_the_joint_margin_check_names_the_joint_and_keeps_the_smallest_margin():
+    from clients.xarm.safety import MotionMonitor
+
+    lo, hi = np.full(7, -1.0), np.full(7, 1.0)
+    m = MotionMonitor(SafetyLimits(joint_margin_rad=0.1), (lo, hi))
+    m.check(np.zeros(3), None, np.array([0, 0.5, 0, 0, 0, 0, 0.85]), 0.0)
+    assert m.summary()["min_joint_margin_rad"] == pytest.approx(0.15)
+    m.check(np.zeros(3), None, np.array([0, 0, 0, 0, 0, -0.899, 0]), 0.1)  # 0.101 from the lower limit: fine
+    with pytest.raises(SafetyError, match=r"joint 3 at -0.950 rad is 0.050 rad from its limit \[-1.000, 1.000\]"):
+        m.check(np.zeros(3), None, np.array([0, 0, -0.95, 0, 0, 0, 0]), 0.2)
+    assert MotionMonitor(SafetyLimits(), None).summary() == {"max_tracking_error_m": 0.0,
+                                                             "min_joint_margin_rad": None}
+
+
+def test_limits_are_immutable_once_checked():
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        SafetyLimits().max_speed = 2.0
