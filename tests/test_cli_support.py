@@ -8,8 +8,8 @@ import pytest
 
 from clients.cli_support import EXIT_INTERRUPTED, EXIT_USAGE, run_cli
 
-COMMANDS = ["training.collect", "training.train_cli", "training.train", "training.evaluate", "training.export", "training.suite",
-            "service.cli", "clients.sim.cli", "clients.xarm.cli run", "clients.xarm.cli record"]
+COMMANDS = ["training.collect", "training.train_cli", "training.train", "training.evaluate", "training.export",
+            "training.suite", "service.cli", "clients.sim.cli", "clients.xarm.cli run", "clients.xarm.cli record"]
 
 
 def test_user_errors_are_one_line_and_exit_2(capsys):

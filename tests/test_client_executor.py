@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from clients.executor import ChunkExecutor, ExecutorConfig, ExecutorStopped
+from clients import executor as executor_module
+from clients.executor import ChunkExecutor, ExecutorConfig, ExecutorStopped, delay_ticks
 from clients.policy import Chunk, Observation, Policy, PolicySpec, PolicyUnavailable
 
 
@@ -361,3 +362,364 @@ def test_prefix_needs_a_queue_and_jitter_needs_a_delay():
         ExecutorConfig(clock="stepped", prefix="soft")
     with pytest.raises(ValueError, match="delay_ms too"):
         ExecutorConfig(clock="stepped", delay_jitter_ms=10.0)
+
+
+# -- the gaps a mutation run found (docs/mutation.md) ------------------------------------------
+
+
+class FakeClock:
+    """Stands in for the executor's ``time`` module: a clock that moves only when the
+    loop sleeps or the test says so."""
+
+    def __init__(self, now=1000.0):
+        self.now, self.sleeps = now, []
+
+    def monotonic(self):
+        return self.now
+
+    perf_counter = monotonic
+
+    def sleep(self, s):
+        self.sleeps.append(s)
+        self.now += s
+
+
+def test_a_late_wall_clock_loop_skips_forward_to_the_tick_whose_time_it_is(monkeypatch):
+    clock = FakeClock()
+    monkeypatch.setattr(executor_module, "time", clock)
+    policy = ScriptedPolicy()  # chunks of 8 and low_water 0: no request before tick 8
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="wall", rate_hz=10.0, max_hold_s=None))
+    ex.reset()
+    robot = TickRobot(ex)
+    try:
+        ex.step(robot)  # tick 0: the first chunk, waited for; the clock starts here
+        t0 = clock.now
+        ex.step(robot)  # tick 1 is due 0.1 s later: the loop sleeps exactly until then
+        assert clock.sleeps == [pytest.approx(0.1)] and clock.now == pytest.approx(t0 + 0.1)
+        clock.now = t0 + 0.45  # the loop ran late: the times of ticks 2 and 3 have passed
+        ex.step(robot)
+        assert ex.stats.overrun_ticks == 2 and ex.tick == 5  # skipped forward, never back
+        ex.step(robot)  # back on time: tick 5 is due at 0.5 s
+        assert clock.sleeps[-1] == pytest.approx(0.05) and ex.stats.overrun_ticks == 2
+    finally:
+        ex.close()
+    assert robot.ticks == [0, 1, 4, 5]
+    assert [a[0] for a in robot.applied] == [0, 1, 4, 5]  # each tick ran the action meant for it
+    assert ex.stats.underruns == 0 and ex.stats.ticks == 4
+
+
+def test_three_or_more_overlapping_predictions_are_weighted_by_their_age():
+    # chunks of 8 with low_water 6: request r goes out at tick 2r and predicts ticks 2r..2r+7
+    # (value 10 (r + 1)), so ticks 4, 5 hold three predictions and ticks 6..9 four; the i-th
+    # oldest weighs exp(-m i) (with two, several weightings would agree)
+    for m in (1.0, -0.5, 0.0):
+        policy = ScriptedPolicy()
+        ex, applied = run(policy, 10, low_water=6, blend=m)
+        assert policy.requests == [0, 2, 4, 6, 8]
+        expected, counts = [], []
+        for t in range(10):
+            values = [10.0 * (r + 1) for r in range(5) if 2 * r <= t <= 2 * r + 7]  # oldest first
+            w = np.exp(-m * np.arange(len(values)))
+            expected.append(float(np.dot(w, values) / w.sum()))
+            counts.append(len(values))
+        assert counts == [1, 1, 2, 2, 3, 3, 4, 4, 4, 4]
+        assert applied[:, 2] == pytest.approx(expected, rel=1e-6)
+        assert applied[:, 0] == pytest.approx(list(range(10)))  # all predicted the same tick numbers
+        assert ex.stats.blended_steps == 6 * 4  # requests 1-4 each overlap 6 queued ticks
+
+
+@pytest.mark.parametrize("ms,rate_hz,ticks", [
+    (0, 20, 0),
+    (1, 20, 1),  # a chunk 1 ms after a tick joins the next one
+    (50, 20, 1),  # exactly one tick
+    (50.01, 20, 2),  # just past it
+    (51, 20, 2),
+    (100, 10, 1),
+    (0.1 * 3 * 1e3, 10, 3),  # 300.00000000000006 ms: float noise does not cost a tick
+    (-20, 20, 0),
+])
+def test_delay_ticks_rounds_a_delay_up_to_whole_ticks(ms, rate_hz, ticks):
+    assert delay_ticks(ms, rate_hz) == ticks
+
+
+def test_an_injected_delay_is_converted_to_ticks():
+    for ms, ticks in ((50.0, 1), (51.0, 2), (0.0, 0)):
+        ex, applied = run(ScriptedPolicy(), 12, low_water=4, delay_ms=ms)
+        assert ex.stats.delay_ticks[1:] and set(ex.stats.delay_ticks[1:]) == {ticks}
+        assert applied[:, 0].tolist() == list(range(12))
+
+
+@pytest.mark.parametrize("hold_s,rate_hz,ticks", [
+    (0.5, 20.0, 10),
+    (0.51, 20.0, 11),
+    (0.3, 10.0, 3),  # 0.3 * 10 is 3.0000000000000004
+    (1e-12, 20.0, 1),  # at least one tick
+    (None, 20.0, None),
+])
+def test_max_hold_ticks(hold_s, rate_hz, ticks):
+    assert ExecutorConfig(rate_hz=rate_hz, max_hold_s=hold_s).max_hold_ticks == ticks
+
+
+def test_the_hold_limit_allows_exactly_max_hold_s_of_held_ticks():
+    policy = ScriptedPolicy(n_steps=4, fail=set(range(1, 1000)))
+    robots = []
+    with pytest.raises(ExecutorStopped, match="held the last target for 11 ticks"):
+        run(policy, 100, robot_out=robots, max_hold_s=0.5, max_failures=1000)  # 10 ticks at 20 Hz
+    held = robots[0].held
+    assert held == [False] * 4 + [True] * 10  # ticks 0-3 fresh, 4-13 held, tick 14 stops
+
+
+@pytest.mark.parametrize("bad,field", [
+    ({"blend": float("nan")}, "blend"),
+    ({"blend": float("inf")}, "blend"),
+    ({"rows": 0}, "rows"),
+    ({"rows": -3}, "rows"),
+    ({"clock": "stepped", "delay_ticks": -1}, "delay_ticks"),
+    ({"clock": "wall", "delay_ticks": 1}, "delay_ticks"),
+    ({"rate_hz": 0}, "rate_hz"),
+    ({"rate_hz": -5.0}, "rate_hz"),
+    ({"rate_hz": float("inf")}, "rate_hz"),
+    ({"rate_hz": float("nan")}, "rate_hz"),
+    ({"low_water": -1}, "low_water"),
+    ({"underrun": "coast"}, "underrun"),
+    ({"clock": "sundial"}, "clock"),
+    ({"clock": "stepped", "delay_ms": -1.0}, "delay_ms"),
+    ({"clock": "stepped", "delay_ms": float("inf")}, "delay_ms"),
+    ({"clock": "stepped", "delay_ms": 10.0, "delay_jitter_ms": -1.0}, "delay_jitter_ms"),
+    ({"clock": "stepped", "delay_ms": 10.0, "delay_jitter_ms": float("nan")}, "delay_jitter_ms"),
+    ({"clock": "wall", "delay_ms": 10.0}, "delay_ms"),
+    ({"clock": "wall", "delay_measured": True}, "delay_measured"),
+    ({"clock": "wall", "synchronous": True}, "synchronous"),
+    ({"clock": "stepped", "delay_measured": True, "delay_ms": 5.0}, "exclude"),
+    ({"clock": "stepped", "delay_jitter_ms": 5.0}, "delay_jitter_ms"),
+    ({"clock": "stepped", "prefix": "soft", "low_water": 0}, "low_water"),
+    ({"clock": "stepped", "prefix": "soft", "low_water": 2, "blend": 0.5}, "exclude"),
+    ({"clock": "stepped", "prefix": "sometimes", "low_water": 2}, "must be 'off', 'hard' or 'soft'"),
+    ({"delay_seed": -1}, "delay_seed"),
+    ({"max_failures": 0}, "max_failures"),
+    ({"max_hold_s": 0}, "max_hold_s"),
+    ({"max_hold_s": -1.0}, "max_hold_s"),
+    ({"max_hold_s": float("nan")}, "max_hold_s"),
+])
+def test_a_bad_config_is_refused_naming_the_field(bad, field):
+    with pytest.raises(ValueError, match=field):
+        ExecutorConfig(**bad)
+
+
+@pytest.mark.parametrize("good", [
+    {"rows": 1},
+    {"clock": "stepped", "delay_ticks": 0},
+    {"clock": "stepped", "delay_ticks": 3},
+    {"low_water": 0},
+    {"max_failures": 1},
+    {"blend": 0.0},
+    {"blend": -2.0},
+    {"delay_seed": 0},
+    {"rate_hz": 0.5},
+    {"clock": "stepped", "delay_ms": 0.0},
+    {"clock": "stepped", "delay_ms": 10.0, "delay_jitter_ms": 0.0},
+    {"clock": "stepped", "delay_ms": 10.0, "delay_jitter_ms": 2.0},
+    {"clock": "stepped", "delay_measured": True},
+    {"clock": "stepped", "synchronous": True},
+    {"clock": "stepped", "prefix": "hard", "low_water": 1},
+    {"max_hold_s": None},
+    {"max_hold_s": 1e-3},
+])
+def test_boundary_configs_are_accepted(good):
+    cfg = ExecutorConfig(**good)
+    for k, v in good.items():
+        assert getattr(cfg, k) == v
+
+
+def test_rows_sets_how_many_rows_of_each_chunk_are_queued():
+    short = ScriptedPolicy()
+    ex, applied = run(short, 9, rows=3)
+    assert short.requests == [0, 3, 6]
+    assert applied[:, 0].tolist() == list(range(9)) and ex.stats.underruns == 0
+    long = ScriptedPolicy()  # 12 rows: beyond n_steps (8), into the rest of the horizon
+    ex, applied = run(long, 14, rows=12)
+    assert long.requests == [0, 12] and ex.stats.underruns == 0
+    assert applied[:8, 0].tolist() == list(range(8)) and applied[8:12, 0].tolist() == [0] * 4  # rows 9-12
+
+
+class TimedPolicy(ScriptedPolicy):
+    """A scripted policy whose requests take ``seconds[r]`` (default ``default_s``) of a
+    fake clock, and whose chunks carry ``timing``."""
+
+    def __init__(self, clock, seconds=None, default_s=0.0, timing=None, **kw):
+        super().__init__(**kw)
+        self.clock, self.seconds, self.default_s = clock, dict(seconds or {}), default_s
+        self.timing = {"round_trip_ms": 1.0} if timing is None else timing
+
+    def act(self, observation, noise=None):
+        self.clock.now += self.seconds.get(len(self.requests), self.default_s)
+        chunk = super().act(observation, noise)
+        return Chunk(actions=chunk.actions, start=chunk.start, n_steps=chunk.n_steps, timing=dict(self.timing))
+
+
+class TimedPrefixPolicy(TimedPolicy):
+    @property
+    def spec(self):
+        return PolicySpec("scripted", (), {}, {}, (("state", 10),), 16, self.n_steps,
+                          prefix_conditioning="ddim_inpaint")
+
+    def __init__(self, clock, seconds=None, **kw):
+        super().__init__(clock, seconds, **kw)
+        self.prefixes: list = []
+
+    def act(self, observation, noise=None, prefix=None):
+        self.prefixes.append(prefix)
+        return super().act(observation, noise)
+
+
+def test_a_measured_delay_is_the_round_trip_in_whole_ticks(monkeypatch):
+    clock = FakeClock(0.0)
+    monkeypatch.setattr(executor_module, "time", clock)
+    policy = TimedPolicy(clock, default_s=0.1, timing={})  # 100 ms: exactly two ticks at 20 Hz
+    ex, applied = run(policy, 20, low_water=3, delay_measured=True)
+    s = ex.stats
+    assert s.chunks >= 3 and s.delay_ticks == [0] + [2] * (s.chunks - 1)  # the first chunk is waited for
+    assert s.delay_ms == pytest.approx([100.0] * s.chunks)
+    assert s.round_trip_ms == pytest.approx([100.0] * s.chunks)  # no server timing: the measured one
+    assert applied[:, 0].tolist() == list(range(20))
+    timed = TimedPolicy(clock, default_s=0.1)  # with server timing, that is reported
+    ex, _ = run(timed, 12, low_water=3, delay_measured=True)
+    assert ex.stats.round_trip_ms == [1.0] * ex.stats.chunks
+
+
+def test_a_synchronous_simulation_pauses_for_each_measured_round_trip(monkeypatch):
+    clock = FakeClock(0.0)
+    monkeypatch.setattr(executor_module, "time", clock)
+    ex, applied = run(TimedPolicy(clock, default_s=0.1), 24, synchronous=True)
+    assert ex.stats.delay_ticks == [0, 0, 0] and applied[:, 0].tolist() == list(range(24))
+    assert ex.stats.paused_s == pytest.approx(0.1 * 2)  # the chunks after the first, waited for anyway
+
+
+def test_injected_jitter_is_one_draw_per_request_and_never_negative():
+    seed = 3
+    ex, applied = run(ScriptedPolicy(), 80, low_water=4, delay_ms=10.0, delay_jitter_ms=100.0, delay_seed=seed)
+    rng = np.random.default_rng(seed)
+    draws = [max(0.0, 10.0 + 100.0 * float(rng.standard_normal())) for _ in ex.stats.delay_ticks[1:]]
+    assert ex.stats.delay_ticks[1:] == [delay_ticks(d, 20.0) for d in draws]
+    assert min(draws) == 0.0 and max(draws) > 100.0  # the draws go both ways; a delay is never negative
+
+
+def test_the_expected_delay_is_the_largest_of_the_last_five_chunks(monkeypatch):
+    clock = FakeClock(0.0)
+    monkeypatch.setattr(executor_module, "time", clock)
+    # requests take 50 ms (one tick at 20 Hz), request 1 takes 300 ms (six); 15 rows queued per
+    # chunk and low_water 14: each request goes out as soon as the one before has arrived
+    policy = TimedPrefixPolicy(clock, {1: 0.3}, default_s=0.05)
+    ex, applied = run(policy, 16, low_water=14, rows=15, delay_measured=True, prefix="hard")
+    steps = [p.steps for p in policy.prefixes[1:]]
+    # request 1: only the first chunk's round trip is known (1 tick); requests 2-6 have the
+    # 6-tick delay among the last five chunks; from request 7 on it has left the window
+    assert steps[:9] == [1, 6, 6, 6, 6, 6, 1, 1, 1]
+    assert ex.stats.delay_ticks[:4] == [0, 6, 1, 1]
+
+
+def test_the_wall_clock_expects_the_startup_round_trip_before_any_late_chunk(monkeypatch):
+    clock = FakeClock(0.0)
+    monkeypatch.setattr(executor_module, "time", clock)
+    policy = TimedPrefixPolicy(clock, {0: 0.25})  # the first request takes 250 ms: 3 ticks at 10 Hz
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="wall", rate_hz=10.0, low_water=7, prefix="soft"))
+    ex.reset()
+    robot = TickRobot(ex)
+    try:
+        ex.step(robot)
+        ex.step(robot)  # tick 1: 7 actions queued, a request goes out with them as its prefix
+    finally:
+        ex.close()
+    assert len(policy.prefixes) == 2 and policy.prefixes[1].steps == 3
+    assert policy.prefixes[1].actions.shape == (7, 10)
+
+
+def test_a_prefix_holds_every_queued_row_and_none_when_prefix_is_off():
+    policy = PrefixPolicy()
+    run(policy, 6, rows=12, low_water=11, prefix="soft")
+    sent = policy.prefixes[1]  # tick 1: the 11 rows queued for ticks 1..11 (beyond n_steps: rows=12)
+    assert sent.actions.shape == (11, 10) and sent.actions[:7, 0].tolist() == list(range(1, 8))
+    off = PrefixPolicy()
+    ex, _ = run(off, 20, low_water=3)  # a policy that takes a prefix, but prefix="off"
+    assert len(off.prefixes) >= 3 and all(p is None for p in off.prefixes) and ex.stats.prefix_requests == 0
+    assert not ex.prefix_fallback
+
+
+def test_noise_fn_supplies_each_requests_initial_noise():
+    class NoisePolicy(ScriptedPolicy):
+        def act(self, observation, **kw):
+            self.kwargs = [*getattr(self, "kwargs", []), kw]
+            return super().act(observation, kw.get("noise"))
+
+    policy = NoisePolicy()
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped"),
+                       noise_fn=lambda tick: np.full((16, 10), tick, np.float32) if tick else None)
+    ex.reset()
+    robot = TickRobot(ex)
+    for _ in range(20):
+        ex.step(robot)
+    ex.close()
+    assert policy.requests == [0, 8, 16] and ex.stats.requests == 3
+    assert [sorted(kw) for kw in policy.kwargs] == [[], ["noise"], ["noise"]]  # None: no noise argument
+    assert [float(kw["noise"][0, 0]) for kw in policy.kwargs[1:]] == [8.0, 16.0]
+
+
+def test_a_new_executor_needs_no_reset_and_counts_failures_from_zero():
+    policy = ScriptedPolicy(fail={0, 1, 3, 4})
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped", max_failures=3))
+    assert ex.tick == 0 and ex.queued == 0 and not ex.started and not ex.in_flight
+    robot = TickRobot(ex)
+    out = [ex.step(robot) for _ in range(24)]
+    ex.close()
+    # two failed first requests (nothing applied), then ticks from 0; two failures in a row
+    # twice, each under max_failures: the count starts at zero and restarts with every chunk
+    assert [a is None for a in out[:3]] == [True, True, False] and robot.ticks == list(range(22))
+    assert ex.stats.failures == 4 and ex.stats.startup_ticks == 2 and policy.resets == 0
+    assert ex.stats.requests == len(policy.requests)
+
+
+def test_smoothness_figures_are_those_of_the_commanded_position():
+    class Cubic(ScriptedPolicy):  # x = (tick / 10)^3 for every prediction; rot6d and gripper vary
+        def act(self, observation, noise=None):
+            chunk = super().act(observation, noise)
+            k = observation.frame_id
+            for i in range(self.n_steps):
+                chunk.actions[1 + i, :3] = [((k + i) / 10) ** 3, 0.0, 0.0]
+                chunk.actions[1 + i, 3:] = 5.0 * (len(self.requests) + i)
+            return chunk
+
+    ex, applied = run(Cubic(), 20)  # 20 Hz; chunks switch at ticks 8 and 16
+    x = (np.arange(20) / 10) ** 3
+    s = ex.stats
+    assert s.step_m == pytest.approx(np.diff(x).tolist(), rel=1e-5)
+    assert s.boundary_jump_m == pytest.approx([x[8] - x[7], x[16] - x[15]], rel=1e-5)
+    assert s.jerk == pytest.approx([6 / 1000 * 20.0 ** 3] * 17, rel=1e-3)  # third difference of t^3 is 6
+
+
+def test_close_and_reset_wait_for_the_request_in_flight():
+    class Slow(ScriptedPolicy):
+        def act(self, observation, noise=None):
+            chunk = super().act(observation, noise)
+            self.done = getattr(self, "done", 0) + 1
+            return chunk
+
+    for end in ("close", "reset"):
+        policy = Slow(sleep_s=0.2)
+        ex = ChunkExecutor(policy, ExecutorConfig(clock="wall", rate_hz=50.0, low_water=7))
+        ex.reset()
+        robot = TickRobot(ex)
+        ex.step(robot)
+        ex.step(robot)  # a request goes out on the worker thread
+        assert ex.in_flight
+        getattr(ex, end)()
+        assert policy.done == 2 and not ex.in_flight  # it has come back, not just gone out
+        ex.close()
+
+
+def test_the_defaults_are_the_documented_ones():
+    c = ExecutorConfig()
+    assert (c.rate_hz, c.low_water, c.blend, c.underrun, c.clock) == (10.0, 0, None, "hold", "wall")
+    assert (c.delay_ticks, c.delay_ms, c.delay_jitter_ms, c.delay_seed) == (0, None, 0.0, 0)
+    assert (c.rows, c.prefix, c.max_failures, c.max_hold_s) == (None, "off", 3, 2.0)
+    assert c.dt == pytest.approx(0.1) and c.max_hold_ticks == 20
+    assert ExecutorConfig(rate_hz=25.0).dt == pytest.approx(0.04)

@@ -203,3 +203,195 @@ def test_warmup_marks_ready_and_does_not_touch_sessions(tb):
     assert not r.warmed
     r.warmup(2)
     assert r.warmed and r.sessions() == [] and r.stats.encoder_frames == 0
+
+
+# -- the gaps a mutation run found (docs/mutation.md) ------------------------------------------
+
+@pytest.mark.parametrize("bad,field,words", [
+    (lambda st: np.zeros(10, bool), "state", ["dtype bool"]),
+    (lambda st: [True] * 10, "state", ["dtype bool"]),
+    (lambda st: np.array(["0.5"] * 10), "state", ["dtype <U3"]),  # numeric strings are not numbers either
+    (lambda st: "0123456789", "state", ["dtype <U10"]),
+    (lambda st: np.zeros(10, complex), "state", ["dtype complex128"]),
+    (lambda st: [None] * 10, "state", ["dtype object"]),
+    (lambda st: [[0.0] * 5, [0.0] * 4, 0.0], "state", ["must be numbers"]),  # ragged
+    (lambda st: [0.0] * 9 + [[0.0]], "state", ["must be numbers"]),  # ragged
+    (lambda st: {**st, "eef_pos": np.array([True, False, True])}, "state.eef_pos", ["dtype bool"]),
+    (lambda st: {**st, "eef_pos": np.array(["1", "2", "3"])}, "state.eef_pos", ["dtype <U1"]),
+    (lambda st: {**st, "eef_pos": [[0.1, 0.2], [0.3]]}, "state.eef_pos", ["must be numbers"]),  # ragged
+    (lambda st: {**st, "gripper": [0.04, [0.0]]}, "state.gripper", ["must be numbers"]),  # ragged
+    (lambda st: {**st, "gripper": 0.04}, "state.gripper", ["1 numbers"]),  # a scalar is not a (1,) vector
+    (lambda st: np.zeros((2, 5)), "state", ["10 numbers"]),
+    (lambda st: np.zeros(11), "state", ["10 numbers"]),
+    (lambda st: np.float64(1.0), "state", ["10 numbers"]),
+], ids=["bool-array", "bool-list", "numeric-strings", "string", "complex", "none", "ragged", "ragged-tail",
+        "bool-key", "string-key", "ragged-key", "ragged-scalar-key", "scalar-key", "2d", "11", "scalar"])
+def test_a_state_that_is_not_a_vector_of_numbers_is_refused_naming_the_field(tb, rt, bad, field, words):
+    im, st = frames(tb, 1, seed=6)[0]
+    with pytest.raises(InvalidField) as exc:
+        rt.prepare("s", im, bad(st))
+    assert exc.value.field == field
+    for w in words:
+        assert w in str(exc.value)
+
+
+@pytest.mark.parametrize("image,words", [
+    ([[[0, 0, 0]] * 84] * 84, ["numpy array", "list"]),  # numbers, but not an array
+    (b"\x00" * (84 * 84 * 3), ["numpy array", "bytes"]),
+    (None, ["numpy array", "NoneType"]),
+    ("agentview.png", ["numpy array", "str"]),
+    (np.zeros((84, 84, 3), np.int64), ["uint8"]),
+    (np.zeros((84, 84, 3), bool), ["uint8"]),
+    (np.zeros((84, 84, 3, 1), np.uint8), ["(H, W, 3)"]),
+    (np.zeros((3, 84, 84), np.uint8), ["(H, W, 3)"]),
+    (np.zeros((84, 83, 3), np.uint8), ["84x84", "84x83"]),
+], ids=["nested-list", "bytes", "none", "path", "int64", "bool", "4d", "chw", "83-wide"])
+def test_an_image_that_is_not_an_rgb_uint8_array_is_an_invalid_field(tb, rt, image, words):
+    im, st = frames(tb, 1, seed=7)[0]
+    im["agentview"] = image
+    with pytest.raises(InvalidField) as exc:
+        rt.prepare("s", im, st)
+    assert exc.value.field == "images.agentview"
+    for w in words:
+        assert w in str(exc.value)
+
+
+def test_a_decoded_but_not_yet_read_image_file_is_an_invalid_field(tb, rt):
+    from clients import protocol as P
+
+    im, st = frames(tb, 1, seed=7)[0]
+    im["agentview"] = P.ImageFile(b"\x89PNG", "images.agentview")
+    with pytest.raises(InvalidField, match="numpy array") as exc:
+        rt.prepare("s", im, st)
+    assert exc.value.field == "images.agentview"
+
+
+def test_an_unknown_camera_is_refused_by_preprocess_image(rt):
+    with pytest.raises(InvalidField, match="unknown camera") as exc:
+        rt.preprocess_image("thermal", np.zeros((84, 84, 3), np.uint8))
+    assert exc.value.field == "images.thermal"
+
+
+def test_preprocessing_crops_the_centre_of_a_frame_of_odd_margins(tmp_path):
+    tb = write_test_bundle(tmp_path / "odd", cameras=(("front", (9, 7), (4, 2)),), attention_hw=None,
+                           state=(("q", 2),), horizon=4, action_dim=3, n_obs_steps=1)
+    r = PolicyRuntime(tb.path)
+    img = np.arange(9 * 7 * 3).reshape(9, 7, 3).astype(np.uint8)
+    out = r.preprocess_image("front", img)
+    top, left = (9 - 4) // 2, (7 - 2) // 2  # 2, 2
+    assert out.shape == (3, 4, 2) and out.dtype == np.float32
+    np.testing.assert_array_equal(out, img[top:top + 4, left:left + 2].transpose(2, 0, 1) / np.float32(255.0))
+    r.close()
+
+
+def test_values_are_checked_and_converted_to_float32(tb, rt):
+    im, st = frames(tb, 1, seed=8)[0]
+    ints = {**st, "eef_pos": np.array([1, 2, 3], np.int64)}
+    obs = rt.prepare("s", im, ints)
+    assert obs.state.dtype == np.float32 and obs.state[:3].tolist() == [1.0, 2.0, 3.0]
+    big = {**st, "eef_pos": [3.0e38, -3.0e38, 0.0]}  # within float32
+    assert rt.prepare("s", im, big).state[0] == np.float32(3.0e38)
+    for bad in ([np.nan, 0, 0], [0, -np.inf, 0], [0, 0, -1e39]):
+        with pytest.raises(InvalidField, match="NaN or infinity") as exc:
+            rt.prepare("s", im, {**st, "eef_pos": bad})
+        assert exc.value.field == "state.eef_pos"
+
+
+def test_noise_is_bounded_and_frame_id_must_be_an_integer(tb, rt):
+    from service.runtime import NOISE_LIMIT
+
+    im, st = frames(tb, 1, seed=9)[0]
+    edge = np.zeros((16, 10), np.float32)
+    edge[3, 4] = -NOISE_LIMIT
+    assert rt.prepare("s", im, st, noise=edge).noise[3, 4] == -NOISE_LIMIT
+    for v in (NOISE_LIMIT * 1.001, -NOISE_LIMIT * 1.001):
+        over = edge.copy()
+        over[0, 0] = v
+        with pytest.raises(InvalidField, match="standard-normal") as exc:
+            rt.prepare("s", im, st, noise=over)
+        assert exc.value.field == "noise"
+    with pytest.raises(InvalidField) as exc:
+        rt.prepare("s", im, st, noise=np.zeros((16, 10), bool))
+    assert exc.value.field == "noise"
+    for fid in (True, 1.0, "7"):
+        with pytest.raises(InvalidField) as exc:
+            rt.prepare("s", im, st, frame_id=fid)
+        assert exc.value.field == "frame_id"
+    assert rt.prepare("s", im, st, frame_id=np.int64(5)).frame_id == 5
+    for sid in ("", None, 7):
+        with pytest.raises(InvalidField) as exc:
+            rt.prepare(sid, im, st)
+        assert exc.value.field == "session_id"
+    with pytest.raises(InvalidField) as exc:
+        rt.prepare("s", [im["agentview"]], st)
+    assert exc.value.field == "images"
+
+
+def test_a_prefix_for_a_model_without_prefix_conditioning_is_refused(tb, rt):
+    im, st = frames(tb, 1, seed=10)[0]
+    with pytest.raises(InvalidField, match="does not take a prefix") as exc:
+        rt.prepare("s", im, st, prefix=np.zeros((3, 10), np.float32))
+    assert exc.value.field == "prefix"
+
+
+def _takes_prefix(rt):
+    """The runtime, told its model takes a prefix: ``prepare`` checks and places one
+    without running a graph, so the manifest's flag is all it needs."""
+    m = rt.manifest
+    rt.manifest = m.model_copy(update={"sampler": m.sampler.model_copy(update={"prefix": "ddim_inpaint"})})
+    assert rt.manifest.supports_prefix
+    return rt
+
+
+def test_a_prefix_is_placed_at_the_observations_row_with_its_weights(tb, rt):
+    from clients import layout
+
+    _takes_prefix(rt)
+    im, st = frames(tb, 1, seed=11)[0]
+    start = layout.action_start(rt.n_obs_steps)
+    rows = np.arange(30, dtype=np.float32).reshape(3, 10)
+    target, weight = rt.prepare("s", im, st, prefix=rows, prefix_steps=1, prefix_schedule="hard").prefix
+    assert target.shape == (16, 10) and weight.shape == (16,)
+    np.testing.assert_array_equal(target[start:start + 3], rows)
+    assert not target[:start].any() and not target[start + 3:].any()
+    assert weight.tolist() == [0.0] * start + [1.0, 0.0, 0.0] + [0.0] * (16 - start - 3)
+    _, weight = rt.prepare("s", im, st, prefix=rows).prefix  # default: every row executes, soft
+    assert weight.tolist() == [0.0] * start + [1.0] * 3 + [0.0] * (16 - start - 3)
+    _, weight = rt.prepare("s", im, st, prefix=rows, prefix_steps=np.int64(0)).prefix
+    assert 0 < weight[start + 1] < weight[start] < 1  # soft: decaying after the executed (no) rows
+    room = 16 - start
+    assert rt.prepare("s", im, st, prefix=np.zeros((room, 10)), prefix_steps=room).prefix[1][start:].all()
+    target, weight = rt.prepare("s", im, st, prefix=np.full((1, 10), 2.0)).prefix  # a single row will do
+    assert target[start].tolist() == [2.0] * 10 and weight.tolist() == [0.0] * start + [1.0] + [0.0] * (room - 1)
+
+
+@pytest.mark.parametrize("kw,field", [
+    ({"prefix": np.zeros((0, 10))}, "prefix"),
+    ({"prefix": np.zeros((16, 10))}, "prefix"),  # more rows than the chunk has from the observation on
+    ({"prefix": np.zeros((3, 9))}, "prefix"),
+    ({"prefix": np.zeros(10)}, "prefix"),
+    ({"prefix": np.zeros((3, 10), bool)}, "prefix"),
+    ({"prefix": np.full((3, 10), np.nan)}, "prefix"),
+    ({"prefix": np.zeros((3, 10)), "prefix_steps": 4}, "prefix_steps"),
+    ({"prefix": np.zeros((3, 10)), "prefix_steps": -1}, "prefix_steps"),
+    ({"prefix": np.zeros((3, 10)), "prefix_steps": True}, "prefix_steps"),
+    ({"prefix": np.zeros((3, 10)), "prefix_steps": 1.0}, "prefix_steps"),
+    ({"prefix": np.zeros((3, 10)), "prefix_schedule": "firm"}, "prefix_schedule"),
+])
+def test_a_bad_prefix_is_refused_naming_the_field(tb, rt, kw, field):
+    _takes_prefix(rt)
+    im, st = frames(tb, 1, seed=12)[0]
+    with pytest.raises(InvalidField) as exc:
+        rt.prepare("s", im, st, **kw)
+    assert exc.value.field == field
+
+
+def test_preprocess_ms_is_the_time_prepare_took(tb, rt, monkeypatch):
+    from types import SimpleNamespace
+
+    import service.runtime as runtime_module
+
+    readings = iter([10.0, 10.25])
+    monkeypatch.setattr(runtime_module, "time", SimpleNamespace(perf_counter=lambda: next(readings)))
+    im, st = frames(tb, 1, seed=13)[0]
+    assert rt.prepare("s", im, st).preprocess_ms == pytest.approx(250.0)
