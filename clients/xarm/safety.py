@@ -248,7 +248,7 @@ class RateLimiter:
 
     def __init__(self, limits: SafetyLimits, dt: float):
         try:
-            from ruckig import InputParameter, OutputParameter, Ruckig
+            from ruckig import InputParameter, OutputParameter, Result, Ruckig
         except ImportError as exc:  # pragma: no cover - an install without the extra
             raise ImportError("the servo stream needs ruckig: pip install 'focuspool-client[xarm]' "
                               "(or the [sim] extra for the simulated twin)") from exc
@@ -264,6 +264,8 @@ class RateLimiter:
         self.speed_scale = 1.0
         self._lo = np.array(limits.workspace_min)
         self._hi = np.array(limits.workspace_max)
+        self._ok_results = (Result.Working, Result.Finished)  # looked up once, not per servo tick
+        self._error_result = Result.Error
         self._otg = Ruckig(3, self.dt)
         self._in, self._out = InputParameter(3), OutputParameter(3)
 
@@ -291,8 +293,6 @@ class RateLimiter:
         return self.pos.copy(), self.rot.copy()
 
     def _translate(self, target: np.ndarray) -> None:
-        from ruckig import Result
-
         lim, dt = self.limits, self.dt
         gap = target - self.pos
         dist = float(np.linalg.norm(gap))
@@ -311,8 +311,8 @@ class RateLimiter:
         try:
             result = self._otg.update(inp, self._out)
         except ValueError:  # the binding raises for result codes its enum lacks (e.g. -101, too long)
-            result = Result.Error
-        if result in (Result.Working, Result.Finished):
+            result = self._error_result
+        if result in self._ok_results:
             vel, acc = np.array(self._out.new_velocity), np.array(self._out.new_acceleration)
         else:  # an input Ruckig cannot plan from (it says why in `result`): brake instead of guessing
             self.limited["trajectory_error"] += 1

@@ -25,8 +25,8 @@ Gripper commands are binarised with hysteresis (closed above +``GRIPPER_HYSTERES
 open below -``GRIPPER_HYSTERESIS``, unchanged between), sent on change only and at
 most once per ``GRIPPER_MIN_INTERVAL_S``, from a thread of their own that always
 sends the latest: on the arm a gripper command is a slow round trip over the
-tool's serial bus under the same command lock, and the servo stream must not wait
-for it, nor share the lock with a command per servo tick.
+tool's serial bus, and the servo stream must not wait for it (the real backend also
+sends it over a connection other than the servo stream's, ``clients.xarm.sdk``).
 
 Stopping: :meth:`ServoStreamer.stop` first tells the servo and gripper threads to
 send nothing more (each checks right before every command), then stops the arm,
@@ -106,7 +106,7 @@ class ServoStreamer:
         self._thread: threading.Thread | None = None
         self._gripper_thread: threading.Thread | None = None
         self._watchdog_thread: threading.Thread | None = None
-        self._gripper_state: float | None = None  # the binarised command last decided (-1 or 1)
+        self._gripper_state: float | None = None  # the binarised command last decided (gripper_min or _max)
         #: why the streamer stopped the arm (None while it runs)
         self.stopped: str | None = None
         self.stopped_at: float | None = None
