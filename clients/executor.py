@@ -63,9 +63,17 @@ once on a refusal that would repeat (``unauthorized``, ``invalid_field``, ...), 
 executor raises :class:`clients.policy.PolicyUnavailable`. Other exceptions from a
 policy are bugs and propagate unchanged.
 
-The model's observation history advances only with the frames sent in requests,
-so ``low_water`` and the clock set the spacing of the frames the model sees (at the
-defaults, one chunk of 8 actions apart).
+Frames (``frames``): the model conditions on its last To observed frames. With
+``"request"`` (the default) the executor sends with each request the frames of its
+last To - 1 requests (``Observation.history``): the spacing is the requests'
+(``low_water`` and the clock set it; one chunk of 8 actions at the simulator's
+defaults), which the shipped models did best with (docs/results.md, "Frames").
+With ``"tick"`` it keeps the observations of the last To - 1 ticks and sends
+them instead, so the model sees consecutive control ticks, as in its training
+windows. Either way each request is whole by itself, and any server replica can
+answer it. With ``"server"`` nothing is sent: the policy (or its server) keeps the frames of the
+requests, the same spacing as ``"request"``, tied to one server. An observation
+that already carries a history is sent as it is.
 """
 
 from __future__ import annotations
@@ -73,8 +81,9 @@ from __future__ import annotations
 import http.client
 import math
 import time
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
@@ -136,6 +145,10 @@ class ExecutorConfig:
     max_failures: int = 3
     #: longest the last target may be held without a fresh action (seconds; None: no limit)
     max_hold_s: float | None = 2.0
+    #: the earlier frames each request carries: "tick", the last To - 1 ticks' (the spacing
+    #: the model was trained on); "request", the last To - 1 requests'; "server": none, the
+    #: policy (its server) keeps the frames of the requests
+    frames: Literal["tick", "request", "server"] = "request"
 
     def __post_init__(self) -> None:
         if not (self.rate_hz > 0 and math.isfinite(self.rate_hz)):
@@ -177,6 +190,8 @@ class ExecutorConfig:
             raise ValueError("blend must be a finite number or None")
         if self.max_hold_s is not None and not self.max_hold_s > 0:
             raise ValueError("max_hold_s must be a positive number of seconds or None")
+        if self.frames not in ("tick", "request", "server"):
+            raise ValueError(f"frames must be 'tick', 'request' or 'server', got {self.frames!r}")
 
     @property
     def dt(self) -> float:
@@ -276,6 +291,8 @@ class ChunkExecutor:
         self._last_action: np.ndarray | None = None
         self._t0 = 0.0
         self.tick = 0
+        #: the observations of the ticks before this one (frames="tick"), oldest first
+        self._earlier: deque | None = None
 
     # -- episode --------------------------------------------------------------------------
     def reset(self) -> None:
@@ -297,6 +314,8 @@ class ChunkExecutor:
         self._serial = self._last_serial = 0
         self._positions = []
         self._recent_delays = []
+        if self._earlier is not None:
+            self._earlier.clear()
 
     @property
     def prefix_fallback(self) -> bool:
@@ -350,6 +369,7 @@ class ChunkExecutor:
         """The action for the current tick given its observation; advances the tick.
         None (and no tick) while the episode's first chunk is still missing."""
         j = self.tick
+        obs = self._with_history(obs)
         if not self._started:
             if not self._startup(obs):
                 return None
@@ -394,6 +414,29 @@ class ChunkExecutor:
             self.stats.jerk.append(float(np.linalg.norm(p3 - 3 * p2 + 3 * p1 - p0)) * self.config.rate_hz ** 3)
 
     # -- internals ------------------------------------------------------------------------
+    def _with_history(self, obs: Observation) -> Observation:
+        """This tick's observation with the earlier frames it is sent with: the last
+        ticks' (frames="tick": every tick is remembered, requested or not) or the last
+        requests' (frames="request": ``_remember_sent`` keeps those)."""
+        if self.config.frames == "server" or obs.history is not None:
+            return obs
+        if self._earlier is None:
+            try:
+                to = int(getattr(self.policy.spec, "n_obs_steps", 1))
+            except Exception:  # the spec is fetched from a server that is not there: the request reports it
+                return replace(obs, history=())
+            self._earlier = deque(maxlen=max(0, to - 1))
+        out = replace(obs, history=tuple(self._earlier))
+        if self.config.frames == "tick" and self._earlier.maxlen:
+            self._earlier.append(obs)
+        return out
+
+    def _remember_sent(self, obs: Observation) -> None:
+        """frames="request": a frame that goes out in a request is an earlier frame of
+        the requests after it (on this, the caller's, thread)."""
+        if self.config.frames == "request" and self._earlier is not None and self._earlier.maxlen:
+            self._earlier.append(replace(obs, history=None))
+
     def _startup(self, obs: Observation) -> bool:
         """The first chunk of an episode is waited for: the robot has not moved yet. One
         attempt per tick, each with a fresh observation (a retried old one would be
@@ -405,6 +448,7 @@ class ChunkExecutor:
             self.stats.startup_ticks += 1
             self._failed(exc)
             return False
+        self._remember_sent(obs)  # the episode's first frame: an earlier frame once it has its chunk
         self._arrived(chunk, self.tick, self.tick, t0, back)
         self._started = True
         self._t0 = time.monotonic() - self.tick * self.config.dt
@@ -425,6 +469,7 @@ class ChunkExecutor:
 
     def _submit(self, obs: Observation, tick: int) -> None:
         prefix = self._make_prefix(tick)
+        self._remember_sent(obs)
         sent = time.perf_counter()
         if self._pool is not None:
             self._pending = _Pending(tick, sent, future=self._pool.submit(self._call, obs, tick, prefix))

@@ -60,3 +60,14 @@ def observe(history: deque, item: Any, n_obs_steps: int) -> None:
         history.extend([item] * int(n_obs_steps))
     else:
         history.append(item)
+
+
+def pad_frames(frames: list, n_obs_steps: int) -> list:
+    """The last ``n_obs_steps`` of ``frames`` (oldest first) with the oldest repeated at
+    the front when there are fewer: :func:`observe`'s padding rule for a history given
+    whole (a request that carries its earlier frames)."""
+    n = int(n_obs_steps)
+    if not frames:
+        raise ValueError("no frames")
+    frames = list(frames)[-n:]
+    return [frames[0]] * (n - len(frames)) + frames

@@ -7,9 +7,19 @@ Everything that produces action chunks implements it: the remote clients
 of them: the chunk executor, the simulator episodes behind ``focuspool-sim`` and
 ``focuspool-eval``, and the robot clients.
 
-A policy keeps one robot's observation history: ``reset()`` starts a new episode,
-and each ``act`` appends its observation to the history the model conditions on.
-Policies are not thread-safe; the executor calls one from one thread at a time.
+The model conditions on its last ``n_obs_steps`` (To) frames. They reach it one of two
+ways (docs/protocol.md, "History"):
+
+- **sent with the request** (``Observation.history`` set; the executor does it by
+  default, ``clients.executor``'s ``frames``): the caller sends the earlier frames
+  with every request, those of its earlier requests or of the last control ticks.
+  The request carries everything, so any server replica can answer it and nothing
+  is lost when one dies;
+- **kept by the policy** (``history`` None): the policy (or its server) remembers the
+  frames of earlier ``act`` calls, which are then a request apart.
+
+``reset()`` starts a new episode either way. Policies are not thread-safe; the
+executor calls one from one thread at a time.
 """
 
 from __future__ import annotations
@@ -19,6 +29,8 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
+
+from . import layout
 
 
 @dataclass
@@ -30,12 +42,25 @@ class Observation:
     ``gripper`` for the project's models) or one flat vector in the model's order;
     ``timestamp``: wall clock (Unix seconds) at capture, which the server checks
     against ``max_age_s``; ``frame_id``: the camera frame counter (a repeated id is
-    a retry of the same frame, docs/protocol.md)."""
+    a retry of the same frame, docs/protocol.md); ``history``: earlier observations of
+    this robot (of the previous requests or ticks), oldest first, at most To - 1 of them (fewer at an episode's
+    start: the oldest one given then fills the earlier slots, as training pads an
+    episode's start), or None to let the policy keep the history itself."""
 
     images: dict[str, np.ndarray]
     state: Mapping[str, Any] | np.ndarray
     timestamp: float = field(default_factory=time.time)
     frame_id: int | None = None
+    history: tuple["Observation", ...] | None = None
+
+    def frames(self, n_obs_steps: int) -> list["Observation"]:
+        """The To frames the model sees for this observation, oldest first: the given
+        history padded at the front with its oldest frame, then this one. Only for an
+        observation that carries its history."""
+        if self.history is None:
+            raise ValueError("this observation carries no history (the policy keeps it)")
+        return layout.pad_frames([*self.history, self], n_obs_steps)
+
 
 
 @dataclass
@@ -91,6 +116,8 @@ class PolicySpec:
     horizon: int
     n_action_steps: int
     trained: bool | None = None
+    #: the model's observed frames To (the manifest's ``n_obs_steps``)
+    n_obs_steps: int = 1
     version: str | None = None
     action_dim: int = 10
     #: how the model takes a :class:`Prefix` (the manifest's ``sampler.prefix``), or None
@@ -117,6 +144,7 @@ class PolicySpec:
             state=tuple((s["key"], int(s["dim"])) for s in model.get("state", manifest.get("state", []))),
             horizon=int(model.get("horizon", manifest.get("horizon", 0))),
             n_action_steps=int(model.get("n_action_steps", manifest.get("n_action_steps", 0))),
+            n_obs_steps=int(model.get("n_obs_steps", manifest.get("n_obs_steps", 1))),
             trained=info.get("trained", model.get("trained")),
             version=model.get("version"),
             action_dim=int(model.get("action_dim", action.get("dim", 10))),

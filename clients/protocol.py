@@ -130,6 +130,23 @@ def server_token_key(ns: str, server_id: str) -> str:
     return f"focuspool/{ns}/servers/{server_id}"
 
 
+def replica_token_key(ns: str, server_id: str) -> str:
+    """A server that answers whole requests (those with ``history``) on its own key too
+    (``replica_act_key``) says so with a liveliness token here (clients.replicas)."""
+    return f"focuspool/{ns}/replicas/{server_id}"
+
+
+def replica_act_key(ns: str, server_id: str) -> str:
+    return f"focuspool/{ns}/replicas/{server_id}/act"
+
+
+def replica_id_from_key(key: str, ns: str) -> str | None:
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[:3] == ["focuspool", ns, "replicas"] and parts[3]:
+        return parts[3]
+    return None
+
+
 def robot_id_from_key(key: str) -> str | None:
     parts = str(key).split("/")
     if len(parts) == 5 and parts[0] == "focuspool" and parts[2] == "robots" and parts[4] == "obs":
@@ -261,16 +278,22 @@ def decode_image_file(data: bytes, fld: str, image_hw: tuple[int, int] | None = 
     return rgb
 
 
+def _image_maps(req: "ActRequest") -> list[dict[str, Any]]:
+    """The request's camera -> image maps: its own frame's and its history's."""
+    return [req.images, *(f.images for f in req.history or ())]
+
+
 def decode_image_files(req: "ActRequest", image_hw: Mapping[str, tuple[int, int]] | None = None) -> "ActRequest":
     """Decode the ``ImageFile`` entries a ``decode_request(..., decode_files=False)`` left."""
-    for cam, img in list(req.images.items()):
-        if isinstance(img, ImageFile):
-            req.images[cam] = decode_image_file(img.data, img.fld, (image_hw or {}).get(cam))
+    for images in _image_maps(req):
+        for cam, img in list(images.items()):
+            if isinstance(img, ImageFile):
+                images[cam] = decode_image_file(img.data, img.fld, (image_hw or {}).get(cam))
     return req
 
 
 def has_image_files(req: "ActRequest") -> bool:
-    return any(isinstance(img, ImageFile) for img in req.images.values())
+    return any(isinstance(img, ImageFile) for images in _image_maps(req) for img in images.values())
 
 
 def encode_image_file(image: np.ndarray, form: str = "png", quality: int = 95) -> dict:
@@ -296,6 +319,20 @@ def encode_image_file(image: np.ndarray, form: str = "png", quality: int = 95) -
 
 
 @dataclass
+class HistoryFrame:
+    """One earlier frame a request carries (``ActRequest.history``): the camera images
+    and the state of a tick before the request's own, in the request's forms."""
+
+    images: dict[str, Any]
+    state: Any
+    frame_id: int | None = None
+
+
+#: most earlier frames one request may carry (a model's To - 1 is the real bound)
+MAX_HISTORY_FRAMES = 15
+
+
+@dataclass
 class ActRequest:
     """One observation of one session. ``images``: camera -> uint8 (H, W, 3) RGB array
     (or a pre-encoded image map from ``encode_image_file``); ``state``: key -> values,
@@ -318,6 +355,10 @@ class ActRequest:
     prefix_steps: int | None = None
     #: how the remaining prefix rows guide the sampler: PREFIX_SCHEDULES
     prefix_schedule: str | None = None
+    #: earlier frames of this robot, oldest first (docs/protocol.md,
+    #: "History"): the request is answered from them and its own frame alone, and the
+    #: session's stored history is neither read nor changed. None: the server's history
+    history: list[HistoryFrame] | None = None
 
 
 #: ``hard``: only the first ``prefix_steps`` rows are imposed; ``soft``: the rows after
@@ -325,21 +366,31 @@ class ActRequest:
 PREFIX_SCHEDULES = ("hard", "soft")
 
 
-def encode_request(req: ActRequest, fmt: str = "msgpack") -> bytes:
-    images = {}
-    for cam, img in req.images.items():
+def _encode_images(images: Mapping[str, Any], fmt: str) -> dict:
+    out = {}
+    for cam, img in images.items():
         if isinstance(img, Mapping):  # already a tensor / image-file map
             m = dict(img)
             if fmt == "json" and isinstance(m.get("data"), (bytes, bytearray)):
                 m["data"] = base64.b64encode(m["data"]).decode("ascii")
-            images[cam] = m
+            out[cam] = m
         else:
-            images[cam] = encode_tensor(np.asarray(img), fmt)
-    if isinstance(req.state, Mapping):
-        state: Any = {k: np.asarray(v, dtype=np.float64).reshape(-1).tolist() for k, v in req.state.items()}
-    else:
-        state = np.asarray(req.state, dtype=np.float64).reshape(-1).tolist()
-    body: dict[str, Any] = {"v": PROTOCOL_VERSION, "timestamp": float(req.timestamp), "images": images, "state": state}
+            out[cam] = encode_tensor(np.asarray(img), fmt)
+    return out
+
+
+def _encode_state(state: Any) -> Any:
+    if isinstance(state, Mapping):
+        return {k: np.asarray(v, dtype=np.float64).reshape(-1).tolist() for k, v in state.items()}
+    return np.asarray(state, dtype=np.float64).reshape(-1).tolist()
+
+
+def encode_request(req: ActRequest, fmt: str = "msgpack") -> bytes:
+    body: dict[str, Any] = {"v": PROTOCOL_VERSION, "timestamp": float(req.timestamp),
+                            "images": _encode_images(req.images, fmt), "state": _encode_state(req.state)}
+    if req.history is not None:
+        body["history"] = [{"images": _encode_images(f.images, fmt), "state": _encode_state(f.state),
+                            **({} if f.frame_id is None else {"frame_id": int(f.frame_id)})} for f in req.history]
     if req.session_id is not None:
         body["session_id"] = req.session_id
     if req.frame_id is not None:
@@ -465,7 +516,7 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
         raise BadRequest("body must be a map")
     _check_version(obj)
     known = {"v", "session_id", "timestamp", "frame_id", "reset", "images", "state", "noise", "attention", "sim7",
-             "prefix", "prefix_steps", "prefix_schedule"}
+             "prefix", "prefix_steps", "prefix_schedule", "history"}
     unknown = sorted(set(obj) - known)
     if unknown:
         raise InvalidField(f"unknown field(s) {unknown}", unknown[0])
@@ -481,34 +532,13 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     if (isinstance(ts, bool) or not isinstance(ts, (int, float)) or (isinstance(ts, int) and abs(ts) > MAX_TIMESTAMP)
             or not math.isfinite(ts)):
         raise InvalidField("timestamp must be a finite number (unix seconds)", "timestamp")
-    fid = obj.get("frame_id")
-    if fid is not None and (isinstance(fid, bool) or not isinstance(fid, int) or not INT64_MIN <= fid <= INT64_MAX):
-        raise InvalidField("frame_id must be an integer in the signed 64-bit range", "frame_id")
+    fid = _frame_id(obj, "frame_id")
     for flag in ("reset", "attention", "sim7"):
         if flag in obj and not isinstance(obj[flag], bool):
             raise InvalidField(f"{flag} must be true or false", flag)
-    images = obj.get("images")
-    if not isinstance(images, dict) or not images:
-        raise InvalidField("images must be a non-empty map camera -> image", "images")
-    decoded = {}
-    for cam, img in images.items():
-        if not isinstance(cam, str):
-            raise InvalidField("camera names must be strings", "images")
-        if image_hw is not None and cam not in image_hw:
-            raise InvalidField(f"unknown camera {cam!r} (this model takes {sorted(image_hw)})", f"images.{cam}")
-        decoded[cam] = decode_tensor(img, fmt, f"images.{cam}", image=True,
-                                     image_hw=None if image_hw is None else image_hw[cam], decode_files=decode_files)
-    state = obj.get("state")
-    if state is None:
-        raise InvalidField("state is required", "state")
-    if isinstance(state, dict):
-        st: Any = {}
-        for k, v in state.items():
-            st[k] = decode_tensor(v, fmt, f"state.{k}") if isinstance(v, dict) else _number_list(v, f"state.{k}")
-    elif isinstance(state, list):
-        st = _number_list(state, "state")
-    else:
-        st = decode_tensor(state, fmt, "state")
+    files = {"image_hw": image_hw, "decode_files": decode_files}
+    decoded = _decode_images(obj.get("images"), fmt, "images", **files)
+    st = _decode_state(obj.get("state"), fmt, "state")
     noise = obj.get("noise")
     if noise is not None:
         noise = decode_tensor(noise, fmt, "noise")
@@ -516,7 +546,63 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     return ActRequest(session_id=sid, images=decoded, state=st, timestamp=float(ts), frame_id=fid,
                       reset=bool(obj.get("reset", False)), noise=noise,
                       attention=bool(obj.get("attention", True)), sim7=bool(obj.get("sim7", True)),
-                      prefix=prefix, prefix_steps=steps, prefix_schedule=schedule)
+                      prefix=prefix, prefix_steps=steps, prefix_schedule=schedule,
+                      history=_decode_history(obj.get("history"), fmt, **files))
+
+
+def _frame_id(obj: Mapping, fld: str) -> int | None:
+    fid = obj.get("frame_id")
+    if fid is not None and (isinstance(fid, bool) or not isinstance(fid, int) or not INT64_MIN <= fid <= INT64_MAX):
+        raise InvalidField("frame_id must be an integer in the signed 64-bit range", fld)
+    return fid
+
+
+def _decode_images(images: Any, fmt: str, fld: str, *, image_hw: Mapping[str, tuple[int, int]] | None,
+                   decode_files: bool) -> dict[str, Any]:
+    if not isinstance(images, dict) or not images:
+        raise InvalidField("images must be a non-empty map camera -> image", fld)
+    decoded = {}
+    for cam, img in images.items():
+        if not isinstance(cam, str):
+            raise InvalidField("camera names must be strings", fld)
+        if image_hw is not None and cam not in image_hw:
+            raise InvalidField(f"unknown camera {cam!r} (this model takes {sorted(image_hw)})", f"{fld}.{cam}")
+        decoded[cam] = decode_tensor(img, fmt, f"{fld}.{cam}", image=True,
+                                     image_hw=None if image_hw is None else image_hw[cam], decode_files=decode_files)
+    return decoded
+
+
+def _decode_state(state: Any, fmt: str, fld: str) -> Any:
+    if state is None:
+        raise InvalidField("state is required", fld)
+    if isinstance(state, dict):
+        return {k: decode_tensor(v, fmt, f"{fld}.{k}") if isinstance(v, dict) else _number_list(v, f"{fld}.{k}")
+                for k, v in state.items()}
+    if isinstance(state, list):
+        return _number_list(state, fld)
+    return decode_tensor(state, fmt, fld)
+
+
+def _decode_history(history: Any, fmt: str, **files: Any) -> list[HistoryFrame] | None:
+    """The optional earlier frames, type-checked like the request's own; their number
+    against the model's To is the runtime's check."""
+    if history is None:
+        return None
+    if not isinstance(history, list) or len(history) > MAX_HISTORY_FRAMES:
+        raise InvalidField(f"history must be a list of at most {MAX_HISTORY_FRAMES} frames {{images, state}}, "
+                           "oldest first", "history")
+    frames = []
+    for i, frame in enumerate(history):
+        fld = f"history.{i}"
+        if not isinstance(frame, dict):
+            raise InvalidField("must be a map {images, state, frame_id}", fld)
+        unknown = sorted(set(frame) - {"images", "state", "frame_id"})
+        if unknown:
+            raise InvalidField(f"unknown field(s) {unknown}", f"{fld}.{unknown[0]}")
+        frames.append(HistoryFrame(images=_decode_images(frame.get("images"), fmt, f"{fld}.images", **files),
+                                   state=_decode_state(frame.get("state"), fmt, f"{fld}.state"),
+                                   frame_id=_frame_id(frame, f"{fld}.frame_id")))
+    return frames
 
 
 def _decode_prefix(obj: Mapping, fmt: str) -> tuple[np.ndarray | None, int | None, str | None]:

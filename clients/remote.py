@@ -14,16 +14,17 @@ comma-separated.
 
 from __future__ import annotations
 
+import os
 import queue
 import time
 from typing import Any
 
 import numpy as np
 
-from .errors import ServiceError, Timeout
+from .errors import InvalidField, ServiceError, Timeout
 from .http_client import HttpPolicyClient
 from .policy import Chunk, Observation, PolicySpec, Prefix
-from .protocol import SESSION_ID_RE, ActRequest, ActResponse
+from .protocol import SESSION_ID_RE, ActRequest, ActResponse, HistoryFrame
 
 ZENOH_SCHEMES = ("tcp/", "udp/", "tls/", "quic/", "ws/", "unixsock-stream/")
 
@@ -34,6 +35,16 @@ def chunk_from_response(resp: ActResponse, round_trip_ms: float) -> Chunk:
     return Chunk(actions=resp.action, start=int(resp.action_start), n_steps=int(resp.n_action_steps),
                  attention=dict(resp.attention), model=dict(resp.model or {}), timing=timing,
                  frame_id=resp.frame_id, actions_sim7=resp.action_sim7)
+
+
+def explain_refusal(exc: InvalidField, req: ActRequest) -> InvalidField:
+    """A server that predates the request's ``history`` field refuses it as unknown:
+    say what to do about it instead."""
+    if req.history is not None and exc.field == "history" and "unknown field" in exc.message:
+        return InvalidField("the server does not take a request's earlier frames (the `history` field, "
+                            "docs/protocol.md): upgrade the server, or run the client with --frames server "
+                            "(ExecutorConfig(frames='server')), where the server keeps the history", "history")
+    return exc
 
 
 def check_session_id(session_id: Any) -> None:
@@ -68,16 +79,21 @@ class _RemotePolicy:
         if fid is None:
             fid = self._next_frame
         self._next_frame = int(fid) + 1
+        history = None if obs.history is None else [
+            HistoryFrame(images=f.images, state=f.state, frame_id=f.frame_id) for f in obs.history]
         return ActRequest(session_id=session_id, images=obs.images, state=obs.state, timestamp=float(obs.timestamp),
                           frame_id=int(fid), reset=self._reset_next, noise=noise, attention=self.attention,
                           prefix=None if prefix is None else prefix.actions,
                           prefix_steps=None if prefix is None else int(prefix.steps),
-                          prefix_schedule=None if prefix is None else prefix.schedule)
+                          prefix_schedule=None if prefix is None else prefix.schedule, history=history)
 
     def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
         req = self._request(observation, noise, self.session_id, prefix)
         t0 = time.perf_counter()
-        resp = self.client.act(req)
+        try:
+            resp = self.client.act(req)
+        except InvalidField as exc:
+            raise explain_refusal(exc, req) from None
         rtt = (time.perf_counter() - t0) * 1e3
         self._reset_next = False
         return chunk_from_response(resp, rtt)
@@ -110,11 +126,13 @@ class ZenohQueryPolicy(_RemotePolicy):
     """A Zenoh query on ``focuspool/<ns>/act`` per chunk."""
 
     def __init__(self, connect: list[str], session_id: str = "robot", namespace: str = "default",
-                 token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None):
+                 token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None,
+                 tls: Any = None):
         from .zenoh_client import ZenohPolicyClient
 
         check_session_id(session_id)  # before a Zenoh session is opened that nothing would close
-        client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session)
+        client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session,
+                                   tls=tls)
         super().__init__(client, session_id, attention)
 
 
@@ -130,11 +148,13 @@ class ZenohStreamPolicy(_RemotePolicy):
     REPUBLISH_S = 0.4
 
     def __init__(self, connect: list[str], session_id: str = "robot", namespace: str = "default",
-                 token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None):
+                 token: str | None = None, timeout: float = 5.0, attention: bool = True, session: Any = None,
+                 tls: Any = None):
         from .zenoh_client import ZenohPolicyClient
 
         check_session_id(session_id)
-        client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session)
+        client = ZenohPolicyClient(connect, namespace=namespace, token=token, timeout=timeout, session=session,
+                                   tls=tls)
         try:
             super().__init__(client, session_id, attention)
             self.timeout = float(timeout)
@@ -178,7 +198,7 @@ class ZenohStreamPolicy(_RemotePolicy):
             except queue.Empty:
                 continue
             if err is not None:  # errors name no frame: one arriving now is taken as this frame's
-                raise err
+                raise explain_refusal(err, req) if isinstance(err, InvalidField) else err
             # the frame id restarts with each episode; the echoed timestamp tells this
             # observation's chunk from a late one of an earlier frame with the same id
             if resp.frame_id == req.frame_id and resp.timestamp == req.timestamp:
@@ -215,14 +235,24 @@ def check_address(address: str, stream: bool = False) -> None:
 
 def connect_policy(address: str, *, session_id: str = "robot", stream: bool = False, namespace: str = "default",
                    token: str | None = None, timeout: float = 5.0, attention: bool = True,
-                   fmt: str = "msgpack") -> HttpPolicy | ZenohQueryPolicy | ZenohStreamPolicy:
-    """A remote policy for ``address`` (see the module docstring for the forms)."""
+                   fmt: str = "msgpack", tls_root_ca: str | None = None
+                   ) -> HttpPolicy | ZenohQueryPolicy | ZenohStreamPolicy:
+    """A remote policy for ``address`` (see the module docstring for the forms).
+    ``tls_root_ca``: for ``tls/`` Zenoh endpoints, the CA of the router's or server's
+    certificate (default ``$FOCUSPOOL_TLS_ROOT_CA``)."""
     check_address(address, stream)
     if is_http_address(address):
         return HttpPolicy(address, session_id=session_id, token=token, fmt=fmt, timeout=timeout, attention=attention)
     eps = zenoh_endpoints(address)
+    ca = tls_root_ca or os.environ.get("FOCUSPOOL_TLS_ROOT_CA") or None
+    tls = None
+    if ca is not None:
+        from .zenoh_client import ZenohTls
+
+        tls = ZenohTls(root_ca=ca)
     cls = ZenohStreamPolicy if stream else ZenohQueryPolicy
-    return cls(eps, session_id=session_id, namespace=namespace, token=token, timeout=timeout, attention=attention)
+    return cls(eps, session_id=session_id, namespace=namespace, token=token, timeout=timeout, attention=attention,
+               tls=tls)
 
 
 __all__ = ["HttpPolicy", "ZenohQueryPolicy", "ZenohStreamPolicy", "connect_policy", "chunk_from_response",

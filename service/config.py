@@ -156,6 +156,10 @@ class ServeSettings(BaseSettings):
     max_age_s: float = Field(1.0, ge=0, description="Refuse requests whose client timestamp is older (or "
                                                     "further in the future) than this; 0 disables")
     max_payload_bytes: int = Field(2 * 1024 * 1024, ge=1024, description="Largest HTTP body / Zenoh payload")
+    require_history: bool = Field(False, description="Refuse requests without their earlier frames (`history`, "
+                                                     "docs/protocol.md) for a model of more than one frame: "
+                                                     "on for replicas, where a robot's requests may reach "
+                                                     "different servers and a stored history would be wrong")
     token: SecretStr | None = Field(None, description="If set, every request needs it (HTTP bearer token, "
                                                       "Zenoh attachment)")
     metrics_require_token: bool = Field(False, description="Also require the token on /metrics")
@@ -187,6 +191,13 @@ class ServeSettings(BaseSettings):
                                                           description="Zenoh listen endpoints")
     zenoh_connect: Annotated[list[str], NoDecode] = Field([], description="Zenoh endpoints to connect to "
                                                                             "(e.g. a router)")
+    zenoh_tls_root_ca: Path | None = Field(None, description="PEM CA that the certificates of tls/ peers (the "
+                                                             "router, or robots with zenoh_tls_mutual) must chain to")
+    zenoh_tls_certificate: Path | None = Field(None, description="PEM certificate this server presents on tls/ "
+                                                                 "endpoints (listening, and to a router)")
+    zenoh_tls_private_key: Path | None = Field(None, description="PEM private key of zenoh_tls_certificate")
+    zenoh_tls_mutual: bool = Field(False, description="Ask peers connecting over tls/ for a certificate "
+                                                      "(mutual TLS, against zenoh_tls_root_ca)")
     zenoh_multicast_scouting: bool = Field(False, description="Zenoh multicast scouting")
     zenoh_config_file: Path | None = Field(None, description="A Zenoh JSON5 config to start from "
                                                              "(TLS, ACL, ...)")
@@ -216,6 +227,27 @@ class ServeSettings(BaseSettings):
             if "/" not in e:
                 raise ValueError(f"{e!r} is not a Zenoh endpoint (like tcp/127.0.0.1:7447)")
         return v
+
+    @field_validator("zenoh_tls_root_ca", "zenoh_tls_certificate", "zenoh_tls_private_key")
+    @classmethod
+    def _tls_file(cls, v: Path | None) -> Path | None:
+        if v is not None and not Path(v).is_file():
+            raise ValueError(f"{str(v)!r} is not a file")
+        return v
+
+    @model_validator(mode="after")
+    def _tls_complete(self):
+        if (self.zenoh_tls_certificate is None) != (self.zenoh_tls_private_key is None):
+            raise ValueError("zenoh_tls_certificate and zenoh_tls_private_key go together")
+        if any(e.startswith("tls/") for e in self.zenoh_listen) and self.zenoh_tls_certificate is None \
+                and self.zenoh_config_file is None:
+            raise ValueError("zenoh_listen has a tls/ endpoint: set zenoh_tls_certificate and zenoh_tls_private_key")
+        if any(e.startswith("tls/") for e in self.zenoh_connect) and self.zenoh_tls_root_ca is None \
+                and self.zenoh_config_file is None:
+            raise ValueError("zenoh_connect has a tls/ endpoint: set zenoh_tls_root_ca (the CA of its certificate)")
+        if self.zenoh_tls_mutual and (self.zenoh_tls_root_ca is None or self.zenoh_tls_certificate is None):
+            raise ValueError("zenoh_tls_mutual needs zenoh_tls_root_ca and zenoh_tls_certificate")
+        return self
 
     @field_validator("bundle_roots", mode="before")
     @classmethod

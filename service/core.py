@@ -23,7 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from clients import layout
-from clients.errors import InternalError, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
+from clients.errors import InternalError, InvalidField, NotReady, Overloaded, ServiceError, StaleRequest, Superseded
 from clients.protocol import ActRequest, ActResponse
 
 from .metrics import ServiceMetrics, reload_error_kind
@@ -72,8 +72,11 @@ class InferenceCore:
         activity_window_s: float = 1.0,
         metrics: ServiceMetrics | None = None,
         live_view: Any = None,
+        require_history: bool = False,
     ):
         self._runtime = runtime
+        #: refuse requests without `history` (a replica of several: a stored history could be wrong)
+        self.require_history = require_history
         #: service.live_view.LiveView of the operator page, or None (page off)
         self.live_view = live_view
         self._factory = runtime_factory
@@ -161,6 +164,13 @@ class InferenceCore:
             raise StaleRequest(f"timestamp is {-age:.3f} s in the future (max_age_s {self.max_age_s}); "
                                "check the client clock (NTP)", "timestamp", age_s=round(age, 4))
 
+    def check_history(self, request: ActRequest, rt: PolicyRuntime) -> None:
+        if self.require_history and request.history is None and rt.n_obs_steps > 1:
+            raise InvalidField(f"this server is one of several replicas (require_history): send each request with "
+                               f"its {rt.n_obs_steps - 1} earlier frame(s) as `history` (docs/protocol.md); the "
+                               "Python clients do so by default (--frames tick or request; upgrade a client that "
+                               "does not)", "history")
+
     def submit(self, request: ActRequest, transport: str, done: Done, *, session_id: str | None = None,
                replace_key: str | None = None, received: float | None = None,
                received_wall: float | None = None) -> Job:
@@ -179,8 +189,8 @@ class InferenceCore:
             raise NotReady("no model is loaded yet" if rt is None else "server is not running")
         try:
             self.check_fresh(request, job.received_wall)
-            job.obs = rt.prepare(sid, request.images, request.state, request.noise, request.frame_id, request.reset,
-                                 request.prefix, request.prefix_steps, request.prefix_schedule)
+            self.check_history(request, rt)
+            job.obs = rt.prepare_request(sid, request)
         except ServiceError as exc:
             if self.live_view is not None:
                 self.live_view.record_error(sid, exc.code, str(exc))
@@ -271,9 +281,8 @@ class InferenceCore:
             try:
                 self.check_fresh(job.request, now_wall, queued=True)
                 if job.runtime is not rt:  # a reload happened since submit: validate for the new model
-                    r = job.request
-                    job.obs = rt.prepare(job.session_id, r.images, r.state, r.noise, r.frame_id, r.reset, r.prefix,
-                                         r.prefix_steps, r.prefix_schedule)
+                    self.check_history(job.request, rt)
+                    job.obs = rt.prepare_request(job.session_id, job.request)
                     job.runtime = rt
             except ServiceError as exc:
                 self._finish(job, None, exc)
@@ -297,6 +306,7 @@ class InferenceCore:
         m.stage_latency.labels("sample").observe(r0.timing["sample_ms"] / 1e3)
         m.sessions.set(rt.session_count())
         m.encoder_frames.set(rt.stats.encoder_frames)
+        m.cached_frames.set(rt.stats.cached_frames)
         for job, res in zip(ready, results):
             m.stage_latency.labels("queue").observe(job.dequeued - job.enqueued)
             m.stage_latency.labels("preprocess").observe(res.timing["preprocess_ms"] / 1e3)

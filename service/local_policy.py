@@ -36,7 +36,7 @@ class LocalBundlePolicy:
             image_hw={c.name: tuple(c.image_hw) for c in m.cameras},
             crop_hw={c.name: tuple(c.crop_hw) for c in m.cameras},
             state=tuple((s.key, s.dim) for s in m.state), horizon=m.horizon, n_action_steps=m.n_action_steps,
-            trained=m.trained, version=self.runtime.version, action_dim=m.action.dim,
+            n_obs_steps=m.n_obs_steps, trained=m.trained, version=self.runtime.version, action_dim=m.action.dim,
             prefix_conditioning=m.sampler.prefix if m.supports_prefix else None,
             robot=m.action.robot, action_frame=m.action.frame, rate_hz=m.action.rate_hz)
 
@@ -49,7 +49,9 @@ class LocalBundlePolicy:
                                frame_id=observation.frame_id, reset=self._reset_next,
                                prefix=None if prefix is None else prefix.actions,
                                prefix_steps=None if prefix is None else prefix.steps,
-                               prefix_schedule=None if prefix is None else prefix.schedule)
+                               prefix_schedule=None if prefix is None else prefix.schedule,
+                               history=None if observation.history is None else [
+                                   (f.images, f.state) for f in observation.history])
         self._reset_next = False
         m = self.runtime.manifest
         timing = dict(res.timing)

@@ -47,6 +47,8 @@ class ServiceMetrics:
         self.queue_depth = Gauge("focuspool_queue_depth", "Requests waiting for the inference worker.", registry=r)
         self.sessions = Gauge("focuspool_sessions", "Sessions with an observation history.", registry=r)
         self.encoder_frames = Gauge("focuspool_encoder_frames", "Frames encoded by the current model.", registry=r)
+        self.cached_frames = Gauge("focuspool_cached_frames", "Frames of requests the current model's frame cache "
+                                   "answered without encoding them again.", registry=r)
         self.model_info = Gauge("focuspool_model_info", "The model being served (value 1).",
                                 ("name", "version", "trained"), registry=r)
         self.model_loaded_at = Gauge("focuspool_model_loaded_timestamp_seconds", "When the served model loaded.",

@@ -15,6 +15,18 @@ first request of a session (or the first after ``reset``) fills the history by
 repeating its frame. A request whose ``frame_id`` equals the session's last one (a
 client retry) is not encoded again and does not advance the history.
 
+A request that carries its earlier frames (``history``, docs/protocol.md "History")
+is answered from them alone: all its frames are encoded (in the round's one encoder
+call), padded at the front with the oldest one to To, and the session's stored
+history is neither read nor changed. Such a request gives the same chunk, under the
+same noise, on any runtime of the same bundle.
+
+Frame cache: the features (and attention) of each encoded frame are kept, keyed by a
+digest of the frame's raw images and state (``feature_cache`` frames, least recently
+used first out). A frame that comes again, as the earlier frame of a later request
+(``history``), is not encoded again. The encoder is deterministic, so a hit gives
+what encoding would; a miss only costs the encoding.
+
 Preprocessing is training's: centre crop ``crop_hw`` out of ``image_hw`` (top-left
 corner at ``((H - h) // 2, (W - w) // 2)``), ``/ 255`` in float32, HWC -> CHW. ImageNet
 normalisation and the state normaliser live inside the graphs.
@@ -34,11 +46,12 @@ thread budget. ``thread_pool="global"`` is available for machines with cores to 
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -46,7 +59,7 @@ import numpy as np
 
 from clients import layout
 from clients.errors import InvalidField
-from clients.protocol import PREFIX_SCHEDULES, crop_origin, place_prefix
+from clients.protocol import PREFIX_SCHEDULES, ActRequest, crop_origin, place_prefix
 from clients.rotation import action10_to_sim7
 
 from .bundle import Bundle, Manifest, load_bundle
@@ -133,6 +146,16 @@ class Observation:
     #: prefix-conditioned sampling: the committed actions placed at their chunk rows
     #: (horizon, action_dim) and each row's guidance weight (horizon,); None: plain
     prefix: tuple[np.ndarray, np.ndarray] | None = None
+    #: the request's earlier frames (images, state), oldest first, preprocessed like its
+    #: own; None: the session's stored history is used
+    history: list[tuple[dict[str, np.ndarray], np.ndarray]] | None = None
+    #: digests of the history's frames and of this one (the frame cache's keys)
+    history_keys: list[bytes] = field(default_factory=list)
+    key: bytes = b""
+
+    def frames(self, n_obs_steps: int) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
+        """A stateless request's To frames, oldest first (``layout.pad_frames``)."""
+        return layout.pad_frames([*(self.history or ()), (self.images, self.state)], n_obs_steps)
 
 
 @dataclass
@@ -156,6 +179,8 @@ class RuntimeStats:
     sampler_calls: int = 0
     sampler_items: int = 0
     repeated_frames: int = 0
+    #: frames of requests answered from the frame cache instead of the encoder
+    cached_frames: int = 0
     sessions_started: int = 0
     sessions_evicted: int = 0
 
@@ -196,6 +221,7 @@ class PolicyRuntime:
         seed: int | None = None,
         warmup_runs: int = 0,
         run_lock: Any = PROCESS_RUN_LOCK,
+        feature_cache: int = 1024,
     ):
         self.thread_config = {"intra_op_threads": int(intra_op_threads), "inter_op_threads": int(inter_op_threads),
                               "allow_spinning": bool(allow_spinning), "thread_pool": thread_pool}
@@ -218,6 +244,9 @@ class PolicyRuntime:
         self._run_lock = run_lock if run_lock is not None else threading.Lock()
         self._lock = threading.RLock()
         self._histories: OrderedDict[str, _History] = OrderedDict()
+        #: frame digest -> (features, attention), see the module docstring
+        self._features: OrderedDict[bytes, tuple[np.ndarray, dict[str, np.ndarray]]] = OrderedDict()
+        self.feature_cache = max(0, int(feature_cache))
         self.stats = RuntimeStats()
         self.warmed = False
         self._closed = False
@@ -347,13 +376,24 @@ class PolicyRuntime:
             raise InvalidField("contains NaN or infinity (or a value too large for float32)", fld)
         return arr
 
-    def prepare(self, session_id: str, images: Mapping[str, Any], state: Any, noise: Any = None,
-                frame_id: int | None = None, reset: bool = False, prefix: Any = None,
-                prefix_steps: int | None = None, prefix_schedule: str | None = None) -> Observation:
-        """Validate and preprocess one request. Raises ``InvalidField`` naming the field."""
-        t0 = time.perf_counter()
-        if not isinstance(session_id, str) or not session_id:
-            raise InvalidField("session id must be a non-empty string", "session_id")
+    def prepare_request(self, session_id: str, request: ActRequest) -> Observation:
+        """``prepare`` for a decoded protocol request."""
+        history = None if request.history is None else [(f.images, f.state) for f in request.history]
+        return self.prepare(session_id, request.images, request.state, noise=request.noise,
+                            frame_id=request.frame_id, reset=request.reset, prefix=request.prefix,
+                            prefix_steps=request.prefix_steps, prefix_schedule=request.prefix_schedule,
+                            history=history)
+
+    def _digest(self, images: Mapping[str, Any], state: np.ndarray) -> bytes:
+        """The frame cache's key: the raw images (uint8, in camera order) and the state."""
+        h = hashlib.blake2b(digest_size=16)
+        for c in self.cameras:
+            h.update(np.ascontiguousarray(images[c]).data)
+        h.update(state.astype(np.float32).tobytes())
+        return h.digest()
+
+    def _frame(self, images: Mapping[str, Any], state: Any) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """One frame's images and state, validated and preprocessed."""
         if not isinstance(images, Mapping):
             raise InvalidField("images must be a mapping camera -> image", "images")
         unknown = [c for c in images if c not in self.cameras]
@@ -362,8 +402,38 @@ class PolicyRuntime:
         missing = [c for c in self.cameras if c not in images]
         if missing:
             raise InvalidField(f"camera(s) {missing} missing (this model takes {self.cameras})", f"images.{missing[0]}")
-        crops = {c: self.preprocess_image(c, images[c]) for c in self.cameras}
-        vec = self.state_vector(state)
+        return {c: self.preprocess_image(c, images[c]) for c in self.cameras}, self.state_vector(state)
+
+    def _history(self, history: Any) -> list[tuple[dict[str, np.ndarray], np.ndarray, bytes]]:
+        """A request's earlier frames, each checked as its own frame is (the field names
+        say which: ``history.1.images.agentview``)."""
+        room = self.n_obs_steps - 1
+        if not isinstance(history, Sequence) or isinstance(history, (str, bytes)) or len(history) > room:
+            raise InvalidField(f"history must be a list of at most {room} earlier frame(s) (this model sees "
+                               f"{self.n_obs_steps} frames: the request's own and the ones before it)", "history")
+        out = []
+        for i, frame in enumerate(history):
+            if not isinstance(frame, (tuple, list)) or len(frame) != 2:
+                raise InvalidField("must be a frame (images, state)", f"history.{i}")
+            try:
+                crops, vec = self._frame(*frame)
+            except InvalidField as exc:
+                raise InvalidField(exc.message, f"history.{i}.{exc.field}") from None
+            out.append((crops, vec, self._digest(frame[0], vec)))
+        return out
+
+    def prepare(self, session_id: str, images: Mapping[str, Any], state: Any, *, noise: Any = None,
+                frame_id: int | None = None, reset: bool = False, prefix: Any = None,
+                prefix_steps: int | None = None, prefix_schedule: str | None = None,
+                history: Sequence[tuple[Mapping[str, Any], Any]] | None = None) -> Observation:
+        """Validate and preprocess one request. Raises ``InvalidField`` naming the field.
+        ``history``: the earlier frames (images, state), oldest first, at most To - 1,
+        for a request answered without the session's stored history."""
+        t0 = time.perf_counter()
+        if not isinstance(session_id, str) or not session_id:
+            raise InvalidField("session id must be a non-empty string", "session_id")
+        crops, vec = self._frame(images, state)
+        earlier = None if history is None else self._history(history)
         nz = None
         if noise is not None:
             nz = self._numeric(noise, "noise")
@@ -377,8 +447,11 @@ class PolicyRuntime:
             raise InvalidField("frame_id must be an integer", "frame_id")
         guide = None if prefix is None else self._prefix(
             prefix, prefix_steps, "soft" if prefix_schedule is None else prefix_schedule)
+        key = self._digest(images, vec)
         return Observation(session_id, crops, vec, None if frame_id is None else int(frame_id), nz, bool(reset),
-                           (time.perf_counter() - t0) * 1e3, id(self), guide)
+                           (time.perf_counter() - t0) * 1e3, id(self), guide,
+                           history=None if earlier is None else [(c, v) for c, v, _ in earlier],
+                           history_keys=[] if earlier is None else [k for _, _, k in earlier], key=key)
 
     def _prefix(self, prefix: Any, steps: int | None, schedule: str) -> tuple[np.ndarray, np.ndarray]:
         """The committed rows at their places in the chunk (row ``action_start`` is the
@@ -400,12 +473,10 @@ class PolicyRuntime:
         return place_prefix(rows, int(steps), schedule, self.horizon, start)
 
     # -- inference ------------------------------------------------------------------------
-    def act(self, session_id: str, images: Mapping[str, Any], state: Any, noise: Any = None,
-            frame_id: int | None = None, reset: bool = False, prefix: Any = None, prefix_steps: int | None = None,
-            prefix_schedule: str | None = None) -> ActResult:
-        """Validate, preprocess and run one request of one session."""
-        return self.act_batch([self.prepare(session_id, images, state, noise, frame_id, reset, prefix, prefix_steps,
-                                            prefix_schedule)])[0]
+    def act(self, session_id: str, images: Mapping[str, Any], state: Any, **options: Any) -> ActResult:
+        """Validate, preprocess and run one request of one session (``options``: those
+        of ``prepare``)."""
+        return self.act_batch([self.prepare(session_id, images, state, **options)])[0]
 
     def act_batch(self, observations: Sequence[Observation]) -> list[ActResult]:
         """Run several sessions' requests with one encoder call (for the new frames) and
@@ -433,53 +504,98 @@ class PolicyRuntime:
                 pending = later
         return results  # type: ignore[return-value]
 
+    def _encode(self, frames: list[tuple[dict[str, np.ndarray], np.ndarray]]) -> tuple[np.ndarray, list, float]:
+        """One encoder call over frames (images, state): features (n, F), each camera's
+        attention maps (n, gh, gw) where the model has them, and the call's time (ms)."""
+        feed = {f"image_{c}": np.stack([f[0][c] for f in frames]) for c in self.cameras}
+        feed["state"] = np.stack([f[1] for f in frames])
+        t0 = time.perf_counter()
+        with self._run_lock:
+            outs = self.bundle.encoder.run(self._enc_outputs, feed)
+        self.stats.encoder_calls += 1
+        self.stats.encoder_frames += len(frames)
+        return outs[0], outs[1:], (time.perf_counter() - t0) * 1e3
+
+    def _cached(self, key: bytes) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+        hit = self._features.get(key)
+        if hit is not None:
+            self._features.move_to_end(key)
+        return hit
+
+    def _remember(self, key: bytes, entry: tuple[np.ndarray, dict[str, np.ndarray]]) -> None:
+        if self.feature_cache:
+            self._features[key] = entry
+            while len(self._features) > self.feature_cache:
+                self._features.popitem(last=False)
+
     def _run_round(self, obs: list[Observation]) -> list[ActResult]:
         now = time.monotonic()
         self._expire(now)
-        to_encode = []
+        need: dict[int, list[bytes]] = {}  # request -> the keys of its frames, oldest first
+        found: dict[bytes, tuple[np.ndarray, dict[str, np.ndarray]]] = {}  # key -> (features, attention)
+        todo: dict[bytes, tuple[dict[str, np.ndarray], np.ndarray]] = {}  # what this round encodes
+
+        def want(key: bytes, frame: tuple[dict[str, np.ndarray], np.ndarray]) -> None:
+            if key in found or key in todo:
+                return
+            hit = self._cached(key)
+            if hit is None:
+                todo[key] = frame
+            else:
+                found[key] = hit
+                self.stats.cached_frames += 1
+
         for k, o in enumerate(obs):
+            if o.history is not None:  # stateless: all its frames, the stored history untouched
+                keys = [*o.history_keys, o.key]
+                for key, frame in zip(keys, [*o.history, (o.images, o.state)]):
+                    want(key, frame)
+                need[k] = layout.pad_frames(keys, self.n_obs_steps)
+                continue
             h = self._histories.get(o.session_id)
             if o.reset and h is not None:
                 del self._histories[o.session_id]
                 h = None
             if h is not None and o.frame_id is not None and h.frame_id == o.frame_id:
                 continue  # a retry of the frame the history already holds
-            to_encode.append(k)
+            want(o.key, (o.images, o.state))
+            need[k] = [o.key]
         enc_ms = 0.0
-        feats = atts = None
-        if to_encode:
-            feed = {f"image_{c}": np.stack([obs[k].images[c] for k in to_encode]) for c in self.cameras}
-            feed["state"] = np.stack([obs[k].state for k in to_encode])
-            t0 = time.perf_counter()
-            with self._run_lock:
-                outs = self.bundle.encoder.run(self._enc_outputs, feed)
-            enc_ms = (time.perf_counter() - t0) * 1e3
-            feats, atts = outs[0], outs[1:]
-            self.stats.encoder_calls += 1
-            self.stats.encoder_frames += len(to_encode)
+        if todo:
+            feats, atts, enc_ms = self._encode(list(todo.values()))
+            for j, key in enumerate(todo):
+                entry = (feats[j].copy(), {c: atts[i][j].copy() for i, c in enumerate(self.cameras)} if atts else {})
+                found[key] = entry
+                self._remember(key, entry)
         started = set()
-        encoded = set(to_encode)
-        for j, k in enumerate(to_encode):
+        for k, keys in need.items():
             o = obs[k]
-            att = {c: atts[i][j] for i, c in enumerate(self.cameras)} if atts else {}
+            if o.history is not None:
+                continue
+            feat, att = found[keys[0]]
             h = self._histories.get(o.session_id)
             if h is None:
                 h = _History(deque(maxlen=self.n_obs_steps), att, o.frame_id, now)
-                layout.observe(h.features, feats[j], self.n_obs_steps)
+                layout.observe(h.features, feat, self.n_obs_steps)
                 self._histories[o.session_id] = h
                 self.stats.sessions_started += 1
                 started.add(k)
             else:
-                layout.observe(h.features, feats[j], self.n_obs_steps)
+                layout.observe(h.features, feat, self.n_obs_steps)
                 h.attention, h.frame_id, h.frames = att, o.frame_id, h.frames + 1
-        self.stats.repeated_frames += len(obs) - len(to_encode)
-        hists = []
-        for o in obs:
+        self.stats.repeated_frames += len(obs) - len(need)
+        stacks, maps = [], []
+        for k, o in enumerate(obs):
+            if o.history is not None:
+                stacks.append(np.stack([found[key][0] for key in need[k]]))
+                maps.append(found[need[k][-1]][1])
+                continue
             h = self._histories[o.session_id]
             h.last_used = now
             self._histories.move_to_end(o.session_id)
-            hists.append(h)
-        features = np.stack([np.stack(h.features) for h in hists]).astype(np.float32, copy=False)
+            stacks.append(np.stack(h.features))
+            maps.append(h.attention)
+        features = np.stack(stacks).astype(np.float32, copy=False)
         noise = np.stack([
             o.noise if o.noise is not None
             else self._rng.standard_normal((self.horizon, self.action_dim), dtype=np.float32)
@@ -497,14 +613,14 @@ class PolicyRuntime:
         self._evict()
         post_ms = (time.perf_counter() - t0) * 1e3
         out = []
-        for k, (o, h) in enumerate(zip(obs, hists)):
+        for k, o in enumerate(obs):
             out.append(ActResult(
                 session_id=o.session_id, frame_id=o.frame_id, action=actions[k],
                 action_sim7=None if sim7 is None else sim7[k],
-                attention=dict(h.attention),
+                attention=dict(maps[k]),
                 timing={"preprocess_ms": o.preprocess_ms, "encode_ms": enc_ms, "sample_ms": smp_ms,
                         "postprocess_ms": post_ms, "inference_ms": o.preprocess_ms + enc_ms + smp_ms + post_ms},
-                batch_size=len(obs), encoded=k in encoded, history_started=k in started,
+                batch_size=len(obs), encoded=k in need, history_started=k in started,
                 model_version=self.version,
             ))
         return out
@@ -581,5 +697,6 @@ class PolicyRuntime:
         with self._lock:
             self._closed = True
             self._histories.clear()
+            self._features.clear()
             self.bundle.encoder = None
             self.bundle.sampler = None

@@ -59,6 +59,7 @@ class PolicyServer:
             None, self._make_runtime,
             batch_window_ms=settings.batch_window_ms, max_batch=settings.max_batch, max_queue=settings.max_queue,
             max_age_s=settings.max_age_s, metrics=self.metrics, live_view=self.live_view,
+            require_history=settings.require_history,
         )
         self.zenoh = None
         self.app = create_app(self)
@@ -109,7 +110,8 @@ class PolicyServer:
                 "zenoh_keys": {"act": P.act_key(s.namespace), "model": P.model_key(s.namespace),
                                "obs": P.obs_key(s.namespace, "<robot_id>"),
                                "action": P.action_key(s.namespace, "<robot_id>"),
-                               "error": P.error_key(s.namespace, "<robot_id>")},
+                               "error": P.error_key(s.namespace, "<robot_id>"),
+                               "replica": P.replica_act_key(s.namespace, s.server_id)},
                 "max_payload_bytes": s.max_payload_bytes, "max_age_s": s.max_age_s,
                 "batch_window_ms": s.batch_window_ms, "max_batch": s.max_batch,
                 "auth": s.token is not None,
@@ -143,6 +145,8 @@ class PolicyServer:
         refused (``not_ready``), then the requests in flight finish, for at most
         ``shutdown_timeout_s``. True if all of them finished."""
         self.metrics.ready.set(0)
+        if self.zenoh is not None:  # robots move to the other replicas first
+            self.zenoh.withdraw()
         done = self.core.drain(self.settings.shutdown_timeout_s)
         if not done:
             log.warning("shutdown: requests still in flight after %.1f s; stopping anyway",

@@ -68,6 +68,15 @@ class RunningServer:
         self.server.stop()
 
 
+def zenoh_router(endpoint: str):
+    """A Zenoh router session listening on ``endpoint`` (``focuspool-router``'s config)."""
+    import zenoh
+
+    from service.zenoh_router import router_config
+
+    return zenoh.open(router_config([endpoint]))
+
+
 def zenoh_peer(endpoint: str):
     """A robot-side Zenoh session: peer mode, connects to the server, multicast scouting off."""
     import zenoh
@@ -77,13 +86,14 @@ def zenoh_peer(endpoint: str):
     return zenoh.open(zenoh_client_config([endpoint]))
 
 
-def serve_subprocess(http_port, zenoh_port, bundle, token):
-    """``focuspool-serve`` in its own process group (so a test can kill -9 it), ready."""
+def serve_subprocess(http_port, zenoh_port, bundle, token, *extra: str):
+    """``focuspool-serve`` in its own process group (so a test can kill -9 it), ready;
+    ``extra``: more command-line settings (``--zenoh-connect``, ``--server-id``)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("FOCUSPOOL_")}
     cmd = [sys.executable, "-m", "service.cli", "--bundle", str(bundle), "--http-port", str(http_port),
            "--http-host", "127.0.0.1",
            "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--no-zenoh-multicast-scouting", "--token", token,
-           "--namespace", "test", "--log-level", "warning"]
+           "--namespace", "test", "--log-level", "warning", *extra]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     import httpx
 

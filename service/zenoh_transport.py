@@ -6,7 +6,12 @@
 - subscriber ``focuspool/<ns>/robots/*/obs``: stream mode; each chunk is published on
   ``focuspool/<ns>/robots/<robot_id>/action``, each error (JSON) on ``.../error``;
   a robot's newer observation replaces one still waiting in the queue;
-- liveliness token ``focuspool/<ns>/servers/<server_id>``.
+- liveliness token ``focuspool/<ns>/servers/<server_id>``;
+- as a replica (clients.replicas, docs/serving.md "Fleet"): queryable
+  ``focuspool/<ns>/replicas/<server_id>/act``, announced by the liveliness token
+  ``focuspool/<ns>/replicas/<server_id>`` once it is declared; stream-mode frames of
+  a robot are handled only while this server ranks first for it among the live
+  replicas (the others drop them unread).
 
 The token, when configured, travels in the attachment (msgpack ``{"token": ...}``).
 """
@@ -23,6 +28,8 @@ from typing import Any, Callable
 
 from clients import protocol as P
 from clients.errors import BadRequest, InvalidField, PayloadTooLarge, ServiceError, Superseded, Unauthorized
+from clients.replicas import LiveReplicas, rank
+from clients.zenoh_client import ZenohTls
 
 from .core import InferenceCore, Job
 
@@ -39,6 +46,9 @@ def make_zenoh_config(settings):
     cfg.insert_json5("listen/endpoints", json.dumps(list(settings.zenoh_listen)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(settings.zenoh_connect)))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.zenoh_multicast_scouting)))
+    files = (settings.zenoh_tls_root_ca, settings.zenoh_tls_certificate, settings.zenoh_tls_private_key)
+    if any(f is not None for f in files):
+        ZenohTls(*(None if f is None else str(f) for f in files), mutual=settings.zenoh_tls_mutual).apply(cfg)
     return cfg
 
 
@@ -55,6 +65,8 @@ class ZenohTransport:
         self._publishers: OrderedDict[str, tuple[Any, Any]] = OrderedDict()
         self._pub_lock = threading.Lock()
         self._liveliness = None
+        self._replica_token = None
+        self.replicas: LiveReplicas | None = None
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -67,12 +79,39 @@ class ZenohTransport:
         self._entities.append(s.declare_queryable(P.model_key(self.ns), self._on_model_query, complete=True))
         self._entities.append(s.declare_subscriber(f"focuspool/{self.ns}/robots/*/obs", self._on_obs))
         self._liveliness = s.liveliness().declare_token(P.server_token_key(self.ns, self.settings.server_id))
+        sid = self.settings.server_id
+        self._entities.append(s.declare_queryable(P.replica_act_key(self.ns, sid), self._on_act_query, complete=True))
+        self.replicas = LiveReplicas(s, self.ns)
+        # announced last: a robot that sees the token finds the queryable there
+        self._replica_token = s.liveliness().declare_token(P.replica_token_key(self.ns, sid))
         log.info("zenoh: serving %s on %s (mode %s)", P.act_key(self.ns), self.settings.zenoh_listen,
                  self.settings.zenoh_mode)
+
+    def withdraw(self) -> None:
+        """Stop announcing this server as a replica (robots move to the others) while it
+        still answers what is under way: the first step of a drain."""
+        token, self._replica_token = self._replica_token, None
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+
+    def owns(self, robot_id: str) -> bool:
+        """Whether this server handles the robot's stream-mode frames: it ranks first for
+        the robot among the live replicas (itself included)."""
+        if self.replicas is None:
+            return True
+        sid = self.settings.server_id
+        return rank(robot_id, self.replicas.ids() | {sid})[0] == sid
 
     def stop(self) -> None:
         if self.session is None:
             return
+        self.withdraw()
+        if self.replicas is not None:
+            self.replicas.close()
+            self.replicas = None
         for e in [self._liveliness, *self._entities]:
             try:
                 if e is not None:
@@ -136,7 +175,7 @@ class ZenohTransport:
             self._reply_err(query, ServiceError(f"internal error: {type(exc).__name__}"))
 
     def _reply_query(self, query) -> Callable[[Job, Any, ServiceError | None], None]:
-        key = P.act_key(self.ns)
+        key = str(query.key_expr)  # the shared key or this replica's own: a reply must match its query
 
         def done(job: Job, result, error: ServiceError | None) -> None:
             if error is not None:
@@ -222,6 +261,8 @@ class ZenohTransport:
             log.warning("ignoring observation on %s (robot id must match %s)", sample.key_expr,
                         P.SESSION_ID_RE.pattern)
             return
+        if not self.owns(robot_id):
+            return  # another replica's robot
         try:
             self._authorize(sample.attachment)
             body = self._payload(sample.payload)

@@ -723,3 +723,68 @@ def test_the_defaults_are_the_documented_ones():
     assert (c.rows, c.prefix, c.max_failures, c.max_hold_s) == (None, "off", 3, 2.0)
     assert c.dt == pytest.approx(0.1) and c.max_hold_ticks == 20
     assert ExecutorConfig(rate_hz=25.0).dt == pytest.approx(0.04)
+
+
+class HistoryPolicy(ScriptedPolicy):
+    """Keeps, per request, the frame ids of the earlier frames it was sent (None: none)."""
+
+    def __init__(self, n_obs_steps=3, **kw):
+        super().__init__(**kw)
+        self.n_obs_steps, self.histories = n_obs_steps, []
+
+    @property
+    def spec(self):
+        return PolicySpec("scripted", (), {}, {}, (("state", 10),), 16, self.n_steps, n_obs_steps=self.n_obs_steps)
+
+    def act(self, observation, noise=None):
+        h = observation.history
+        self.histories.append(None if h is None else [o.frame_id for o in h])
+        return super().act(observation, noise)
+
+
+def test_tick_frames_send_the_last_ticks_with_each_request():
+    policy = HistoryPolicy(n_obs_steps=3)
+    run(policy, 20, frames="tick")  # requests at ticks 0, 8, 16 (low water 0)
+    assert policy.requests == [0, 8, 16]
+    # the two ticks before each request, oldest first; an episode's first tick has none
+    assert policy.histories == [[], [6, 7], [14, 15]]
+
+
+def test_request_frames_send_the_last_requests_frames_by_default():
+    policy = HistoryPolicy(n_obs_steps=3)
+    run(policy, 30)  # requests at ticks 0, 8, 16, 24
+    assert policy.histories == [[], [0], [0, 8], [8, 16]]
+
+
+def test_server_frames_leave_the_history_to_the_policy():
+    policy = HistoryPolicy(n_obs_steps=3)
+    run(policy, 20, frames="server")
+    assert policy.histories == [None, None, None]
+
+
+def test_tick_frames_restart_with_each_episode_and_need_to_above_one():
+    policy = HistoryPolicy(n_obs_steps=2)
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped", rate_hz=20.0, frames="tick"))
+    robot = TickRobot(ex)
+    for _ in range(2):
+        ex.reset()
+        for _ in range(10):
+            ex.step(robot)
+    assert policy.histories == [[], [7], [], [7]]  # nothing of episode 1 reaches episode 2
+    single = HistoryPolicy(n_obs_steps=1)
+    run(single, 10, frames="tick")
+    assert single.histories == [[], []]  # To = 1: the request is whole without earlier frames
+
+
+def test_an_observation_that_carries_its_history_is_sent_as_it_is():
+    policy = HistoryPolicy(n_obs_steps=2)
+    ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped", rate_hz=20.0))
+    ex.reset()
+    earlier = Observation(images={}, state=np.zeros(10, np.float32), frame_id=-5)
+    ex.act_tick(Observation(images={}, state=np.zeros(10, np.float32), frame_id=0, history=(earlier,)))
+    assert policy.histories == [[-5]]
+
+
+def test_frames_setting_is_checked():
+    with pytest.raises(ValueError, match="frames"):
+        ExecutorConfig(frames="every")

@@ -537,3 +537,64 @@ def test_state_values_may_be_a_number_and_integers_are_bounded():
         with pytest.raises(InvalidField) as e:
             P.decode_request(json_body(state={"gripper": bad}), "json")
         assert e.value.field == "state.gripper"
+
+
+# -- history: the earlier frames a request may carry ----------------------------------------
+
+
+def _earlier(seed: int, frame_id: int | None = None) -> P.HistoryFrame:
+    rng = np.random.default_rng(seed)
+    return P.HistoryFrame(images={"agentview": rng.integers(0, 255, (84, 84, 3), dtype=np.uint8)},
+                          state={"eef_pos": [0.0, 0.1, float(seed)], "gripper": [0.02]}, frame_id=frame_id)
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_history_round_trip(fmt):
+    req = sample_request(history=[_earlier(1, 5), _earlier(2)])
+    out = P.decode_request(P.encode_request(req, fmt), fmt)
+    assert [f.frame_id for f in out.history] == [5, None]
+    for got, sent in zip(out.history, req.history):
+        np.testing.assert_array_equal(got.images["agentview"], sent.images["agentview"])
+        np.testing.assert_allclose(got.state["eef_pos"], sent.state["eef_pos"])
+    assert P.decode_request(P.encode_request(sample_request(history=[]), fmt), fmt).history == []
+    assert P.decode_request(P.encode_request(sample_request(), fmt), fmt).history is None
+
+
+def test_history_images_may_be_files_decoded_off_the_event_loop():
+    frame = _earlier(3)
+    png = P.HistoryFrame(images={"agentview": P.encode_image_file(frame.images["agentview"])}, state=frame.state)
+    body = P.encode_request(sample_request(history=[png]))
+    out = P.decode_request(body, decode_files=False, image_hw={"agentview": (84, 84)})
+    assert P.has_image_files(out) and isinstance(out.history[0].images["agentview"], P.ImageFile)
+    P.decode_image_files(out, {"agentview": (84, 84)})
+    assert not P.has_image_files(out)
+    np.testing.assert_array_equal(out.history[0].images["agentview"], frame.images["agentview"])
+
+
+@pytest.mark.parametrize("history,field", [
+    ("frames", "history"),
+    ([{}] * (P.MAX_HISTORY_FRAMES + 1), "history"),
+    ([[1, 2]], "history.0"),
+    ([{"images": {}, "state": [0.0]}], "history.0.images"),
+    ([{"state": [0.0]}], "history.0.images"),
+    ([{"images": {"agentview": {"dtype": "uint8", "shape": [1], "data": b"\x00"}}}], "history.0.state"),
+    ([{"images": {"agentview": {"dtype": "uint8", "shape": [2], "data": b"\x00"}}, "state": [0.0]}],
+     "history.0.images.agentview.data"),
+    ([{"images": {"agentview": {"dtype": "uint8", "shape": [1], "data": b"\x00"}}, "state": [0.0], "t": 1}],
+     "history.0.t"),
+    ([{"images": {"agentview": {"dtype": "uint8", "shape": [1], "data": b"\x00"}}, "state": [0.0],
+       "frame_id": True}], "history.0.frame_id"),
+])
+def test_malformed_history_names_the_frame_and_field(history, field):
+    body = msgpack.unpackb(P.encode_request(sample_request()), raw=False)
+    body["history"] = history
+    with pytest.raises(InvalidField) as e:
+        P.decode_request(msgpack.packb(body, use_bin_type=True))
+    assert e.value.field == field
+
+
+def test_history_cameras_are_checked_against_the_model_before_decoding():
+    req = sample_request(history=[P.HistoryFrame(images={"wrist": np.zeros((84, 84, 3), np.uint8)}, state=[0.0])])
+    with pytest.raises(InvalidField) as e:
+        P.decode_request(P.encode_request(req), image_hw={"agentview": (84, 84)})
+    assert e.value.field == "history.0.images.wrist"

@@ -68,3 +68,12 @@ def test_robots_benchmark_runs(tmp_path):
     for r in res["rows"]:
         assert r["chunks"] >= 2 * r["robots"] and r["rtt_ms"]["p50"] > 0 and r["tick_hz_per_robot"] > 2
     assert "largest robot count that holds" in proc.stdout
+
+
+def test_frame_history_benchmark_runs():
+    proc = subprocess.run([sys.executable, "benchmarks/frame_history.py", "--calls", "5"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("| stored") or ln.startswith("| history")]
+    assert len(rows) == 2 and rows[1].split("|")[2].strip() == "2"  # To = 2 frames encoded per request
+    assert "history / stored" in proc.stdout and "load average" in proc.stdout

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from clients import protocol as P
-from service.testing import RunningServer, free_port
+from service.testing import RunningServer, free_port, serve_subprocess
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 CONF = Path(__file__).resolve().parents[1] / "docker" / "nginx.conf"
@@ -35,11 +35,14 @@ def conf_seconds(name: str) -> float:
 
 
 class Proxy:
-    def __init__(self, tmp: Path, upstream_port: int, worker_connections: int | None = None):
+    def __init__(self, tmp: Path, upstream_port: int | list[int], worker_connections: int | None = None):
         self.port = free_port()
         text = CONF.read_text()
-        swaps = {
-            r"server policy-server:8000;": f"server 127.0.0.1:{upstream_port};",
+        ports = [upstream_port] if isinstance(upstream_port, int) else list(upstream_port)
+        line = re.search(r"server policy-server:8000([^;]*);", text)
+        assert line, "the upstream line"
+        swaps = {  # the shipped line's parameters stay; several replicas: one line each
+            line.group(0): "\n        ".join(f"server 127.0.0.1:{p}{line.group(1)};" for p in ports),
             r"listen 8080;": f"listen 127.0.0.1:{self.port};",
             r"pid /tmp/nginx.pid;": f"pid {tmp}/nginx.pid;",
         }
@@ -225,3 +228,46 @@ def test_a_loopback_server_behind_the_proxy_answers_the_names_in_allowed_hosts(t
                 post_ok(c, tb)  # Host: 127.0.0.1:<port>
         finally:
             proxy.close()
+
+
+def test_replicas_behind_the_proxy_keep_robots_served_when_one_is_killed(tb, srv, tmp_path):
+    """Two servers as the upstreams of the shipped file; requests that carry their
+    history are whole, so they may go to either. One server is killed with SIGKILL
+    between requests and in the middle of them: every request still gets its chunk."""
+    import os
+    import signal
+    import threading
+
+    port = free_port()
+    victim = serve_subprocess(port, free_port(), tb.path, TOKEN, "--max-age-s", "30", "--no-zenoh-enabled")
+    proxy = Proxy(tmp_path, [srv.http_port, port])
+    rng = np.random.default_rng(4)
+    earlier = P.HistoryFrame(images=random_images(tb, rng), state=random_state(tb, rng))
+    try:
+        statuses: list[int] = []
+        stop = threading.Event()
+
+        def robot():
+            with httpx.Client(base_url=proxy.url, timeout=10) as c:
+                while not stop.is_set():
+                    body = P.encode_request(P.ActRequest(session_id="fleet-arm", images=random_images(tb, rng),
+                                                         state=random_state(tb, rng), history=[earlier]))
+                    statuses.append(c.post("/v1/act", content=body, headers=MSG).status_code)
+
+        threads = [threading.Thread(target=robot) for _ in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(1.5)
+        served_before = len(statuses)
+        os.killpg(victim.pid, signal.SIGKILL)
+        time.sleep(2.0)
+        stop.set()
+        for t in threads:
+            t.join(20)
+        assert served_before > 5 and len(statuses) > served_before + 5
+        assert set(statuses) == {200}, {s: statuses.count(s) for s in set(statuses)}
+    finally:
+        proxy.close()
+        if victim.poll() is None:
+            os.killpg(victim.pid, signal.SIGKILL)
+        victim.wait()

@@ -395,3 +395,129 @@ def test_preprocess_ms_is_the_time_prepare_took(tb, rt, monkeypatch):
     monkeypatch.setattr(runtime_module, "time", SimpleNamespace(perf_counter=lambda: next(readings)))
     im, st = frames(tb, 1, seed=13)[0]
     assert rt.prepare("s", im, st).preprocess_ms == pytest.approx(250.0)
+
+
+# -- requests that carry their earlier frames (stateless) -----------------------------------
+
+
+def test_history_request_uses_its_frames_and_leaves_the_stored_history(tb, rt):
+    (im0, st0), (im1, st1), (im2, st2) = frames(tb, 3, seed=11)
+    noise = np.random.default_rng(6).standard_normal((16, 10)).astype(np.float32)
+    f0, f1, f2 = (tb.features(i, flat(tb, s)) for i, s in ((im0, st0), (im1, st1), (im2, st2)))
+    rt.act("s", im0, st0, frame_id=0)  # a stored history [f0, f0]
+    r = rt.act("s", im2, st2, noise=noise, history=[(im1, st1)], frame_id=2)
+    np.testing.assert_allclose(r.action, tb.action(np.stack([f1, f2]), noise), atol=1e-4)
+    assert r.encoded and not r.history_started
+    assert rt.stats.encoder_frames == 3  # both of its frames, in one call
+    for cam in ("agentview", "robot0_eye_in_hand"):  # the attention is its own frame's
+        np.testing.assert_allclose(r.attention[cam], tb.attention(cam, im2[cam]), atol=1e-6)
+    # the session's stored history neither moved nor was read
+    assert rt.session_frames("s") == 1
+    r = rt.act("s", im1, st1, noise=noise, frame_id=1)
+    np.testing.assert_allclose(r.action, tb.action(np.stack([f0, f1]), noise), atol=1e-4)
+    # a stateless request creates no session
+    rt.act("fresh", im1, st1, history=[])
+    assert "fresh" not in rt.sessions()
+
+
+def test_history_is_padded_with_its_oldest_frame(tb, rt):
+    (im0, st0), (im1, st1) = frames(tb, 2, seed=12)
+    noise = np.zeros((16, 10), np.float32)
+    f1 = tb.features(im1, flat(tb, st1))
+    r = rt.act("p", im1, st1, noise=noise, history=[])  # an episode's first tick
+    np.testing.assert_allclose(r.action, tb.action(np.stack([f1, f1]), noise), atol=1e-4)
+
+
+def test_a_replica_that_never_saw_the_robot_gives_the_same_chunk(tb, rt):
+    """The scale-out property: the chunk depends on the request alone, not on which
+    runtime answers it or what that runtime saw before."""
+    fr = frames(tb, 4, seed=13)
+    noise = np.random.default_rng(7).standard_normal((16, 10)).astype(np.float32)
+    for i in range(3):  # this replica has served the robot for a while (stateless too)
+        rt.act("robot", *fr[i + 1], history=[fr[i]], noise=noise)
+    seen = rt.act("robot", *fr[3], history=[fr[2]], noise=noise)
+    other = PolicyRuntime(tb.path, intra_op_threads=1, warmup_runs=1, seed=123, max_batch=4)
+    try:
+        fresh = other.act("robot", *fr[3], history=[fr[2]], noise=noise)
+    finally:
+        other.close()
+    assert rt.stats.cached_frames == 4 and other.stats.cached_frames == 0  # the seen replica had both frames
+    # equal to float rounding: the frame was encoded in another batch there
+    np.testing.assert_allclose(fresh.action, seen.action, atol=1e-5)
+
+
+def test_history_requests_batch_with_stored_ones(tb):
+    fr = frames(tb, 4, seed=14)
+    noise = [np.random.default_rng(20 + i).standard_normal((16, 10)).astype(np.float32) for i in range(3)]
+    alone = PolicyRuntime(tb.path, seed=0, max_batch=1)
+    batched = PolicyRuntime(tb.path, seed=0, max_batch=4)
+    try:
+        def prepared(r):
+            return [r.prepare("a", *fr[1], noise=noise[0], history=[fr[0]]),
+                    r.prepare("b", *fr[2], noise=noise[1]),
+                    r.prepare("c", *fr[3], noise=noise[2], history=[fr[2]])]
+
+        one = [alone.act_batch([o])[0] for o in prepared(alone)]
+        many = batched.act_batch(prepared(batched))
+        # one encoder call; fr[2], wanted by b and by c, is encoded once
+        assert batched.stats.encoder_calls == 1 and batched.stats.encoder_frames == 4
+        for x, y in zip(one, many):
+            np.testing.assert_allclose(x.action, y.action, atol=1e-5)
+        assert batched.sessions() == ["b"]
+    finally:
+        alone.close()
+        batched.close()
+
+
+def test_bad_history_names_the_frame_and_field(tb, rt):
+    (im0, st0), (im1, st1) = frames(tb, 2, seed=15)
+    with pytest.raises(InvalidField) as e:
+        rt.prepare("s", im1, st1, history=[(im0, st0), (im0, st0)])  # To = 2: one earlier frame at most
+    assert e.value.field == "history" and "at most 1" in str(e.value)
+    with pytest.raises(InvalidField) as e:
+        rt.prepare("s", im1, st1, history=[({**im0, "agentview": im0["agentview"][:80]}, st0)])
+    assert e.value.field == "history.0.images.agentview"
+    with pytest.raises(InvalidField) as e:
+        rt.prepare("s", im1, st1, history=[(im0, {**st0, "eef_pos": [np.nan, 0, 0]})])
+    assert e.value.field == "history.0.state.eef_pos"
+    with pytest.raises(InvalidField) as e:
+        rt.prepare("s", im1, st1, history=[im0])
+    assert e.value.field == "history.0"
+    with pytest.raises(InvalidField) as e:
+        rt.prepare("s", im1, st1, history="frames")
+    assert e.value.field == "history"
+
+
+def test_a_frame_sent_again_comes_from_the_frame_cache(tb):
+    fr = frames(tb, 4, seed=16)
+    noise = np.zeros((16, 10), np.float32)
+    cached = PolicyRuntime(tb.path, seed=0, feature_cache=8)
+    plain = PolicyRuntime(tb.path, seed=0, feature_cache=0)
+    try:
+        for r in (cached, plain):  # a robot whose requests carry the previous request's frame
+            out = [r.act("arm", *fr[k], history=[fr[k - 1]] if k else [], noise=noise).action for k in range(4)]
+            r.results = out
+        assert cached.stats.encoder_frames == 4 and cached.stats.cached_frames == 3
+        assert plain.stats.encoder_frames == 7 and plain.stats.cached_frames == 0
+        for a, b in zip(cached.results, plain.results):  # a hit gives what encoding gives
+            np.testing.assert_allclose(a, b, atol=1e-5)
+        f2, f3 = (tb.features(im, flat(tb, st)) for im, st in fr[2:4])
+        np.testing.assert_allclose(cached.results[3], tb.action(np.stack([f2, f3]), noise), atol=1e-4)
+        # the same images with another state are another frame
+        im, st = fr[3]
+        other = {**st, "gripper": np.asarray(st["gripper"], np.float32) + 0.01}
+        cached.act("arm", im, other, history=[fr[2]])
+        assert cached.stats.encoder_frames == 5
+    finally:
+        cached.close()
+        plain.close()
+
+
+def test_the_frame_cache_is_bounded(tb):
+    r = PolicyRuntime(tb.path, seed=0, feature_cache=3)
+    try:
+        for im, st in frames(tb, 6, seed=17):
+            r.act("s", im, st, history=[])
+        assert len(r._features) == 3
+    finally:
+        r.close()

@@ -46,7 +46,8 @@ class TorchPolicy:
         cams = tuple(self.cfg.encoder.cameras)
         return PolicySpec(name=self.name, cameras=cams, image_hw=dict(self._image_hw),
                           crop_hw={c: crop for c in cams}, state=self.state_keys, horizon=self.cfg.horizon,
-                          n_action_steps=self.cfg.n_action_steps, action_dim=self.cfg.action_dim,
+                          n_action_steps=self.cfg.n_action_steps, n_obs_steps=self.cfg.n_obs_steps,
+                          action_dim=self.cfg.action_dim,
                           prefix_conditioning=self.policy.prefix_kind)
 
     def reset(self) -> None:
@@ -75,14 +76,17 @@ class TorchPolicy:
 
     def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
         t0 = time.perf_counter()
-        frame = self._frame(observation)
-        layout.observe(self.history, frame, self.cfg.n_obs_steps)
+        if observation.history is not None:  # the caller's frames: the stored history stays as it is
+            frames = [self._frame(o) for o in observation.frames(self.cfg.n_obs_steps)]
+        else:
+            layout.observe(self.history, self._frame(observation), self.cfg.n_obs_steps)
+            frames = list(self.history)
         # The policy may live on a GPU (evaluation inside a CUDA training run).
         device = next(self.policy.parameters()).device
         cams = self.cfg.encoder.cameras
         batch = {
-            "images": {c: torch.stack([f["images"][c] for f in self.history])[None].to(device) for c in cams},
-            "state": torch.stack([f["state"] for f in self.history])[None].to(device),
+            "images": {c: torch.stack([f["images"][c] for f in frames])[None].to(device) for c in cams},
+            "state": torch.stack([f["state"] for f in frames])[None].to(device),
         }
         nz = None if noise is None else torch.as_tensor(np.asarray(noise, np.float32))[None].to(device)
         guide = None

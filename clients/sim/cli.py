@@ -77,6 +77,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--prefix", choices=["off", "hard", "soft"], default="off",
                    help="prefix-conditioned sampling (Real-Time Chunking): send the queued actions with each "
                    "request so the new chunk continues them (falls back to plain requests for a model without it)")
+    p.add_argument("--frames", choices=["tick", "request", "server"], default="request",
+                   help='earlier frames sent with each request: "request" (default), the last requests\'; "tick", '
+                   'the last control ticks\' (the spacing of training windows); "server": none, '
+                   'the server keeps the history (one server only). docs/protocol.md, "History"')
     p.add_argument("--rows", type=int, help="rows of each chunk to queue (default: the model's n_action_steps; "
                    "long delays need more, up to the rest of the horizon)")
     p.add_argument("--underrun", choices=["hold", "stop"], default="hold",
@@ -127,7 +131,7 @@ def _main(args: argparse.Namespace) -> int:
             clock=args.clock, rate_hz=rate, low_water=low_water,
             blend=args.blend, underrun=args.underrun, delay_ms=args.delay_ms,
             delay_jitter_ms=args.delay_jitter_ms, delay_seed=args.delay_seed, delay_measured=args.delay_measured,
-            synchronous=args.synchronous, prefix=args.prefix, rows=args.rows)
+            synchronous=args.synchronous, prefix=args.prefix, rows=args.rows, frames=args.frames)
     except ValueError as exc:
         print(f"focuspool-sim: error: {exc}", file=sys.stderr)
         return 2

@@ -114,6 +114,20 @@ def _parser() -> argparse.ArgumentParser:
                      help="prefix-conditioned sampling: each request carries the queued actions and the expected "
                      "delay, so the chunk continues the motion under way (needs a model that takes a prefix; "
                      "plain requests otherwise)")
+    run.add_argument("--frames", choices=["tick", "request", "server"], default="request",
+                     help='earlier frames sent with each request: "request" (default), the last requests\'; "tick", '
+                     'the last control ticks\' (the spacing of training windows); "server": none, '
+                     'the server keeps the history (one server only). docs/protocol.md, "History"')
+    run.add_argument("--blend", type=float, metavar="M",
+                     help="average overlapping chunks, each older prediction weighing exp(-M * i) (ACT's temporal "
+                     "ensembling; default: a new chunk replaces the queue)")
+    run.add_argument("--videos", metavar="DIR",
+                     help="write each episode's camera frames, as the policy saw them with its attention, to "
+                     "DIR/episode_<n>.gif (asks the server for attention maps)")
+    run.add_argument("--noise-stream", type=int, metavar="N",
+                     help="draw each chunk's initial sampler noise from stream N, keyed by the episode's seed "
+                     "and tick, so that two runs (other settings, other servers) compare like for like "
+                     "(default: the server draws it)")
     run.add_argument("--rows", type=int, help="rows of each chunk to queue (default: the model's n_action_steps)")
     run.add_argument("--duration", type=float, default=30.0, help="seconds per episode (default 30)")
     run.add_argument("--out", help="write the run summary as JSON here")
@@ -237,7 +251,7 @@ def _main(args: argparse.Namespace) -> int:
             # the executor's settings too, before the arm and the cameras are opened
             # (at the rate asked or 10 Hz; the model's own rate replaces it once the server has told it)
             config = ExecutorConfig(rate_hz=args.rate or 10.0, low_water=args.low_water, clock="wall",
-                                    prefix=args.prefix, rows=args.rows)
+                                    prefix=args.prefix, rows=args.rows, frames=args.frames, blend=args.blend)
     except ValueError as exc:
         print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
         return 2
@@ -252,7 +266,9 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
+    from ..policy import noise_stream
     from ..remote import connect_policy
+    from .film import EpisodeFilm
     from .robot import XArmRobot
     from .run import Interrupted, run_policy
 
@@ -260,7 +276,7 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
     log = _log(args)
     try:
         policy = connect_policy(args.server, session_id=args.session, stream=args.stream, namespace=args.namespace,
-                                token=token, timeout=args.timeout, attention=False)
+                                token=token, timeout=args.timeout, attention=args.videos is not None)
         spec = policy.spec
     except Interrupted:  # Ctrl-C while connecting: the interruption, not an unreachable server
         raise
@@ -310,8 +326,13 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
                 backend.reset(args.seed + episode)
             streamer = ServoStreamer(backend, limits, config.rate_hz, dry_run=args.dry_run, log=log, warn=_warn)
             robot = XArmRobot(backend, cameras, SafetyLayer(limits), streamer)
+            noise = None if args.noise_stream is None else noise_stream(args.noise_stream, args.seed + episode, spec)
+            film = None if args.videos is None else EpisodeFilm(robot, spec)
             result = run_policy(policy, robot, config, duration_s=args.duration,
-                                until=(lambda: backend.success) if args.backend == "sim" else None)
+                                until=(lambda: backend.success) if args.backend == "sim" else None, noise_fn=noise,
+                                on_tick=film)
+            if film is not None:
+                film.write(Path(args.videos) / f"episode_{episode}.gif")
             s = result.summary()
             if args.backend == "sim":
                 s["success"], s["seed"] = bool(backend.success), args.seed + episode

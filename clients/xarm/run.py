@@ -15,6 +15,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
+import numpy as np
+
 from ..executor import ChunkExecutor, ExecutorConfig, ExecutorStats, ExecutorStopped
 from ..policy import Policy, PolicyUnavailable
 from .robot import XArmRobot
@@ -74,12 +76,13 @@ def stop_on_signals() -> Iterator[None]:
 
 def run_policy(policy: Policy, robot: XArmRobot, config: ExecutorConfig, *, duration_s: float | None = None,
                until: Callable[[], bool] | None = None,
-               on_tick: Callable[[ChunkExecutor], None] | None = None) -> RunResult:
+               on_tick: Callable[[ChunkExecutor], None] | None = None,
+               noise_fn: Callable[[int], np.ndarray] | None = None) -> RunResult:
     streamer = robot.streamer
     t0 = time.monotonic()
     reason, completed = "", False
     last_chunk_t: float | None = None
-    ex = ChunkExecutor(policy, config)
+    ex = ChunkExecutor(policy, config, noise_fn=noise_fn)
     with stop_on_signals():  # also over the stop in `finally`
         try:
             ex.reset()
