@@ -487,8 +487,12 @@ def _load(body: bytes, fmt: str) -> Any:
         except Exception as exc:
             raise BadRequest(f"body is not valid msgpack: {type(exc).__name__}") from None
     # JSON has no list hook: counting brackets and commas bounds the same structure before
-    # parsing (the protocol's strings carry neither in bulk; base64 has none)
-    if body.count(b"[") + body.count(b"{") > MAX_BODY_CONTAINERS or body.count(b",") > MAX_BODY_ITEMS:
+    # parsing (the protocol's strings carry neither in bulk; base64 has none). A container
+    # of n elements has n - 1 commas: each non-empty one adds its last element (an empty
+    # one written with a space inside counts one too many, which errs on the safe side).
+    containers = body.count(b"[") + body.count(b"{")
+    items = body.count(b",") + containers - body.count(b"[]") - body.count(b"{}")
+    if containers > MAX_BODY_CONTAINERS or items > MAX_BODY_ITEMS:
         raise BadRequest(_TOO_MUCH_STRUCTURE)
     try:
         return json.loads(body)
@@ -541,6 +545,9 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
     st = _decode_state(obj.get("state"), fmt, "state")
     noise = obj.get("noise")
     if noise is not None:
+        if not isinstance(noise, Mapping):  # a plain list of numbers: the wrong form of a valid field
+            raise InvalidField("noise must be a tensor map {dtype, shape, data} of float32 [horizon, action_dim]",
+                               "noise")
         noise = decode_tensor(noise, fmt, "noise")
     prefix, steps, schedule = _decode_prefix(obj, fmt)
     return ActRequest(session_id=sid, images=decoded, state=st, timestamp=float(ts), frame_id=fid,

@@ -66,6 +66,11 @@ from .bundle import Bundle, Manifest, load_bundle
 
 log = logging.getLogger(__name__)
 
+#: Largest |value| accepted in a state or a prefix: robot states and actions are poses in
+#: metres, rot6d entries and gripper openings; 1e38 is finite float32 yet overflows in the
+#: model's first layers (and would then answer `internal`), so the bound is by range
+INPUT_LIMIT = 1e4
+
 #: Largest |value| accepted in client noise: the sampler's initial sample is standard
 #: normal, and a draw beyond 50 has probability below 1e-500.
 NOISE_LIMIT = 50.0
@@ -352,6 +357,7 @@ class PolicyRuntime:
                 if v.ndim != 1 or v.shape[0] != dim:
                     raise InvalidField(f"state {key!r} must have {dim} numbers, got shape {list(v.shape)}",
                                        f"state.{key}")
+                self._in_range(v, f"state.{key}")
                 parts.append(v)
             vec = np.concatenate(parts)
         else:
@@ -360,7 +366,14 @@ class PolicyRuntime:
                 raise InvalidField(f"state must have {self.state_dim} numbers "
                                    f"({' | '.join(f'{k} ({d})' for k, d in self._state_keys)}), "
                                    f"got shape {list(vec.shape)}", "state")
+            self._in_range(vec, "state")
         return vec
+
+    @staticmethod
+    def _in_range(values: np.ndarray, fld: str) -> None:
+        if np.abs(values).max(initial=0.0) > INPUT_LIMIT:
+            raise InvalidField(f"values must be within +-{INPUT_LIMIT:g} (poses in metres, rot6d, gripper "
+                               "opening); this is far outside any robot's range", fld)
 
     @staticmethod
     def _numeric(value: Any, fld: str) -> np.ndarray:
@@ -460,6 +473,7 @@ class PolicyRuntime:
             raise InvalidField(f"model {self.name!r} does not take a prefix (its bundle has no prefix-conditioned "
                                "sampler; export it again without --no-prefix)", "prefix")
         rows = self._numeric(prefix, "prefix")
+        self._in_range(rows, "prefix")
         start = layout.action_start(self.n_obs_steps)
         room = self.horizon - start
         if rows.ndim != 2 or rows.shape[1] != self.action_dim or not 1 <= rows.shape[0] <= room:

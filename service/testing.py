@@ -128,3 +128,30 @@ def metric_value(text: str, sample: str, **labels: str) -> float | None:
             if s.name == sample and s.labels == labels:
                 return float(s.value)
     return None
+
+
+def make_test_pki(directory) -> dict[str, str]:
+    """A throwaway CA and a certificate it signed for 127.0.0.1 / localhost, plus a second,
+    unrelated CA (openssl on the PATH): paths ``ca``, ``cert``, ``key``, ``other_ca``."""
+    from pathlib import Path
+
+    d = Path(directory)
+
+    def run(*args):
+        subprocess.run(["openssl", *map(str, args)], check=True, capture_output=True)
+
+    def ca(name):
+        key, cert = d / f"{name}-ca.key", d / f"{name}-ca.pem"
+        run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", key,
+            "-out", cert, "-days", "2", "-subj", f"/CN={name} test CA")
+        return key, cert
+
+    ca_key, ca_cert = ca("lab")
+    _, other = ca("other")
+    key, csr, cert, ext = d / "server.key", d / "server.csr", d / "server.pem", d / "server.ext"
+    run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", key, "-out", csr,
+        "-subj", "/CN=localhost")
+    ext.write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n")
+    run("x509", "-req", "-in", csr, "-CA", ca_cert, "-CAkey", ca_key, "-CAcreateserial", "-out", cert, "-days", "2",
+        "-extfile", ext)
+    return {"ca": str(ca_cert), "cert": str(cert), "key": str(key), "other_ca": str(other)}

@@ -447,9 +447,26 @@ def test_json_structure_limits_are_exact():
         with pytest.raises(BadRequest, match="too much structure"):
             P._load(json.dumps(body).encode(), "json")
     items = P.MAX_BODY_ITEMS
-    assert len(P._load(json.dumps([0] * (items + 1)).encode(), "json")) == items + 1  # items commas
+    assert len(P._load(json.dumps([0] * items).encode(), "json")) == items  # as msgpack counts them
     with pytest.raises(BadRequest, match="too much structure"):
-        P._load(json.dumps([0] * (items + 2)).encode(), "json")
+        P._load(json.dumps([0] * (items + 1)).encode(), "json")
+    # one item per element in every container, empty ones none
+    nested = [[0] * 1000 for _ in range(items // 1000)] + [[]] * 10
+    rest = items - 2 - len(nested) - 1000 * (items // 1000)  # the outer list's two elements are items too
+    assert len(P._load(json.dumps([nested, [0] * rest]).encode(), "json")) == 2
+    with pytest.raises(BadRequest, match="too much structure"):
+        P._load(json.dumps([nested, [0] * (rest + 1)]).encode(), "json")
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_noise_as_a_plain_list_is_a_field_error(fmt):
+    body = P.encode_request(sample_request(), fmt)
+    obj = msgpack.unpackb(body, raw=False) if fmt == "msgpack" else json.loads(body)
+    obj["noise"] = [[0.0] * 10] * 16
+    raw = msgpack.packb(obj, use_bin_type=True) if fmt == "msgpack" else json.dumps(obj).encode()
+    with pytest.raises(InvalidField, match="tensor map") as e:
+        P.decode_request(raw, fmt)
+    assert e.value.field == "noise" and e.value.code == "invalid_field"
 
 
 def test_a_missing_timestamp_is_reported_as_required():

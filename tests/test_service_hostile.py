@@ -146,18 +146,38 @@ def test_implausible_client_noise_is_refused(client, tb):
     assert_refused(client, tb, post(client, tb, obj, "msgpack"), 422, "invalid_field", "noise")
 
 
-def test_non_finite_actions_are_never_served(client, tb):
-    # finite float32 state that the graphs blow up to infinity
-    internal_before = metric(client, "internal")
+def test_a_finite_state_far_outside_any_robots_range_is_refused(client, tb):
+    # finite float32 that the graphs would blow up to infinity: refused by range first
     obj = body_dict(tb)
     obj["state"]["eef_pos"] = [3e38, 3e38, 3e38]
-    r = post(client, tb, obj)
-    assert r.status_code == 500 and r.json()["error"]["code"] == "internal"
-    assert "non-finite" in r.json()["error"]["message"]
-    assert metric(client, "internal") == internal_before + 1
-    assert_refused(client, tb, r, 500, "internal")
-    # the poisoned frame does not stay in the session's history
-    assert post(client, tb, body_dict(tb)).status_code == 200
+    assert_refused(client, tb, post(client, tb, obj), 422, "invalid_field", "state.eef_pos")
+
+
+def test_non_finite_actions_are_never_served(tmp_path):
+    """A model that computes NaN (here a sampler with one weight set to NaN, a real
+    onnxruntime graph) is answered `internal`, never with the NaN chunk, and the
+    session's history does not keep the poisoned frame."""
+    import hashlib
+
+    import onnx
+
+    tb = write_test_bundle(tmp_path / "nan")
+    graph = onnx.load(str(tb.path / "sampler.onnx"))
+    init = next(t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.FLOAT)
+    init.CopyFrom(onnx.numpy_helper.from_array(np.full(onnx.numpy_helper.to_array(init).shape, np.nan, np.float32),
+                                               init.name))
+    onnx.save(graph, str(tb.path / "sampler.onnx"))
+    manifest = read_manifest(tb.path)
+    manifest["files"]["sampler.onnx"] = hashlib.sha256((tb.path / "sampler.onnx").read_bytes()).hexdigest()
+    write_manifest(tb.path, manifest)
+    with RunningServer(tb.path, token=TOKEN, zenoh_enabled=False) as srv, \
+            httpx.Client(base_url=srv.url, timeout=10) as client:
+        r = post(client, tb, body_dict(tb))
+        assert r.status_code == 500 and r.json()["error"]["code"] == "internal"
+        assert "non-finite" in r.json()["error"]["message"]
+        assert metric(client, "internal") == 1
+        assert "hostile" not in srv.server.core.runtime.sessions()  # the poisoned frame is gone
+        assert client.get("/healthz").status_code == 200
 
 
 def test_a_manifest_must_say_trained_as_a_boolean(tmp_path):

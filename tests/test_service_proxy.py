@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 
 from clients import protocol as P
-from service.testing import RunningServer, free_port, serve_subprocess
+from service.testing import RunningServer, free_port, make_test_pki, serve_subprocess
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 CONF = Path(__file__).resolve().parents[1] / "docker" / "nginx.conf"
+TLS_CONF = CONF.with_name("nginx-tls.conf")
 TOKEN = "proxy-token"
 MSG = {"Content-Type": "application/msgpack", "Authorization": f"Bearer {TOKEN}"}
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
@@ -35,8 +36,10 @@ def conf_seconds(name: str) -> float:
 
 
 class Proxy:
-    def __init__(self, tmp: Path, upstream_port: int | list[int], worker_connections: int | None = None):
+    def __init__(self, tmp: Path, upstream_port: int | list[int], worker_connections: int | None = None,
+                 pki: dict | None = None):
         self.port = free_port()
+        self.tls_port = free_port()
         text = CONF.read_text()
         ports = [upstream_port] if isinstance(upstream_port, int) else list(upstream_port)
         line = re.search(r"server policy-server:8000([^;]*);", text)
@@ -45,7 +48,15 @@ class Proxy:
             line.group(0): "\n        ".join(f"server 127.0.0.1:{p}{line.group(1)};" for p in ports),
             r"listen 8080;": f"listen 127.0.0.1:{self.port};",
             r"pid /tmp/nginx.pid;": f"pid {tmp}/nginx.pid;",
+            r"include /etc/nginx/focuspool-tls*.conf;": f"include {tmp}/focuspool-tls*.conf;",
         }
+        if pki is not None:  # the shipped TLS part, with the test's certificate and port
+            tls = TLS_CONF.read_text()
+            for old, new in {"listen 8443 ssl;": f"listen 127.0.0.1:{self.tls_port} ssl;",
+                             "/etc/nginx/tls/server.pem": pki["cert"], "/etc/nginx/tls/server.key": pki["key"]}.items():
+                assert tls.count(old) == 1, old
+                tls = tls.replace(old, new)
+            (tmp / "focuspool-tls.conf").write_text(tls)
         for old, new in swaps.items():
             assert text.count(old) == 1, old
             text = text.replace(old, new)
@@ -271,3 +282,29 @@ def test_replicas_behind_the_proxy_keep_robots_served_when_one_is_killed(tb, srv
         if victim.poll() is None:
             os.killpg(victim.pid, signal.SIGKILL)
         victim.wait()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make the test's certificates")
+def test_https_at_the_proxy_with_the_shipped_tls_part(tb, srv, tmp_path):
+    """docker/nginx-tls.conf included as compose.tls.yaml mounts it: robots that trust the
+    CA are served over HTTPS, the token inside TLS; one that trusts another CA is
+    refused in the handshake; the plain port keeps working beside it."""
+    import ssl
+
+    pki = make_test_pki(tmp_path)
+    (tmp_path / "nginx").mkdir()
+    proxy = Proxy(tmp_path / "nginx", srv.http_port, pki=pki)
+    try:
+        url = f"https://127.0.0.1:{proxy.tls_port}"
+        with httpx.Client(base_url=url, timeout=10, verify=ssl.create_default_context(cafile=pki["ca"])) as c:
+            post_ok(c, tb)
+            assert c.post("/v1/act", content=good_body(tb), headers={**MSG, "Authorization": "Bearer no"}
+                          ).status_code == 401
+        with pytest.raises(httpx.ConnectError, match="CERTIFICATE_VERIFY_FAILED"):
+            with httpx.Client(base_url=url, timeout=10,
+                              verify=ssl.create_default_context(cafile=pki["other_ca"])) as c:
+                c.get("/healthz")
+        with httpx.Client(base_url=proxy.url, timeout=10) as c:
+            post_ok(c, tb)
+    finally:
+        proxy.close()

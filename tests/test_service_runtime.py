@@ -289,8 +289,15 @@ def test_values_are_checked_and_converted_to_float32(tb, rt):
     ints = {**st, "eef_pos": np.array([1, 2, 3], np.int64)}
     obs = rt.prepare("s", im, ints)
     assert obs.state.dtype == np.float32 and obs.state[:3].tolist() == [1.0, 2.0, 3.0]
-    big = {**st, "eef_pos": [3.0e38, -3.0e38, 0.0]}  # within float32
-    assert rt.prepare("s", im, big).state[0] == np.float32(3.0e38)
+    edge = {**st, "eef_pos": [1e4, -1e4, 0.0]}  # the bound itself passes
+    assert rt.prepare("s", im, edge).state[0] == np.float32(1e4)
+    for big in ([1e38, 0.0, 0.0], [0.0, -1.0001e4, 0.0]):  # finite float32, but no robot's state
+        with pytest.raises(InvalidField, match="within") as exc:
+            rt.prepare("s", im, {**st, "eef_pos": big})
+        assert exc.value.field == "state.eef_pos"
+    with pytest.raises(InvalidField, match="within") as exc:
+        rt.prepare("s", im, np.r_[flat(tb, st)[:-1], 3e38])
+    assert exc.value.field == "state"
     for bad in ([np.nan, 0, 0], [0, -np.inf, 0], [0, 0, -1e39]):
         with pytest.raises(InvalidField, match="NaN or infinity") as exc:
             rt.prepare("s", im, {**st, "eef_pos": bad})

@@ -4,47 +4,28 @@ reaches the router over TLS too; a robot that trusts another CA, or speaks plain
 to the TLS port, gets nothing; settings that cannot work are refused at start."""
 
 import shutil
-import subprocess
 
 import numpy as np
 import pytest
+import zenoh
 
+from clients.errors import ServiceError
 from clients.policy import Observation
 from clients.remote import ZenohQueryPolicy
 from clients.zenoh_client import ZenohTls
 from service.config import load_settings
-from service.testing import RunningServer, free_port
+from service.testing import RunningServer, free_port, make_test_pki
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
 
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")]
 TOKEN = "tls-token"
-
-
-def make_ca(d, name):
-    key, cert = d / f"{name}-ca.key", d / f"{name}-ca.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-                    "-keyout", key, "-out", cert, "-days", "2", "-subj", f"/CN={name} test CA"],
-                   check=True, capture_output=True)
-    return key, cert
-
-
-def make_cert(d, ca_key, ca_cert, name):
-    key, csr, cert, ext = d / f"{name}.key", d / f"{name}.csr", d / f"{name}.pem", d / f"{name}.ext"
-    subprocess.run(["openssl", "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-                    "-keyout", key, "-out", csr, "-subj", f"/CN={name}"], check=True, capture_output=True)
-    ext.write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n")
-    subprocess.run(["openssl", "x509", "-req", "-in", csr, "-CA", ca_cert, "-CAkey", ca_key, "-CAcreateserial",
-                    "-out", cert, "-days", "2", "-extfile", ext], check=True, capture_output=True)
-    return key, cert
+#: a peer that cannot open its link: Zenoh refuses to open the session, or no reply ever comes
+REFUSED = (zenoh.ZError, ServiceError)
 
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory):
-    d = tmp_path_factory.mktemp("pki")
-    ca_key, ca = make_ca(d, "lab")
-    key, cert = make_cert(d, ca_key, ca, "router")
-    _, other_ca = make_ca(d, "other")
-    return {"ca": str(ca), "key": str(key), "cert": str(cert), "other_ca": str(other_ca)}
+    return make_test_pki(tmp_path_factory.mktemp("pki"))
 
 
 @pytest.fixture(scope="module")
@@ -76,13 +57,13 @@ def test_robot_router_and_replica_over_tls(tb, pki, tls_router):
             assert robot.act(request).actions.shape == (16, 10)
             assert robot.client.last_replica == "tls-replica"
         # a robot that trusts another CA never gets a session, let alone a chunk
-        with pytest.raises(Exception):
+        with pytest.raises(REFUSED):
             with ZenohQueryPolicy([tls_router], session_id="mitm", namespace="test", token=TOKEN, timeout=1.0,
                                   tls=ZenohTls(root_ca=pki["other_ca"])) as stranger:
                 stranger.act(request)
         # nor does one that speaks plain TCP to the TLS port
         plain = tls_router.replace("tls/", "tcp/")
-        with pytest.raises(Exception):
+        with pytest.raises(REFUSED):
             with ZenohQueryPolicy([plain], session_id="plain", namespace="test", token=TOKEN, timeout=1.0) as p:
                 p.act(request)
 
