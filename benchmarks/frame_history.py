@@ -1,14 +1,17 @@
-"""What it costs per request to send the frames the model was trained on.
+"""What it costs per request to send the model its earlier frames.
 
-Two ways for the model to see its To frames (docs/protocol.md, "History"):
-  * ``stored``: the server keeps each session's history; a request brings one frame,
-    which is encoded once (the frames the model sees are a request apart);
-  * ``history``: the request brings the To - 1 frames of the ticks before its own too;
-    all To are encoded, the server keeps nothing.
+Three ways for the model to see its To = 2 frames (docs/protocol.md, "History"):
+  * ``server``: the server keeps each session's history; a request brings one frame,
+    which is encoded once;
+  * ``request``: the request brings the previous request's frame too; the server's frame
+    cache still holds it, so one frame is encoded, and the server keeps nothing;
+  * ``tick``: the request brings the previous control tick's frame, which the server
+    has never seen: two frames are encoded.
 For each, over a real server (``service.testing.RunningServer``: uvicorn on 127.0.0.1,
 HTTP keep-alive, msgpack) on the given bundle: request bytes (raw uint8 and PNG images),
-the server's inference time (its ``timing``) and the client's round trip, p50 / p99.
-The requests go one at a time, as one robot's would.
+frames encoded per request, the server's inference time (its ``timing``) and the client's
+round trip, p50 / p99. Requests go one at a time, as one robot's would; every frame is
+new (no frame comes twice except as the ``request`` mode's earlier frame).
 
     .venv/bin/python benchmarks/frame_history.py                          # the shipped default
     .venv/bin/python benchmarks/frame_history.py --bundle service/xarm7_bundle --calls 300
@@ -21,12 +24,13 @@ import os
 import platform
 import time
 
+import httpx
 import numpy as np
 
 from clients.policy import Observation
 from clients.protocol import ActRequest, HistoryFrame, encode_image_file, encode_request
 from clients.remote import HttpPolicy
-from service.testing import RunningServer
+from service.testing import RunningServer, metric_value
 
 
 def cpu_name() -> str:
@@ -61,17 +65,21 @@ def request_bytes(obs: Observation, earlier: list[Observation] | None, png: bool
     return len(encode_request(ActRequest("robot", imgs(obs), obs.state, frame_id=obs.frame_id, history=history)))
 
 
-def measure(url: str, seq: list[Observation], to: int, mode: str, calls: int) -> dict:
+MODES = ("server", "request", "tick")
+
+
+def measure(url: str, seq: list[Observation], mode: str, calls: int) -> dict:
+    """``seq`` holds 2 (calls + 10) fresh frames: request i sends frame 2i, with frame
+    2i - 2 (``request``) or 2i - 1 (``tick``) as its earlier frame."""
     inference, rtt = [], []
     with HttpPolicy(url, session_id=f"bench-{mode}", attention=False) as policy:
-        for i in range(calls + 10):  # 10 warm-up calls
-            k = to + i % (len(seq) - to)
-            obs = seq[k]
-            if mode == "history":
-                obs = Observation(**{**obs.__dict__, "history": tuple(seq[k - to + 1:k])})
+        for i in range(1, calls + 10):  # the first 10 are warm-up
+            obs = seq[2 * i]
+            if mode != "server":
+                obs = Observation(**{**obs.__dict__, "history": (seq[2 * i - (2 if mode == "request" else 1)],)})
             t0 = time.perf_counter()
             chunk = policy.act(obs)
-            if i >= 10:
+            if i > 10:
                 rtt.append((time.perf_counter() - t0) * 1e3)
                 inference.append(chunk.timing["inference_ms"])
     pct = lambda v: (float(np.percentile(v, 50)), float(np.percentile(v, 99)))  # noqa: E731
@@ -87,25 +95,29 @@ def main(argv=None) -> None:
     with RunningServer(args.bundle, zenoh_enabled=False, max_age_s=60, warmup_runs=3) as server:
         with HttpPolicy(server.url) as probe:
             spec = probe.spec
-        to = spec.n_obs_steps
-        seq = frames(spec, 40)
-        rows = {mode: measure(server.url, seq, to, mode, args.calls) for mode in ("stored", "history")}
+        rows = {}
+        for k, mode in enumerate(MODES):  # fresh frames for each mode: nothing cached from another
+            before = metric_value(httpx.get(f"{server.url}/metrics").text, "focuspool_encoder_frames")
+            rows[mode] = measure(server.url, frames(spec, 2 * (args.calls + 10), seed=k), mode, args.calls)
+            after = metric_value(httpx.get(f"{server.url}/metrics").text, "focuspool_encoder_frames")
+            rows[mode]["encoded"] = (after - before) / (args.calls + 9)
     load1 = os.getloadavg()
-    print(f"frame history cost: bundle {args.bundle} (To = {to}), {args.calls} requests per mode over HTTP "
-          f"(msgpack, keep-alive), one at a time")
+    print(f"frame history cost: bundle {args.bundle} (To = {spec.n_obs_steps}), {args.calls} requests per mode "
+          "over HTTP (msgpack, keep-alive), one at a time")
     print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; load average {load0[0]:.2f} before, {load1[0]:.2f} after")
     print("| frames | frames encoded per request | request bytes (raw) | request bytes (PNG) | "
           "server inference p50 / p99 (ms) | round trip p50 / p99 (ms) |")
     print("|---|---|---|---|---|---|")
-    obs, earlier = seq[to], seq[1:to]
-    for mode, encoded in (("stored", 1), ("history", to)):
+    seq = frames(spec, 2)
+    for mode in MODES:
         r = rows[mode]
-        e = earlier if mode == "history" else None
-        print(f"| {mode} | {encoded} | {request_bytes(obs, e, False):,} | {request_bytes(obs, e, True):,} | "
-              f"{r['inference'][0]:.2f} / {r['inference'][1]:.2f} | "
+        e = None if mode == "server" else [seq[0]]
+        print(f"| {mode} | {r['encoded']:.2f} | {request_bytes(seq[1], e, False):,} | "
+              f"{request_bytes(seq[1], e, True):,} | {r['inference'][0]:.2f} / {r['inference'][1]:.2f} | "
               f"{r['round_trip'][0]:.2f} / {r['round_trip'][1]:.2f} |")
-    ratio = rows["history"]["round_trip"][0] / rows["stored"]["round_trip"][0]
-    print(f"frame history: round trip p50 history / stored = {ratio:.2f}x")
+    for mode in ("request", "tick"):
+        print(f"frame history: round trip p50 {mode} / server = "
+              f"{rows[mode]['round_trip'][0] / rows['server']['round_trip'][0]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,18 @@ log = logging.getLogger(__name__)
 Done = Callable[["Job", "ActResult | None", "ServiceError | None"], None]
 
 
+def release_freed_memory() -> None:
+    """Give the heap freed by a closed runtime back to the system (glibc's malloc_trim).
+    Without it each reload left ~20 MB resident: the old sessions' buffers were freed
+    into the allocator's per-thread arenas, not returned (benchmarks/reload_memory.py)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to trim this way
+        pass
+
+
 @dataclass
 class Job:
     request: ActRequest
@@ -417,6 +429,7 @@ class InferenceCore:
             old = self.install(new)
             if old is not None and old is not new:
                 old.close()
+                release_freed_memory()
             self.last_reload = {"ok": True, "at": time.time(), "path": str(path), "error": None,
                                 "serving": new.version, "previous": None if old is None else old.version,
                                 "seconds": round(time.perf_counter() - t0, 3)}

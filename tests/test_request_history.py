@@ -52,9 +52,13 @@ def test_a_replica_that_never_saw_the_robot_gives_the_same_chunk(tb, replicas):
         assert server.server.core.runtime.sessions() == []
 
 
-def test_the_executor_sends_each_ticks_frames_and_the_server_keeps_none(tb, replicas):
+@pytest.mark.parametrize("frames,encoded,cached", [("tick", 5, 0), ("request", 3, 2)])
+def test_the_executor_sends_earlier_frames_and_the_server_keeps_none(tb, replicas, frames, encoded, cached):
+    """Requests at ticks 0, 8 and 16. "tick": each later request brings the tick before
+    it, a frame the server has not seen (2 encoded); "request": it brings the previous
+    request's frame, which the server's frame cache still holds (1 encoded)."""
     a, _ = replicas
-    obs = iter(observations(tb, 40, seed=3))
+    obs = iter(observations(tb, 40, seed=3 if frames == "tick" else 4))  # frames no earlier test sent
 
     class Robot:
         def observe(self):
@@ -63,19 +67,19 @@ def test_the_executor_sends_each_ticks_frames_and_the_server_keeps_none(tb, repl
         def apply(self, action):
             pass
 
-    def encoded() -> float:
-        return metric_value(httpx.get(f"{a.url}/metrics").text, "focuspool_encoder_frames")
+    def count(name: str) -> float:
+        return metric_value(httpx.get(f"{a.url}/metrics").text, name)
 
-    before = encoded()
-    with HttpPolicy(a.url, session_id="arm-8") as policy:
-        ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped", rate_hz=10.0))
+    before = count("focuspool_encoder_frames"), count("focuspool_cached_frames")
+    with HttpPolicy(a.url, session_id=f"arm-{frames}") as policy:
+        ex = ChunkExecutor(policy, ExecutorConfig(clock="stepped", rate_hz=10.0, frames=frames))
         ex.reset()
-        for _ in range(17):  # requests at ticks 0, 8 and 16
+        for _ in range(17):
             ex.step(Robot())
     assert ex.stats.chunks == 3
-    # 1 frame for the first request (no tick before it), 2 for each later one
-    assert encoded() - before == 5
-    assert "arm-8" not in a.server.core.runtime.sessions()
+    assert count("focuspool_encoder_frames") - before[0] == encoded
+    assert count("focuspool_cached_frames") - before[1] == cached
+    assert f"arm-{frames}" not in a.server.core.runtime.sessions()
 
 
 def test_too_many_earlier_frames_get_a_field_error_and_the_server_keeps_serving(tb, replicas):

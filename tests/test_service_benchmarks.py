@@ -74,6 +74,10 @@ def test_frame_history_benchmark_runs():
     proc = subprocess.run([sys.executable, "benchmarks/frame_history.py", "--calls", "5"], cwd=ROOT,
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("| stored") or ln.startswith("| history")]
-    assert len(rows) == 2 and rows[1].split("|")[2].strip() == "2"  # To = 2 frames encoded per request
-    assert "history / stored" in proc.stdout and "load average" in proc.stdout
+    rows = {ln.split("|")[1].strip(): ln.split("|")[2].strip() for ln in proc.stdout.splitlines()
+            if ln.startswith(("| server", "| request", "| tick"))}
+    # frames encoded per request: the frame cache holds the previous request's frame (only the
+    # first request encodes two), not the tick's
+    encoded = {k: float(v) for k, v in rows.items()}
+    assert encoded["server"] == 1.0 and encoded["tick"] == 2.0 and 1.0 <= encoded["request"] < 1.2, rows
+    assert "tick / server" in proc.stdout and "load average" in proc.stdout

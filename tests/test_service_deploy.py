@@ -2,6 +2,7 @@
 the torch-free import guarantee."""
 
 import contextlib
+import fnmatch
 import json
 import os
 import re
@@ -282,7 +283,7 @@ def test_compose_proxy_fronts_the_server_with_the_tested_nginx_conf():
     assert (DOCKER / vol["source"]).resolve() == (DOCKER / "nginx.conf").resolve() and vol["read_only"] is True
     assert vol["target"] == "/etc/nginx/nginx.conf" and "8080:8080/tcp" in proxy["ports"]
     conf = (DOCKER / "nginx.conf").read_text()
-    assert f"server policy-server:{server['environment']['FOCUSPOOL_HTTP_PORT']};" in conf
+    assert re.search(rf"server policy-server:{server['environment']['FOCUSPOOL_HTTP_PORT']}[ ;]", conf)
     assert "listen 8080;" in conf
     size = re.search(r"client_max_body_size (\d+)m;", conf).group(1)
     assert int(size) * 1024 * 1024 == int(server["environment"]["FOCUSPOOL_MAX_PAYLOAD_BYTES"])
@@ -389,3 +390,28 @@ def test_service_imports_no_torch():
         assert out.returncode == 0 and out.stdout.strip() == "clean", out.stderr
     finally:
         shutil.rmtree(tb_dir, ignore_errors=True)
+
+
+def test_the_fleet_compose_file_runs_a_router_replicas_and_the_tested_proxy():
+    doc = yaml.safe_load((DOCKER / "compose.fleet.yaml").read_text())
+    router, replica, proxy = (doc["services"][k] for k in ("router", "policy-server", "proxy"))
+    assert router["command"][0] == "focuspool-router" and "tcp/0.0.0.0:7447" in router["command"]
+    env = replica["environment"]
+    assert env["FOCUSPOOL_ZENOH_CONNECT"] == "tcp/router:7447" and env["FOCUSPOOL_REQUIRE_HISTORY"] == "true"
+    assert "ports" not in replica  # scaled: robots reach it through the router and the proxy only
+    assert env["FOCUSPOOL_TOKEN"].startswith("${FOCUSPOOL_TOKEN:?")
+    conf = (DOCKER / "nginx.conf").read_text()
+    assert re.search(rf"server policy-server:{env['FOCUSPOOL_HTTP_PORT']}[ ;]", conf)  # every replica an upstream
+    assert "non_idempotent" in conf  # a request goes on to the next replica when one fails
+    vol = proxy["volumes"][0]
+    assert (DOCKER / vol["source"]).resolve() == (DOCKER / "nginx.conf").resolve()
+    size = re.search(r"client_max_body_size (\d+)m;", conf).group(1)
+    assert int(size) * 1024 * 1024 == int(env["FOCUSPOOL_MAX_PAYLOAD_BYTES"])
+    # the TLS override: the proxy's part lands where nginx.conf includes it; Zenoh goes tls/
+    tls = yaml.safe_load((DOCKER / "compose.tls.yaml").read_text())["services"]
+    include = re.search(r"include (/etc/nginx/focuspool-tls\*\.conf);", conf).group(1)
+    mount = next(v for v in tls["proxy"]["volumes"] if v["source"] == "./nginx-tls.conf")
+    assert fnmatch.fnmatch(mount["target"], include) and "8443:8443/tcp" in tls["proxy"]["ports"]
+    assert "listen 8443 ssl;" in (DOCKER / "nginx-tls.conf").read_text()
+    assert "tls/0.0.0.0:7447" in tls["router"]["command"]
+    assert tls["policy-server"]["environment"]["FOCUSPOOL_ZENOH_CONNECT"] == "tls/router:7447"

@@ -213,14 +213,18 @@ def test_reset_endpoint(tb, client, rng):
 
 def test_frame_cache_counts_over_http(tb, srv, client, rng):
     rt = srv.server.core.runtime
-    before = rt.stats.encoder_frames
+
+    def frames_taken():  # encoded, or found in the frame cache (this module's tests draw the same frames)
+        return rt.stats.encoder_frames + rt.stats.cached_frames
+
+    before = frames_taken()
     for i in range(4):
         data, _ = body(tb, rng, "cached", frame_id=100 + i)
         assert client.post("/v1/act", content=data, headers=MSG).status_code == 200
     retry, _ = body(tb, rng, "cached", frame_id=103)
     resp = P.decode_response(client.post("/v1/act", content=retry, headers=MSG).content)
     assert not resp.encoded
-    assert rt.stats.encoder_frames - before == 4
+    assert frames_taken() - before == 4  # the retry took no frame at all
 
 
 def test_probes_metrics_and_docs(tb, client, rng):

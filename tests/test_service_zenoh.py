@@ -106,14 +106,14 @@ def test_stream_publishes_chunks_per_robot(tb, srv, session, rng):
     c.on_action("arm7", lambda resp, err: got.put((resp, err)))
     wait_until_server_sees(srv, P.action_key(NS, "arm7"), P.error_key(NS, "arm7"))
     rt = srv.server.core.runtime
-    before = rt.stats.encoder_frames
+    before = rt.stats.encoder_frames + rt.stats.cached_frames  # encoded or found in the frame cache
     for i in range(5):
         c.publish("arm7", request(tb, rng, None, frame_id=i))
         resp, err = got.get(timeout=5)
         assert err is None and resp.session_id == "arm7" and resp.frame_id == i
         assert resp.action.shape == (16, 10)
         assert resp.history_started == (i == 0)
-    assert rt.stats.encoder_frames - before == 5
+    assert rt.stats.encoder_frames + rt.stats.cached_frames - before == 5
     # the same id over HTTP continues the same history (one core for both transports)
     h = HttpPolicyClient(srv.url, token=TOKEN)
     assert h.act(request(tb, rng, "arm7")).history_started is False
