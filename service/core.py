@@ -36,8 +36,9 @@ Done = Callable[["Job", "ActResult | None", "ServiceError | None"], None]
 
 def release_freed_memory() -> None:
     """Give the heap freed by a closed runtime back to the system (glibc's malloc_trim).
-    Without it each reload left ~20 MB resident: the old sessions' buffers were freed
-    into the allocator's per-thread arenas, not returned (benchmarks/reload_memory.py)."""
+    Without it the old sessions' buffers stay in the allocator's arenas: 12 reloads of the
+    default bundle grew the process from 151 to 260 MB, with it to 158 MB
+    (benchmarks/reload_memory.py)."""
     try:
         import ctypes
 

@@ -118,3 +118,27 @@ def test_reload_revalidates_queued_requests(tb, tmp_path):
         assert core.runtime is new and core.last_reload["ok"] is False
     finally:
         core.stop()
+
+
+@pytest.mark.slow
+def test_hot_reloads_give_the_old_models_memory_back():
+    """Twelve reloads of the shipped default (30 MB of graphs) through the real reload
+    path: without returning the freed heap (malloc_trim) the process grew by ~110 MB and
+    kept the pages; with it, by under 10 MB (benchmarks/reload_memory.py)."""
+    from service.config import DEFAULT_BUNDLE_DIR
+
+    def rss_mb() -> float:
+        with open("/proc/self/status") as f:
+            return next(int(ln.split()[1]) for ln in f if ln.startswith("VmRSS")) / 1024
+
+    factory = lambda p: PolicyRuntime(p, warmup_runs=1)  # noqa: E731
+    core = InferenceCore(factory(DEFAULT_BUNDLE_DIR), factory)
+    rng = np.random.default_rng(0)
+    images = {c: rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for c, hw in core.runtime.image_hw.items()}
+    core.reload(DEFAULT_BUNDLE_DIR)  # the first reload's one-off allocations are not growth
+    start = rss_mb()
+    for _ in range(12):
+        core.reload(DEFAULT_BUNDLE_DIR)
+        core.runtime.act("r", images, np.zeros(core.runtime.state_dim, np.float32), history=[])
+    assert rss_mb() - start < 40, (start, rss_mb())
+    core.runtime.close()
