@@ -140,6 +140,11 @@ def replica_act_key(ns: str, server_id: str) -> str:
     return f"focuspool/{ns}/replicas/{server_id}/act"
 
 
+def replica_status_key(ns: str, server_id: str) -> str:
+    """A replica's status (JSON: its model, load and counters; ``GET /v1/fleet`` gathers them)."""
+    return f"focuspool/{ns}/replicas/{server_id}/status"
+
+
 def replica_id_from_key(key: str, ns: str) -> str | None:
     parts = str(key).split("/")
     if len(parts) == 4 and parts[:3] == ["focuspool", ns, "replicas"] and parts[3]:

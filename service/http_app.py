@@ -390,6 +390,14 @@ def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         return {"ok": True, **result}
 
 
+def add_fleet_route(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
+    @app.get("/v1/fleet", summary="Every live replica of this namespace: its model, HTTP address and load",
+             responses={401: _ERR})
+    async def fleet(request: Request):
+        auth.robot(request)
+        return await run_in_threadpool(server.fleet)
+
+
 def add_probe_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
     """Liveness, readiness and the Prometheus metrics."""
     settings, core = server.settings, server.core
@@ -453,6 +461,7 @@ def create_app(server: PolicyServer) -> FastAPI:
     install_error_handlers(app)
     add_act_route(app, server, auth)
     add_model_routes(app, server, auth)
+    add_fleet_route(app, server, auth)
     add_probe_routes(app, server, auth)
     add_ui_routes(app, server, auth)
     install_openapi(app)

@@ -32,6 +32,11 @@ def reload_error_kind(exc: BaseException) -> str:
 class ServiceMetrics:
     """The metrics the server exports (names, help and labels in docs/serving.md)."""
 
+    def served_ok(self) -> int:
+        """Act requests answered with a chunk, all transports (the counter's own samples)."""
+        return int(sum(s.value for metric in self.requests.collect() for s in metric.samples
+                       if s.name.endswith("_total") and s.labels.get("outcome") == "ok"))
+
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry(auto_describe=True)
         self.requests = Counter("focuspool_requests", "Act requests by transport and outcome (ok or the error code).",

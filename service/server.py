@@ -119,6 +119,29 @@ class PolicyServer:
         }
         return info
 
+    def status(self) -> dict:
+        """This replica at a glance, for the fleet view (``GET /v1/fleet``): identity,
+        model, where its HTTP API listens, and its load."""
+        s, rt = self.settings, self.core.runtime
+        return {
+            "server_id": s.server_id, "started_at": self.started_at, "ready": rt is not None and not self.core.draining,
+            "model": None if rt is None else {"name": rt.name, "version": rt.version},
+            "http": {"host": s.http_host, "port": s.http_port} if s.http_enabled else None,
+            "requests_ok": self.metrics.served_ok(), "queue_depth": self.core.queue_depth(),
+            "batches": self.core.batches,
+            "sessions": 0 if rt is None else rt.session_count(),
+            "encoder_frames": 0 if rt is None else rt.stats.encoder_frames,
+            "cached_frames": 0 if rt is None else rt.stats.cached_frames,
+        }
+
+    def fleet(self, timeout: float = 1.0) -> dict:
+        """Every live replica's status (this one's included), gathered over Zenoh."""
+        replicas = [] if self.zenoh is None else self.zenoh.gather_status(timeout)
+        if not any(r.get("server_id") == self.settings.server_id for r in replicas):
+            replicas.append(self.status())  # Zenoh off, or this replica's own reply was late
+        return {"this": self.settings.server_id, "namespace": self.settings.namespace,
+                "replicas": sorted(replicas, key=lambda r: str(r.get("server_id")))}
+
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
         """Load the model and start the core and Zenoh (HTTP is ``run``'s or
@@ -130,7 +153,7 @@ class PolicyServer:
         if self.settings.zenoh_enabled and self.zenoh is None:
             from .zenoh_transport import ZenohTransport
 
-            transport = ZenohTransport(self.core, self.settings, self.model_info)
+            transport = ZenohTransport(self.core, self.settings, self.model_info, self.status)
             try:
                 transport.start()
             except Exception as exc:  # zenoh.ZError: endpoint taken, bad config file, ...

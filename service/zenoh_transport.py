@@ -53,8 +53,10 @@ def make_zenoh_config(settings):
 
 
 class ZenohTransport:
-    def __init__(self, core: InferenceCore, settings, model_info: Callable[[], dict]):
+    def __init__(self, core: InferenceCore, settings, model_info: Callable[[], dict],
+                 status: Callable[[], dict] | None = None):
         self.core = core
+        self.status = status
         self.settings = settings
         self.ns = settings.namespace
         self.token = settings.token_value
@@ -81,6 +83,9 @@ class ZenohTransport:
         self._liveliness = s.liveliness().declare_token(P.server_token_key(self.ns, self.settings.server_id))
         sid = self.settings.server_id
         self._entities.append(s.declare_queryable(P.replica_act_key(self.ns, sid), self._on_act_query, complete=True))
+        if self.status is not None:
+            self._entities.append(s.declare_queryable(P.replica_status_key(self.ns, sid), self._on_status_query,
+                                                      complete=True))
         self.replicas = LiveReplicas(s, self.ns)
         # announced last: a robot that sees the token finds the queryable there
         self._replica_token = s.liveliness().declare_token(P.replica_token_key(self.ns, sid))
@@ -218,6 +223,35 @@ class ZenohTransport:
             query.reply_err(self._err_bytes(ServiceError(f"internal error: {type(exc).__name__}")), encoding=P.JSON)
         finally:
             self._drop(query)
+
+    def _on_status_query(self, query) -> None:
+        try:
+            self._authorize(query.attachment)
+            query.reply(str(query.key_expr), json.dumps(self.status()).encode(), encoding=P.JSON)
+        except ServiceError as exc:
+            query.reply_err(self._err_bytes(exc), encoding=P.JSON)
+        except Exception as exc:
+            log.exception("zenoh status query failed")
+            query.reply_err(self._err_bytes(ServiceError(f"internal error: {type(exc).__name__}")), encoding=P.JSON)
+        finally:
+            self._drop(query)
+
+    def gather_status(self, timeout: float) -> list[dict]:
+        """The status of every replica that answers within ``timeout`` (this one too)."""
+        session = self.session
+        if session is None:
+            return []
+        out = []
+        z = self._z
+        replies = session.get(P.replica_status_key(self.ns, "*"), attachment=P.auth_attachment(self.token),
+                              timeout=timeout, target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE)
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    out.append(json.loads(reply.ok.payload.to_bytes()))
+                except ValueError:
+                    log.warning("a replica's status is not JSON: %s", reply.ok.key_expr)
+        return out
 
     # -- streaming ------------------------------------------------------------------------------
     def _publishers_for(self, robot_id: str):

@@ -115,6 +115,14 @@ def test_a_live_episode_shows_up_with_attention_and_latency_in_chromium(server, 
             let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i] > d[i + 1] + 60 && d[i] > d[i + 2] + 60) n++;
             return n;""")
         assert red > 50, red
+        # the fleet card: this server, as the one replica of its namespace, with its traffic
+        fleet = driver.execute_script("""
+            const f = window.focuspoolFleet || {};
+            return {replicas: (f.replicas || []).map(r => [r.server_id, r.requests_ok > 0]),
+                    text: document.getElementById('fleet').textContent};""")
+        sid = server.settings.server_id
+        assert fleet["replicas"] == [[sid, True]], fleet
+        assert f"{sid} (this page)" in fleet["text"] and "1 replica(s)" in fleet["text"], fleet
         shot = Path(os.environ.get("FOCUSPOOL_UI_SCREENSHOT") or tmp_path / "operator_page.png")
         driver.save_screenshot(str(shot))
         assert shot.stat().st_size > 10_000

@@ -195,3 +195,40 @@ def test_a_replica_refuses_requests_without_their_frames(tb, router):
                 p.act(obs[1])  # no history: a client that predates it
             assert e.value.field == "history" and "replicas" in e.value.message
             assert p.act(Observation(**{**obs[1].__dict__, "history": (obs[0],)})).actions.shape == (16, 10)
+
+
+def test_a_joining_replica_takes_its_robots_and_the_fleet_view_lists_every_replica(tb, router):
+    import httpx
+
+    obs = frames(tb, 2, seed=7)
+    request = Observation(**{**obs[1].__dict__, "history": (obs[0],)})
+    robots = [f"join-{i}" for i in range(8)]
+    with replica(tb, router, "old") as old:
+        policies = [ZenohQueryPolicy([router], session_id=r, namespace="test", token=TOKEN) for r in robots]
+        try:
+            for p in policies:
+                wait_for(p, {"old"})
+                p.act(request)
+            assert {p.client.last_replica for p in policies} == {"old"}
+            with replica(tb, router, "new") as new:
+                for p in policies:  # the same robots, never restarted
+                    wait_for(p, {"old", "new"})
+                    p.act(request)
+                    assert p.client.last_replica == rank(p.session_id, ["old", "new"])[0]
+                assert {p.client.last_replica for p in policies} == {"old", "new"}
+                deadline = time.monotonic() + 10  # the view is as current as Zenoh's routes: a newcomer may lag
+                while True:
+                    view = httpx.get(f"{old.url}/v1/fleet", headers={"Authorization": f"Bearer {TOKEN}"}).json()
+                    if len(view["replicas"]) == 2 or time.monotonic() > deadline:
+                        break
+                    time.sleep(0.2)
+                assert view["this"] == "old" and [r["server_id"] for r in view["replicas"]] == ["new", "old"]
+                by_id = {r["server_id"]: r for r in view["replicas"]}
+                assert by_id["new"]["http"]["port"] == new.http_port and by_id["new"]["ready"]
+                moved = sum(p.client.last_replica == "new" for p in policies)
+                assert by_id["new"]["requests_ok"] == moved and by_id["old"]["requests_ok"] == 2 * len(robots) - moved
+                assert by_id["old"]["model"]["version"] == by_id["new"]["model"]["version"]
+                assert httpx.get(f"{old.url}/v1/fleet").status_code == 401
+        finally:
+            for p in policies:
+                p.close()

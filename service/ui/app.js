@@ -64,6 +64,37 @@ async function connect() {
   setTimeout(connect, 1000);
 }
 
+// Every live replica of the namespace (GET /v1/fleet), each with a link to its own page
+// where its HTTP address is one a browser can reach (a replica bound to 0.0.0.0 behind a
+// proxy is listed without one).
+async function pollFleet() {
+  const headers = state.token ? { Authorization: "Bearer " + state.token } : {};
+  try {
+    const resp = await fetch("/v1/fleet", { headers, cache: "no-store" });
+    if (resp.ok) renderFleet(await resp.json());
+  } catch (err) { /* the event stream reports an unreachable server */ }
+  setTimeout(pollFleet, 2000);
+}
+
+function renderFleet(view) {
+  window.focuspoolFleet = view; // for the browser test
+  const rows = (view.replicas || []).map((r) => {
+    const http = r.http || {};
+    const reachable = http.port && http.host && !["0.0.0.0", "::"].includes(http.host);
+    const page = reachable ? `http://${http.host}:${http.port}/ui${location.hash}` : null;
+    const name = page ? `<a href="${esc(page)}">${esc(r.server_id)}</a>` : esc(r.server_id);
+    const me = r.server_id === view.this ? " (this page)" : "";
+    return `<tr><td>${name}${esc(me)}</td><td>${esc(r.ready ? "ready" : "not ready")}</td>` +
+      `<td>${esc((r.model || {}).version || "-")}</td><td>${esc(r.requests_ok)}</td><td>${esc(r.queue_depth)}</td>` +
+      `<td>${esc(r.encoder_frames)} / ${esc(r.cached_frames)}</td></tr>`;
+  });
+  const total = (view.replicas || []).reduce((a, r) => a + (r.requests_ok || 0), 0);
+  document.getElementById("fleet").innerHTML =
+    `<table class="fleet"><tr><th>replica</th><th>state</th><th>model</th><th>requests ok</th><th>queue</th>` +
+    `<th>frames encoded / cached</th></tr>${rows.join("")}</table>` +
+    `<p class="dim">${rows.length} replica(s), ${esc(total)} requests answered in all</p>`;
+}
+
 function esc(s) {
   return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
 }
@@ -257,3 +288,4 @@ document.getElementById("tokenform").addEventListener("submit", (ev) => {
 
 state.token = tokenFromFragment();
 connect();
+pollFleet();
