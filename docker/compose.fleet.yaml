@@ -32,7 +32,11 @@ services:
         WHEELHOUSE: ${FOCUSPOOL_WHEELHOUSE:-docker/wheelhouse}
     image: focuspool/policy-server:0.1.0
     restart: unless-stopped
-    command: ["focuspool-router", "--listen", "tcp/0.0.0.0:7447"]
+    # the image's entry point is the server; the router is the other command it ships
+    entrypoint: ["focuspool-router"]
+    command: ["--listen", "tcp/0.0.0.0:7447"]
+    healthcheck:
+      disable: true   # the image's check asks the server's HTTP port, which a router has not
     ports:
       - "${FOCUSPOOL_ZENOH_HOST_PORT:-7447}:7447/tcp"
 

@@ -19,7 +19,7 @@ services:
         target: /etc/nginx/tls
         read_only: true
   router:
-    command: ["focuspool-router", "--listen", "tls/0.0.0.0:7447",
+    command: ["--listen", "tls/0.0.0.0:7447",
               "--tls-certificate", "/tls/server.pem", "--tls-private-key", "/tls/server.key"]
     volumes:
       - type: bind

@@ -395,7 +395,8 @@ def test_service_imports_no_torch():
 def test_the_fleet_compose_file_runs_a_router_replicas_and_the_tested_proxy():
     doc = yaml.safe_load((DOCKER / "compose.fleet.yaml").read_text())
     router, replica, proxy = (doc["services"][k] for k in ("router", "policy-server", "proxy"))
-    assert router["command"][0] == "focuspool-router" and "tcp/0.0.0.0:7447" in router["command"]
+    assert router["entrypoint"] == ["focuspool-router"] and "tcp/0.0.0.0:7447" in router["command"]
+    assert router["healthcheck"]["disable"] is True  # the image's check is the server's HTTP probe
     env = replica["environment"]
     assert env["FOCUSPOOL_ZENOH_CONNECT"] == "tcp/router:7447" and env["FOCUSPOOL_REQUIRE_HISTORY"] == "true"
     assert "ports" not in replica  # scaled: robots reach it through the router and the proxy only
