@@ -116,7 +116,7 @@ def test_a_replica_killed_under_load_stops_no_robot(tb, router):
     """Robots run their control loops (10 Hz, wall clock, 3 actions of slack) against two
     replicas; one replica is killed with SIGKILL mid-run. Every robot keeps running (none
     held its last target for max_hold_s) and keeps getting chunks, all from the survivor.
-    The length of the pause is measured by benchmarks/fleet.py, not asserted here."""
+    The length of the pause is measured by benchmarks/scaleout.py, not asserted here."""
     http_port = free_port()
     proc = serve_subprocess(http_port, free_port(), tb.path, TOKEN, "--zenoh-connect", router,
                             "--server-id", "victim", "--max-age-s", "30")
