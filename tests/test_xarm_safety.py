@@ -477,3 +477,116 @@ def test_limits_are_immutable_once_checked():
 
     with pytest.raises(dataclasses.FrozenInstanceError):
         SafetyLimits().max_speed = 2.0
+
+
+# ------------------------------------------------- edges the mutation run found unpinned
+@pytest.mark.parametrize("kw,words", [
+    ({"workspace_min": (0.1, 0.2)}, "three finite numbers"),  # two numbers, both finite
+    ({"workspace_min": (0.2, -0.3, -0.1), "workspace_max": (0.2, 0.3, 0.4)}, "below"),  # lo == hi
+    ({"gripper_min": 0.5, "gripper_max": 0.5}, "min < max"),
+    ({"gripper_max": 1.5}, "<= 1"),
+])
+def test_limit_edges_are_refused(kw, words):
+    with pytest.raises(ValueError, match=words):
+        SafetyLimits(**kw)
+
+
+def test_limit_edges_that_are_allowed():
+    assert SafetyLimits(max_tilt_rad=np.pi).max_tilt_rad == np.pi  # pi: no orientation limit
+    assert SafetyLimits(tool_axis=(1e-6, 0.0, 0.0)).tool_axis == (1e-6, 0.0, 0.0)  # short, but a direction
+
+
+@pytest.mark.parametrize("bad,words", [(np.zeros(9), "10-d"), (np.r_[np.zeros(9), np.nan], "non-finite")])
+def test_a_misshapen_or_non_finite_action_is_named_as_such(bad, words):
+    with pytest.raises(SafetyError, match=words):
+        Target.from_action10(bad)
+
+
+def test_a_step_of_exactly_max_step_passes_unclipped_and_every_tick_is_counted():
+    lim = SafetyLimits(workspace_min=(0.0, -0.5, -0.5), workspace_max=(1.0, 0.5, 0.5), max_step_m=0.0625)
+    s = SafetyLayer(lim)
+    s.reset(Target(np.array([0.5, 0.0, 0.0]), START.rot, -1.0))
+    safe, why = s.filter(action([0.5625, 0.0, 0.0]))  # exactly 2^-4: representable, no rounding
+    assert why == [] and safe.pos[0] == 0.5625
+    s.filter(action([0.6, 0.0, 0.0]))
+    assert s.stats.ticks == 2 and SafetyLayer(lim).stats.summary() == {"ticks": 0, "clipped": {}}
+
+
+def test_a_target_pointing_straight_away_from_the_cone_is_turned_back_onto_it():
+    import dataclasses
+
+    s = SafetyLayer(dataclasses.replace(LIMITS, max_rot_step_rad=4.0))  # the whole turn in one step
+    s.reset(START)
+    up = rotation.rpy_to_matrix([0.0, 0.0, 0.3])  # tool axis +z: exactly opposite the cone (down)
+    safe, why = s.filter(action(START.pos, up))
+    assert why == ["orientation"]
+    assert s.tilt(safe.rot) == pytest.approx(LIMITS.max_tilt_rad, abs=1e-6)
+    assert np.allclose(safe.rot.T @ safe.rot, np.eye(3), atol=1e-9) and np.linalg.det(safe.rot) == pytest.approx(1.0)
+
+
+def test_the_arm_may_start_on_the_boxs_faces_and_on_the_cones_edge():
+    s = SafetyLayer(LIMITS)
+    s.reset(Target(np.array(LIMITS.workspace_min), START.rot, -1.0))  # on the faces: inside
+    s.reset(Target(np.array(LIMITS.workspace_max), START.rot, -1.0))
+    edge = rotation.axis_angle_to_matrix([LIMITS.max_tilt_rad, 0.0, 0.0]) @ START.rot
+    assert s.tilt(edge) == pytest.approx(LIMITS.max_tilt_rad)
+    s.reset(Target(START.pos, edge, -1.0))  # on the cone's edge: inside
+    r = RateLimiter(LIMITS, 0.01)
+    r.reset(np.array(LIMITS.workspace_min), START.rot)
+    r.reset(np.array(LIMITS.workspace_max), START.rot)
+
+
+@pytest.mark.parametrize("scale,cap", [(0.25, 0.25), (5.0, 1.0), (0.0, 1e-3)])
+def test_the_speed_scale_is_clamped_to_its_range(scale, cap):
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    r.speed_scale = scale
+    path = [r.step(START.pos + [0.25, 0.0, 0.0], START.rot)[0] for _ in range(300)]
+    speed = np.linalg.norm(np.diff(np.vstack([START.pos, *path]), axis=0), axis=1) / dt
+    assert speed.max() <= LIMITS.max_speed * cap * (1 + 1e-6)
+    assert speed.max() == pytest.approx(LIMITS.max_speed * cap, rel=1e-3)  # and reaches it
+    assert RateLimiter(LIMITS, dt).speed_scale == 1.0  # a fresh stream runs at the full limit
+
+
+def test_a_target_at_the_current_position_brakes_within_the_limits():
+    """Moving at full speed, the target jumps to where the command is now: Ruckig has
+    no direction to the target, and the arm must still brake within max_accel."""
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    for _ in range(60):
+        r.step(START.pos + [0.0, 0.25, 0.0], START.rot)
+    assert np.linalg.norm(r.vel) == pytest.approx(LIMITS.max_speed, rel=1e-3)
+    here, speeds = r.pos.copy(), [float(np.linalg.norm(r.vel))]
+    for _ in range(100):
+        r.step(here, START.rot)
+        speeds.append(float(np.linalg.norm(r.vel)))
+    assert np.abs(np.diff(speeds)).max() <= LIMITS.max_accel * dt * (1 + 1e-6)
+    assert speeds[-1] < 1e-6  # stopped
+    assert r.limited["speed"] > 0  # the cruise above ran at the limit and was counted
+
+
+def test_the_rotation_counters_say_which_limit_acted():
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    r.step(START.pos, rotation.rpy_to_matrix([np.pi, 0.0, 0.001]))  # a tiny turn: within both limits
+    assert r.limited["angular_speed"] == 0 and r.limited["angular_accel"] == 0
+    for _ in range(100):
+        r.step(START.pos, rotation.rpy_to_matrix([np.pi, 0.0, 2.0]))
+    assert 0 < r.limited["angular_accel"] < 100 and 0 < r.limited["angular_speed"] < 100
+
+
+def test_the_monitor_keeps_the_extremes_it_saw_rounded_to_a_tenth_of_a_millimetre():
+    from clients.xarm.safety import MotionMonitor
+
+    m = MotionMonitor(LIMITS, joint_limits=(np.full(7, -2.0), np.full(7, 2.0)))
+    m.check(np.array([0.4, 0.0, 0.1]), np.array([0.4, 0.0, 0.10004]), np.zeros(7), 0.0)
+    m.check(np.array([0.4, 0.0, 0.1]), np.array([0.4, 0.0, 0.1]), np.full(7, 1.50004), 0.1)
+    assert m.summary() == {"max_tracking_error_m": 0.0, "min_joint_margin_rad": 0.5}
+    m.check(np.array([0.4, 0.0, 0.1]), np.array([0.4, 0.0, 0.1 + LIMITS.max_tracking_error_m]), np.zeros(7), 0.2)
+    m.check(np.array([0.4, 0.0, 0.1]), np.array([0.4, 0.0, 0.1]), np.zeros(7), 5.0)  # at the limit: not over
+    edge = np.zeros(7)
+    edge[3] = 2.0 - LIMITS.joint_margin_rad  # exactly the margin: allowed
+    m.check(np.array([0.4, 0.0, 0.1]), None, edge, 5.1)
