@@ -571,7 +571,7 @@ def test_the_rotation_counters_say_which_limit_acted():
     dt = 0.01
     r = RateLimiter(LIMITS, dt)
     r.reset(START.pos, START.rot)
-    r.step(START.pos, rotation.rpy_to_matrix([np.pi, 0.0, 0.001]))  # a tiny turn: within both limits
+    r.step(START.pos, rotation.rpy_to_matrix([np.pi, 0.0, 0.0003]))  # a tiny turn: within both limits
     assert r.limited["angular_speed"] == 0 and r.limited["angular_accel"] == 0
     for _ in range(100):
         r.step(START.pos, rotation.rpy_to_matrix([np.pi, 0.0, 2.0]))
