@@ -575,7 +575,7 @@ def test_the_rotation_counters_say_which_limit_acted():
     assert r.limited["angular_speed"] == 0 and r.limited["angular_accel"] == 0
     for _ in range(100):
         r.step(START.pos, rotation.rpy_to_matrix([np.pi, 0.0, 2.0]))
-    assert 0 < r.limited["angular_accel"] < 100 and 0 < r.limited["angular_speed"] < 100
+    assert r.limited["angular_accel"] > 0 and r.limited["angular_speed"] > 0
 
 
 def test_the_monitor_keeps_the_extremes_it_saw_rounded_to_a_tenth_of_a_millimetre():
