@@ -84,7 +84,7 @@ def test_the_executor_sends_earlier_frames_and_the_server_keeps_none(tb, replica
 
 def test_too_many_earlier_frames_get_a_field_error_and_the_server_keeps_serving(tb, replicas):
     a, _ = replicas
-    obs = observations(tb, 3, seed=4)
+    obs = observations(tb, 3, seed=5)
     with HttpPolicy(a.url, session_id="arm-9") as policy:
         with pytest.raises(InvalidField) as e:
             policy.act(Observation(**{**obs[2].__dict__, "history": (obs[0], obs[1])}))
