@@ -116,11 +116,16 @@ def test_a_live_episode_shows_up_with_attention_and_latency_in_chromium(server, 
             return n;""")
         assert red > 50, red
         # the fleet card: this server, as the one replica of its namespace, with its traffic
-        fleet = driver.execute_script("""
-            const f = window.focuspoolFleet || {};
-            return {replicas: (f.replicas || []).map(r => [r.server_id, r.requests_ok > 0]),
-                    text: document.getElementById('fleet').textContent};""")
         sid = server.settings.server_id
+        deadline = time.time() + 20  # the card polls every 2 s: wait for a poll after the robot's requests
+        while True:
+            fleet = driver.execute_script("""
+                const f = window.focuspoolFleet || {};
+                return {replicas: (f.replicas || []).map(r => [r.server_id, r.requests_ok > 0]),
+                        text: document.getElementById('fleet').textContent};""")
+            if fleet["replicas"] == [[sid, True]] or time.time() > deadline:
+                break
+            time.sleep(0.5)
         assert fleet["replicas"] == [[sid, True]], fleet
         assert f"{sid} (this page)" in fleet["text"] and "1 replica(s)" in fleet["text"], fleet
         shot = Path(os.environ.get("FOCUSPOOL_UI_SCREENSHOT") or tmp_path / "operator_page.png")
