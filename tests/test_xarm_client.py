@@ -500,3 +500,25 @@ def test_expert_demonstrations_recorded_through_the_arm_path_are_in_the_base_fra
         p = E @ np.r_[e.eef_pos[0], 1.0]
         u, v = (K @ p[:3])[:2] / p[2]
         assert p[2] > 0 and 0 <= u < 84 and 42 <= v < 84
+
+
+def test_a_run_with_videos_writes_each_episode_with_the_policys_attention(server, tmp_path):
+    """`focuspool-xarm run --videos DIR` on the twin: one GIF per episode, of the camera
+    frames the policy saw, with the attention the server returned drawn over them."""
+    import imageio.v2 as imageio
+
+    out = tmp_path / "videos"
+    summary = tmp_path / "run.json"
+    rc = cli.main(["run", "--backend", "sim", "--server", server.zenoh_endpoint, "--namespace", "test",
+                   "--token", TOKEN, "--episodes", "2", "--duration", "1.5", "--seed", "7", "--noise-stream", "3",
+                   "--videos", str(out), "--quiet", "--out", str(summary)])
+    assert rc == 0
+    gifs = sorted(out.glob("episode_*.gif"))
+    assert [g.name for g in gifs] == ["episode_0.gif", "episode_1.gif"]
+    frames = imageio.mimread(gifs[0])
+    assert len(frames) >= 5  # one per control tick of the 1.5 s episode (10 Hz)
+    first = np.asarray(frames[0])[..., :3].astype(int)
+    # both cameras side by side, the attention (red) drawn over the crop
+    assert first.shape[1] > first.shape[0] and ((first[..., 0] > first[..., 1] + 60) & (first[..., 0] > first[..., 2]
+                                                                                       + 60)).sum() > 50
+    assert json.loads(summary.read_text())["totals"]["episodes"] == 2
