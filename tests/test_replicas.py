@@ -112,6 +112,7 @@ def test_stream_frames_are_handled_by_the_robots_replica_only(tb, router):
                 p.close()
 
 
+@pytest.mark.slow  # robots on the wall clock for seven seconds
 def test_a_replica_killed_under_load_stops_no_robot(tb, router):
     """Robots run their control loops (10 Hz, wall clock, 3 actions of slack) against two
     replicas; one replica is killed with SIGKILL mid-run. Every robot keeps running (none
