@@ -158,10 +158,6 @@ class Observation:
     history_keys: list[bytes] = field(default_factory=list)
     key: bytes = b""
 
-    def frames(self, n_obs_steps: int) -> list[tuple[dict[str, np.ndarray], np.ndarray]]:
-        """A stateless request's To frames, oldest first (``layout.pad_frames``)."""
-        return layout.pad_frames([*(self.history or ()), (self.images, self.state)], n_obs_steps)
-
 
 @dataclass
 class ActResult:

@@ -212,29 +212,24 @@ class ZenohTransport:
         except Exception:
             pass
 
-    def _on_model_query(self, query) -> None:
+    def _reply_json(self, query, what: str, info: Callable[[], dict]) -> None:
+        """A token-checked query answered with ``info()`` as JSON (the model, a status)."""
         try:
             self._authorize(query.attachment)
-            query.reply(P.model_key(self.ns), json.dumps(self.model_info()).encode(), encoding=P.JSON)
+            query.reply(str(query.key_expr), json.dumps(info()).encode(), encoding=P.JSON)
         except ServiceError as exc:
             query.reply_err(self._err_bytes(exc), encoding=P.JSON)
         except Exception as exc:
-            log.exception("zenoh model query failed")
+            log.exception("zenoh %s query failed", what)
             query.reply_err(self._err_bytes(ServiceError(f"internal error: {type(exc).__name__}")), encoding=P.JSON)
         finally:
             self._drop(query)
 
+    def _on_model_query(self, query) -> None:
+        self._reply_json(query, "model", self.model_info)
+
     def _on_status_query(self, query) -> None:
-        try:
-            self._authorize(query.attachment)
-            query.reply(str(query.key_expr), json.dumps(self.status()).encode(), encoding=P.JSON)
-        except ServiceError as exc:
-            query.reply_err(self._err_bytes(exc), encoding=P.JSON)
-        except Exception as exc:
-            log.exception("zenoh status query failed")
-            query.reply_err(self._err_bytes(ServiceError(f"internal error: {type(exc).__name__}")), encoding=P.JSON)
-        finally:
-            self._drop(query)
+        self._reply_json(query, "status", self.status)
 
     def gather_status(self, timeout: float) -> list[dict]:
         """The status of every replica that answers within ``timeout`` (this one too)."""
