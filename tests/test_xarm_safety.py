@@ -590,3 +590,39 @@ def test_the_monitor_keeps_the_extremes_it_saw_rounded_to_a_tenth_of_a_millimetr
     edge = np.zeros(7)
     edge[3] = 2.0 - LIMITS.joint_margin_rad  # exactly the margin: allowed
     m.check(np.array([0.4, 0.0, 0.1]), None, edge, 5.1)
+
+
+def test_a_velocity_a_rounding_error_above_its_axis_limit_still_plans():
+    """Recorded from a twin run that stopped: cruising at max_speed, the direction turned
+    slightly, and the z velocity sat 3e-15 m/s above this tick's per-axis limit. Ruckig
+    then refused to plan ("error in step 2") and the exception stopped the arm."""
+    limits = SafetyLimits()  # the defaults the twin ran with
+    r = RateLimiter(limits, 0.05)
+    down = np.diag([-1.0, 1.0, -1.0])
+    r.reset(np.array([0.5208007253106849, -0.01564809174254838, 0.08732886369413241]), down)
+    r.vel = np.array([0.0753130599454277, -0.02440157226912095, -0.2371339416288842])
+    target = np.array([0.5354188101389492, -0.02038437856493461, 0.0413017327170703])
+    pos, _ = r.step(target, down)
+    assert r.limited["trajectory_error"] == 0  # Ruckig planned it
+    assert np.linalg.norm(r.vel) <= limits.max_speed * (1 + 1e-6)
+    assert np.linalg.norm(pos - [0.5208007253106849, -0.01564809174254838, 0.08732886369413241]) > 0.005
+
+
+def test_a_planning_step_that_raises_brakes_instead_of_stopping_the_stream():
+    """Ruckig's binding raises RuntimeError when a planning step fails; the limiter then
+    brakes within max_accel, counted, rather than letting the servo thread die."""
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    for _ in range(60):
+        r.step(START.pos + [0.0, 0.25, 0.0], START.rot)
+    before = float(np.linalg.norm(r.vel))
+
+    class FailingPlanner:
+        def update(self, inp, out):
+            raise RuntimeError("[ruckig] error in step 2 in dof: 1")
+
+    r._otg = FailingPlanner()
+    r.step(START.pos + [0.0, 0.25, 0.0], START.rot)
+    assert r.limited["trajectory_error"] == 1
+    assert before - float(np.linalg.norm(r.vel)) == pytest.approx(LIMITS.max_accel * dt, rel=1e-6)

@@ -305,12 +305,18 @@ class RateLimiter:
         inp.current_acceleration = self.acc.tolist()
         inp.target_position, inp.target_velocity, inp.target_acceleration = target.tolist(), [0.0] * 3, [0.0] * 3
         max_speed = lim.max_speed * min(1.0, max(1e-3, self.speed_scale))
-        inp.max_velocity = (max_speed * share).tolist()
+        # A velocity left at its axis limit by the last tick can sit a rounding error above
+        # this tick's limit when the direction turns slightly, and Ruckig then fails to plan
+        # ("error in step 2"). A relative slack of 1e-9 keeps it planning; the Cartesian speed
+        # cap below still holds the command to max_speed.
+        inp.max_velocity = (max_speed * share * (1.0 + 1e-9)).tolist()
         inp.max_acceleration = (lim.max_accel * share).tolist()
         inp.max_jerk = (lim.max_jerk * share).tolist()
         try:
             result = self._otg.update(inp, self._out)
-        except ValueError:  # the binding raises for result codes its enum lacks (e.g. -101, too long)
+        except (ValueError, RuntimeError):
+            # the binding raises ValueError for result codes its enum lacks (e.g. -101, too long)
+            # and RuntimeError when a planning step fails: brake, as for an error result
             result = self._error_result
         if result in self._ok_results:
             vel, acc = np.array(self._out.new_velocity), np.array(self._out.new_acceleration)
