@@ -276,3 +276,32 @@ def test_several_rendering_envs_in_one_process(lift_env):
         del lingering
         for cam in CAMERAS:
             np.testing.assert_array_equal(lift_env._render(cam), before[cam])
+
+
+def test_xarm7_wrist_camera_looks_between_the_fingers():
+    """The twin's XArm7 wrist camera (XARM7_WRIST_CAMERA) is aimed at the tool axis 30 cm
+    out, and the gripper covers little of its view (11%); robosuite's own mount looks
+    straight along the axis from behind the gripper's body, which covers 29% of the
+    view and hides the table under the fingers. The Panda keeps robosuite's mount."""
+    env = make_env("lift", "XArm7", render=True)
+    try:
+        env.reset(0)
+        sim = env.raw.sim
+        hand = sim.model.body_name2id("robot0_right_hand")
+        aim = sim.data.xpos[hand] + sim.data.xmat[hand].reshape(3, 3) @ np.array([0.0, 0.0, 0.30])
+        K, E = env.camera_geometry()["robot0_eye_in_hand"]
+        p = K @ (E @ np.append(aim, 1.0))[:3]
+        centre = (env.image_size - 1) / 2
+        assert p[2] > 0 and np.hypot(p[0] / p[2] - centre, p[1] / p[2] - centre) < 0.5
+        gripper_bodies = {i for i in range(sim.model.nbody) if sim.model.body(i).name.startswith("gripper0_")}
+        seg = env.render_segmentation("robot0_eye_in_hand")
+        on_gripper = np.isin(seg, [g for g in range(sim.model.ngeom) if sim.model.geom_bodyid[g] in gripper_bodies])
+        assert on_gripper.mean() < 0.15
+    finally:
+        env.close()
+    panda = make_env("lift", "Panda", render=False)
+    try:
+        cam = panda.raw.sim.model.camera_name2id("robot0_eye_in_hand")
+        np.testing.assert_allclose(panda.raw.sim.model.cam_pos[cam], [0.05, 0.0, 0.0])
+    finally:
+        panda.close()

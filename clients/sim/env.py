@@ -175,6 +175,35 @@ class _XArm7GripperWithPads(XArm7Gripper):
         }
 
 
+#: Where the twin's XArm7 wrist camera sits, in the hand frame (``right_hand``: z along the
+#: tool axis, the fingers closing along y). robosuite mounts it 5 cm off the axis looking
+#: straight along it, where the xArm Gripper's body hides everything but the fingertips
+#: (the cube shows as a sliver only once the fingers are around it). The twin puts it on
+#: a bracket 10 cm beside the tool axis, across the closing direction, 5 cm down from the
+#: flange, looking at the axis 30 cm out: the object sits between the fingers from the
+#: hover on, as in the Panda's hand view. docs/xarm.md ("Cameras") gives the real mount.
+XARM7_WRIST_CAMERA = {"pos": (0.10, 0.0, 0.05), "look_at": (0.0, 0.0, 0.30), "up": (1.0, 0.0, 0.0)}
+
+
+def look_at_quat(pos, look_at, up) -> np.ndarray:
+    """MuJoCo camera orientation (w, x, y, z) in its parent's frame that looks from
+    ``pos`` at ``look_at`` (a MuJoCo camera looks along its -z, image up along +y),
+    with ``up`` as near the image's up as the view direction allows."""
+    forward = np.asarray(look_at, dtype=np.float64) - np.asarray(pos, dtype=np.float64)
+    z = -forward / np.linalg.norm(forward)
+    x = np.cross(np.asarray(up, dtype=np.float64), z)
+    x /= np.linalg.norm(x)
+    xyzw = rotation.matrix_to_quat(np.stack([x, np.cross(z, x), z], axis=1))
+    return np.concatenate([xyzw[3:], xyzw[:3]])
+
+
+def _mount_xarm7_wrist_camera(env) -> None:
+    model = env.sim.model
+    cam = model.camera_name2id("robot0_eye_in_hand")
+    model.cam_pos[cam] = XARM7_WRIST_CAMERA["pos"]
+    model.cam_quat[cam] = look_at_quat(**XARM7_WRIST_CAMERA)
+
+
 def _fix_xarm7_grasp_geoms(env) -> None:
     for gripper in env.robots[0].gripper.values():
         if type(gripper) is XArm7Gripper:
@@ -239,6 +268,7 @@ def describe_env(
             "action": "absolute world-frame pos(3) | rot6d(6) | gripper(1)",
             "obs_eef_quat": "grip site (robosuite eef_quat_site), xyzw",
             "model_seed": MODEL_SEED,
+            **({"wrist_camera": {k: list(v) for k, v in XARM7_WRIST_CAMERA.items()}} if robot == "XArm7" else {}),
         },
     }
 
@@ -272,6 +302,8 @@ class SimEnv:
         )
         self.raw = robosuite.make(**copy.deepcopy(self.robosuite_kwargs))
         _fix_xarm7_grasp_geoms(self.raw)
+        if self.robot == "XArm7":
+            _mount_xarm7_wrist_camera(self.raw)
         # robosuite hides its debug sites (grip-site sphere, ...) only on reset();
         # hide them now so a state set before any reset renders like the demos do
         self.raw.visualize(vis_settings={vis: False for vis in self.raw._visualizations})
