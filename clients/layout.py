@@ -45,6 +45,12 @@ def manifest_layout(layout: tuple[tuple[str, int], ...]) -> list[dict]:
     return [{"key": k, "dim": d} for k, d in layout]
 
 
+def crop_origin(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[int, int]:
+    """Top-left corner (row, col) of the centre crop ``crop_hw`` out of an ``image_hw``
+    frame, as the server and training cut it: ``((H - h) // 2, (W - w) // 2)``."""
+    return (int(image_hw[0]) - int(crop_hw[0])) // 2, (int(image_hw[1]) - int(crop_hw[1])) // 2
+
+
 def action_start(n_obs_steps: int) -> int:
     """The first row of a predicted chunk to execute: the row of the newest observed frame
     (a chunk spans the To observed frames' times and beyond; rows before are the past)."""

@@ -31,6 +31,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 import numpy as np
 
 from . import layout
+from .chunks import Prefix  # noqa: F401  (part of the policy interface: act(..., prefix=Prefix(...)))
 
 
 @dataclass
@@ -86,20 +87,6 @@ class Chunk:
     @property
     def executable(self) -> np.ndarray:
         return self.actions[self.start:self.start + self.n_steps]
-
-
-@dataclass
-class Prefix:
-    """Prefix-conditioned sampling (Real-Time Chunking): the actions the robot has
-    already committed to, for the observation's tick and the ticks after it
-    (``actions`` (rows, action_dim), the chunk layout), and how many of them will
-    execute before the new chunk can take over (``steps``, the expected delay in
-    ticks). ``schedule``: ``hard`` imposes only those rows, ``soft`` the later ones
-    too, with weights decaying to 0 (``clients.protocol.prefix_weights``)."""
-
-    actions: np.ndarray
-    steps: int
-    schedule: str = "soft"
 
 
 @dataclass(frozen=True)

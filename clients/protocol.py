@@ -33,6 +33,7 @@ import msgpack
 import numpy as np
 
 from . import PROTOCOL_VERSION
+from .chunks import PREFIX_SCHEDULES, Prefix
 from .errors import BadRequest, InvalidField, ServiceError, UnsupportedVersion, error_from_dict
 
 MSGPACK = "application/msgpack"
@@ -47,44 +48,6 @@ INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 MAX_TIMESTAMP = 10**12
 #: integer state values beyond this are refused before float conversion
 MAX_STATE_INT = 10**15
-
-
-def crop_origin(image_hw: tuple[int, int], crop_hw: tuple[int, int]) -> tuple[int, int]:
-    """Top-left corner (row, col) of the centre crop ``crop_hw`` out of an ``image_hw``
-    frame, as the server and training cut it: ``((H - h) // 2, (W - w) // 2)``."""
-    return (int(image_hw[0]) - int(crop_hw[0])) // 2, (int(image_hw[1]) - int(crop_hw[1])) // 2
-
-
-def prefix_weights(rows: int, steps: int, schedule: str) -> np.ndarray:
-    """Per-row guidance weights of a ``rows``-long prefix whose first ``steps`` rows
-    execute before the new chunk takes over: 1 for those (they will happen whatever
-    the new chunk says); after them, ``hard`` imposes nothing (0) and ``soft`` decays
-    as Real-Time Chunking's mask does (Black et al. 2025, eq. 5),
-    ``c (e^c - 1) / (e - 1)`` with ``c = (rows - i) / (rows - steps + 1)``, reaching 0
-    at the prefix's end."""
-    if schedule not in PREFIX_SCHEDULES:
-        raise ValueError(f"prefix schedule must be one of {PREFIX_SCHEDULES}, got {schedule!r}")
-    if not 0 <= steps <= rows:
-        raise ValueError(f"prefix steps {steps} not in [0, {rows}]")
-    w = np.zeros(rows, np.float32)
-    w[:steps] = 1.0
-    if schedule == "soft":
-        i = np.arange(steps, rows)
-        c = (rows - i) / (rows - steps + 1)
-        w[steps:] = c * np.expm1(c) / math.expm1(1.0)
-    return w
-
-
-def place_prefix(actions: np.ndarray, steps: int, schedule: str, horizon: int,
-                 start: int) -> tuple[np.ndarray, np.ndarray]:
-    """A prefix at its chunk rows (row ``start`` is the observation's tick): the
-    (horizon, action_dim) target and the (horizon,) weights the sampler takes."""
-    actions = np.asarray(actions, np.float32)
-    target = np.zeros((horizon, actions.shape[1]), np.float32)
-    weight = np.zeros(horizon, np.float32)
-    target[start:start + len(actions)] = actions
-    weight[start:start + len(actions)] = prefix_weights(len(actions), int(steps), schedule)
-    return target, weight
 
 
 def media_type(content_type: str | None) -> str | None:
@@ -354,21 +317,13 @@ class ActRequest:
     attention: bool = True
     sim7: bool = True
     #: prefix-conditioned sampling (docs/protocol.md, "Prefix"): the actions already
-    #: committed for this observation's tick and the ticks after it, (n, action_dim)
-    prefix: np.ndarray | None = None
-    #: how many of the prefix rows execute before the new chunk can take over
-    prefix_steps: int | None = None
-    #: how the remaining prefix rows guide the sampler: PREFIX_SCHEDULES
-    prefix_schedule: str | None = None
+    #: committed for this observation's tick and the ticks after it, how many of them
+    #: execute before the new chunk can take over, and how the rest guide the sampler
+    prefix: Prefix | None = None
     #: earlier frames of this robot, oldest first (docs/protocol.md,
     #: "History"): the request is answered from them and its own frame alone, and the
     #: session's stored history is neither read nor changed. None: the server's history
     history: list[HistoryFrame] | None = None
-
-
-#: ``hard``: only the first ``prefix_steps`` rows are imposed; ``soft``: the rows after
-#: them are imposed with weights decaying to 0 at the prefix's end (Real-Time Chunking)
-PREFIX_SCHEDULES = ("hard", "soft")
 
 
 def _encode_images(images: Mapping[str, Any], fmt: str) -> dict:
@@ -405,10 +360,9 @@ def encode_request(req: ActRequest, fmt: str = "msgpack") -> bytes:
     if req.noise is not None:
         body["noise"] = encode_tensor(np.asarray(req.noise, np.float32), fmt)
     if req.prefix is not None:
-        body["prefix"] = encode_tensor(np.asarray(req.prefix, np.float32), fmt)
-        body["prefix_steps"] = int(req.prefix_steps if req.prefix_steps is not None else len(req.prefix))
-        if req.prefix_schedule is not None:
-            body["prefix_schedule"] = str(req.prefix_schedule)
+        body["prefix"] = encode_tensor(np.asarray(req.prefix.actions, np.float32), fmt)
+        body["prefix_steps"] = int(req.prefix.steps)
+        body["prefix_schedule"] = str(req.prefix.schedule)
     if not req.attention:
         body["attention"] = False
     if not req.sim7:
@@ -554,11 +508,11 @@ def decode_request(body: bytes, fmt: str = "msgpack", *, require_session: bool =
             raise InvalidField("noise must be a tensor map {dtype, shape, data} of float32 [horizon, action_dim]",
                                "noise")
         noise = decode_tensor(noise, fmt, "noise")
-    prefix, steps, schedule = _decode_prefix(obj, fmt)
+    prefix = _decode_prefix(obj, fmt)
     return ActRequest(session_id=sid, images=decoded, state=st, timestamp=float(ts), frame_id=fid,
                       reset=bool(obj.get("reset", False)), noise=noise,
                       attention=bool(obj.get("attention", True)), sim7=bool(obj.get("sim7", True)),
-                      prefix=prefix, prefix_steps=steps, prefix_schedule=schedule,
+                      prefix=prefix,
                       history=_decode_history(obj.get("history"), fmt, **files))
 
 
@@ -617,14 +571,14 @@ def _decode_history(history: Any, fmt: str, **files: Any) -> list[HistoryFrame] 
     return frames
 
 
-def _decode_prefix(obj: Mapping, fmt: str) -> tuple[np.ndarray | None, int | None, str | None]:
+def _decode_prefix(obj: Mapping, fmt: str) -> Prefix | None:
     """The optional prefix fields, type-checked; their sizes against the model are the
     runtime's."""
     if obj.get("prefix") is None:  # absent or null, like noise
         for fld in ("prefix_steps", "prefix_schedule"):
             if obj.get(fld) is not None:
                 raise InvalidField(f"{fld} needs a prefix", fld)
-        return None, None, None
+        return None
     prefix = decode_tensor(obj["prefix"], fmt, "prefix")
     if prefix.ndim != 2 or not len(prefix):
         raise InvalidField("prefix must be a non-empty (rows, action_dim) tensor", "prefix")
@@ -636,7 +590,7 @@ def _decode_prefix(obj: Mapping, fmt: str) -> tuple[np.ndarray | None, int | Non
     schedule = "soft" if schedule is None else schedule
     if schedule not in PREFIX_SCHEDULES:
         raise InvalidField(f"prefix_schedule must be one of {list(PREFIX_SCHEDULES)}", "prefix_schedule")
-    return prefix, int(steps), str(schedule)
+    return Prefix(prefix, int(steps), str(schedule))
 
 
 def _number_list(value: Any, fld: str) -> np.ndarray:

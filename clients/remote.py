@@ -83,9 +83,7 @@ class _RemotePolicy:
             HistoryFrame(images=f.images, state=f.state, frame_id=f.frame_id) for f in obs.history]
         return ActRequest(session_id=session_id, images=obs.images, state=obs.state, timestamp=float(obs.timestamp),
                           frame_id=int(fid), reset=self._reset_next, noise=noise, attention=self.attention,
-                          prefix=None if prefix is None else prefix.actions,
-                          prefix_steps=None if prefix is None else int(prefix.steps),
-                          prefix_schedule=None if prefix is None else prefix.schedule, history=history)
+                          prefix=prefix, history=history)
 
     def act(self, observation: Observation, noise: np.ndarray | None = None, prefix: Prefix | None = None) -> Chunk:
         req = self._request(observation, noise, self.session_id, prefix)

@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -32,6 +33,8 @@ from clients.hashing import sha256_file
 
 FORMAT = "focuspool-bundle"
 SUPPORTED_FORMAT_VERSIONS = (1,)
+#: the version :func:`write_manifest` writes
+FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 _NAME_RE = r"^[A-Za-z0-9_]+$"
 _SHA_RE = r"^[0-9a-f]{64}$"
@@ -327,6 +330,39 @@ def verify_consistency(manifest: Manifest) -> None:
                         )
             elif extra:
                 raise BundleError(f"graphs.{role}.{kind} has unexpected entries {extra}")
+
+
+def bundle_files(bundle_dir: str | os.PathLike) -> list[str]:
+    """Every file of a bundle directory but the manifest, as ``files`` names them."""
+    root = Path(bundle_dir)
+    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.name != MANIFEST)
+
+
+def write_manifest(bundle_dir: str | os.PathLike, fields: dict[str, Any], *, created: str | None = None) -> Manifest:
+    """The one manifest writer (the exporter's and the synthetic test bundles'): adds
+    ``format``, ``format_version``, ``created`` (now, unless given) and ``files`` (the
+    sha256 of every file in ``bundle_dir``) to ``fields``, checks the result with the
+    loader's own models and consistency checks, so that a writer's bug fails here,
+    naming the field, rather than at a server, and writes ``manifest.json`` through a
+    temporary file (a reader never finds half of one)."""
+    bundle_dir = Path(bundle_dir)
+    data = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "name": fields.get("name"),
+        "trained": fields.get("trained"),
+        "created": created or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **{k: v for k, v in fields.items() if k not in ("format", "format_version", "created", "files")},
+        "files": {f: sha256_file(bundle_dir / f) for f in bundle_files(bundle_dir)},
+    }
+    data = json.loads(json.dumps(data))  # what a reader will see: tuples as lists, numpy scalars refused
+    manifest = parse_manifest(data)
+    verify_consistency(manifest)
+    # beside the directory, not in it: a leftover would be an unlisted file
+    tmp = bundle_dir.parent / f".{bundle_dir.name}.{MANIFEST}.partial-{os.getpid()}"
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(bundle_dir / MANIFEST)
+    return manifest
 
 
 def _dims(shape) -> list[int]:

@@ -345,7 +345,7 @@ class InferenceCore:
                 self.live_view.record(job.session_id, job.request.images, result,
                                       {**result.timing, "queue_ms": (job.dequeued - job.enqueued) * 1e3,
                                        "batch_size": result.batch_size},
-                                      0 if job.request.prefix is None else len(job.request.prefix))
+                                      0 if job.request.prefix is None else len(job.request.prefix.actions))
             elif error is not None:
                 self.live_view.record_error(job.session_id, error.code, str(error))
         try:

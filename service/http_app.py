@@ -1,6 +1,6 @@
 """The HTTP API of the policy server (FastAPI): routes, bearer-token checks, error
-bodies and the OpenAPI document. ``create_app(server)`` builds it for a
-:class:`service.server.PolicyServer`, whose inference core answers the requests.
+bodies and the OpenAPI document. ``create_app(parts)`` builds it over what it uses of a
+server (:class:`ServerParts`), whose inference core answers the requests.
 
 Routes (docs/protocol.md): POST /v1/act, GET /v1/model, POST /v1/sessions/{id}/reset,
 POST /v1/admin/reload, GET /healthz, /readyz, /metrics, and the OpenAPI docs at /docs
@@ -10,12 +10,10 @@ POST /v1/admin/reload, GET /healthz, /readyz, /metrics, and the OpenAPI docs at 
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
-import os
 import time
-from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from dataclasses import dataclass
+from typing import Annotated, Any, Callable, Literal
 
 from fastapi import FastAPI, Request
 from fastapi import Path as PathParam
@@ -29,7 +27,6 @@ from starlette.requests import ClientDisconnect
 from clients import protocol as P
 from clients.errors import (
     BadRequest,
-    Forbidden,
     InvalidField,
     MethodNotAllowed,
     NotFound,
@@ -45,13 +42,13 @@ from . import PROTOCOL_VERSION, __version__
 from .config import ServeSettings
 from .core import InferenceCore, ReloadError, ReloadInProgress
 from .host_guard import HostGuard, HostPolicy
+from .http_auth import Auth
+from .live_view import LiveView
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from .metrics import ServiceMetrics
 from .ui_routes import add_ui_routes
 
 log = logging.getLogger(__name__)
-
-if TYPE_CHECKING:
-    from .server import PolicyServer
 
 
 # ---------------------------------------------------------------------------------------
@@ -175,59 +172,21 @@ async def _read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
-class Auth:
-    """The bearer tokens of the HTTP API: the robot token on the policy routes (none set:
-    open), the admin token alone on the admin API (none set: the admin API is off), and
-    the bundle roots a reload may read from."""
+@dataclass(frozen=True)
+class ServerParts:
+    """What the HTTP routes use of a server: its settings, the inference core and the
+    metrics it fills, the operator page's live view (None: the page is off), and three
+    calls (the served model's description, an admin reload, the fleet's replicas).
+    :class:`service.server.PolicyServer` hands its own over; a routing test can hand
+    over a core alone."""
 
-    def __init__(self, settings: ServeSettings) -> None:
-        self.token = settings.token_value
-        self.admin_token = settings.admin_token_value
-        self.reload_roots = settings.reload_roots
-
-    @staticmethod
-    def _bearer(request: Request) -> tuple[str, bytes] | None:
-        h = request.headers.get("authorization", "")
-        if not h:
-            return None
-        scheme, _, value = h.partition(" ")
-        return scheme.lower(), value.strip().encode()
-
-    def robot(self, request: Request) -> None:
-        if self.token is None:
-            return
-        given = self._bearer(request)
-        if given is None:
-            raise Unauthorized("a bearer token is required (Authorization: Bearer <token>)")
-        if given[0] != "bearer" or not hmac.compare_digest(given[1], self.token.encode()):
-            raise Unauthorized("invalid token")
-
-    def admin(self, request: Request) -> None:
-        """The admin API takes the admin token only; without one configured it is off."""
-        if self.admin_token is None:
-            raise Forbidden("the admin API is off (no admin_token configured); SIGHUP reloads the bundle from disk")
-        given = self._bearer(request)
-        if given is None:
-            raise Unauthorized("the admin token is required (Authorization: Bearer <admin token>)")
-        scheme, value = given
-        if scheme != "bearer" or not hmac.compare_digest(value, self.admin_token.encode()):
-            if self.token is not None and scheme == "bearer" and hmac.compare_digest(value, self.token.encode()):
-                raise Forbidden("this token may not use the admin API")
-            raise Unauthorized("invalid admin token")
-
-    def reload_path(self, raw: str) -> Path:
-        """A reload target under the configured bundle roots, decided on the path alone,
-        so the answer says nothing about what exists elsewhere on disk."""
-        path = Path(raw)
-        if not path.is_absolute():
-            raise InvalidField("bundle must be an absolute path", "bundle")
-        resolved = Path(os.path.normpath(path))
-        # and where it really leads: a symbolic link under a root may point anywhere (the
-        # answer is the same, so it says no more than the path check about the disk)
-        for candidate in (resolved, resolved.resolve()):
-            if not any(candidate == r or r in candidate.parents for r in self.reload_roots):
-                raise Forbidden("bundle is not under a configured bundle root (bundle_roots)", "bundle")
-        return resolved
+    settings: ServeSettings
+    core: InferenceCore
+    metrics: ServiceMetrics
+    model_info: Callable[[], dict]
+    reload: Callable[[str | None], dict]
+    fleet: Callable[[], dict]
+    live_view: LiveView | None = None
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -264,8 +223,8 @@ def install_error_handlers(app: FastAPI) -> None:
         return _error_response(InvalidField(err["msg"], ".".join(str(x) for x in err["loc"]) or None))
 
 
-def add_act_route(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
-    settings, core = server.settings, server.core
+def add_act_route(app: FastAPI, parts: ServerParts, auth: Auth) -> None:
+    settings, core = parts.settings, parts.core
 
     # -- act ----------------------------------------------------------------------------------
     @app.post(
@@ -332,15 +291,15 @@ def add_act_route(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         return Response(P.encode_response(resp, out_fmt), media_type=P.MSGPACK if out_fmt == "msgpack" else P.JSON)
 
 
-def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
+def add_model_routes(app: FastAPI, parts: ServerParts, auth: Auth) -> None:
     """The served model, session resets and the admin reload."""
-    core = server.core
+    core = parts.core
 
     # -- model / sessions / admin --------------------------------------------------------------------
     @app.get("/v1/model", summary="The manifest, the served model and the last reload", responses={401: _ERR})
     async def model(request: Request):
         auth.robot(request)
-        return JSONResponse(server.model_info())
+        return JSONResponse(parts.model_info())
 
     @app.post("/v1/sessions/{session_id}/reset", summary="Forget a session's observation history",
               responses={401: _ERR, 422: _ERR, 503: _ERR})
@@ -382,7 +341,7 @@ def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
                     return JSONResponse({"ok": False, "error": str(exc), "serving": _serving(core)},
                                         status_code=422)
         try:
-            result = await run_in_threadpool(server.reload, path)
+            result = await run_in_threadpool(parts.reload, path)
         except ReloadInProgress as exc:
             return JSONResponse({"ok": False, "error": str(exc), "serving": _serving(core)}, status_code=409)
         except ReloadError as exc:
@@ -390,17 +349,17 @@ def add_model_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         return {"ok": True, **result}
 
 
-def add_fleet_route(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
+def add_fleet_route(app: FastAPI, parts: ServerParts, auth: Auth) -> None:
     @app.get("/v1/fleet", summary="Every live replica of this namespace: its model, HTTP address and load",
              responses={401: _ERR})
     async def fleet(request: Request):
         auth.robot(request)
-        return await run_in_threadpool(server.fleet)
+        return await run_in_threadpool(parts.fleet)
 
 
-def add_probe_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
+def add_probe_routes(app: FastAPI, parts: ServerParts, auth: Auth) -> None:
     """Liveness, readiness and the Prometheus metrics."""
-    settings, core = server.settings, server.core
+    settings, core = parts.settings, parts.core
 
     # -- probes / metrics --------------------------------------------------------------------------
     @app.get("/healthz", summary="Liveness: the process answers")
@@ -421,11 +380,11 @@ def add_probe_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
         if settings.metrics_require_token:
             auth.robot(request)
         rt = core.runtime
-        server.metrics.queue_depth.set(core.queue_depth())
+        parts.metrics.queue_depth.set(core.queue_depth())
         if rt is not None:
-            server.metrics.sessions.set(rt.session_count())
-            server.metrics.encoder_frames.set(rt.stats.encoder_frames)
-        return Response(server.metrics.render(), media_type=METRICS_CONTENT_TYPE)
+            parts.metrics.sessions.set(rt.session_count())
+            parts.metrics.encoder_frames.set(rt.stats.encoder_frames)
+        return Response(parts.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
 
 def install_openapi(app: FastAPI) -> None:
@@ -449,7 +408,8 @@ def install_openapi(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-def create_app(server: PolicyServer) -> FastAPI:
+def create_app(parts: ServerParts) -> FastAPI:
+    """The HTTP API over ``parts`` (:class:`ServerParts`)."""
     app = FastAPI(
         title="focuspool policy server",
         version=__version__,
@@ -457,15 +417,16 @@ def create_app(server: PolicyServer) -> FastAPI:
                     "is specified in docs/protocol.md. POST /v1/act takes application/msgpack (robots) or "
                     "application/json (base64 tensors).",
     )
-    auth = Auth(server.settings)
+    auth = Auth(parts.settings)
     install_error_handlers(app)
-    add_act_route(app, server, auth)
-    add_model_routes(app, server, auth)
-    add_fleet_route(app, server, auth)
-    add_probe_routes(app, server, auth)
-    add_ui_routes(app, server, auth)
+    add_act_route(app, parts, auth)
+    add_model_routes(app, parts, auth)
+    add_fleet_route(app, parts, auth)
+    add_probe_routes(app, parts, auth)
+    add_ui_routes(app, settings=parts.settings, core=parts.core, metrics=parts.metrics, live_view=parts.live_view,
+                  auth=auth)
     install_openapi(app)
-    s = server.settings
+    s = parts.settings
     hosts = HostPolicy.from_settings(s.allowed_hosts, s.http_host)
     if hosts.open and s.token is None and s.http_enabled:
         log.warning("HTTP on %s answers any Host and needs no token: anything that reaches it, a web page "

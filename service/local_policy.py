@@ -47,9 +47,7 @@ class LocalBundlePolicy:
         t0 = time.perf_counter()
         res = self.runtime.act(self.session_id, observation.images, observation.state, noise=noise,
                                frame_id=observation.frame_id, reset=self._reset_next,
-                               prefix=None if prefix is None else prefix.actions,
-                               prefix_steps=None if prefix is None else prefix.steps,
-                               prefix_schedule=None if prefix is None else prefix.schedule,
+                               prefix=prefix,
                                history=None if observation.history is None else [
                                    (f.images, f.state) for f in observation.history])
         self._reset_next = False

@@ -58,8 +58,10 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from clients import layout
+from clients.chunks import PREFIX_SCHEDULES, Prefix
 from clients.errors import InvalidField
-from clients.protocol import PREFIX_SCHEDULES, ActRequest, crop_origin, place_prefix
+from clients.layout import crop_origin
+from clients.protocol import ActRequest
 from clients.rotation import action10_to_sim7
 
 from .bundle import Bundle, Manifest, load_bundle
@@ -123,7 +125,7 @@ def make_session_options(intra_op_threads: int = 1, inter_op_threads: int = 1, a
 
 def crop_chw(image: np.ndarray, crop_hw: tuple[int, int]) -> np.ndarray:
     """Training's preprocessing of one uint8 (H, W, 3) frame: the centre crop
-    (``clients.protocol.crop_origin``), in [0, 1], float32 (3, h, w)."""
+    (``clients.layout.crop_origin``), in [0, 1], float32 (3, h, w)."""
     ch, cw = crop_hw
     top, left = crop_origin(image.shape[:2], crop_hw)
     out = np.empty((3, ch, cw), np.float32)
@@ -390,7 +392,6 @@ class PolicyRuntime:
         history = None if request.history is None else [(f.images, f.state) for f in request.history]
         return self.prepare(session_id, request.images, request.state, noise=request.noise,
                             frame_id=request.frame_id, reset=request.reset, prefix=request.prefix,
-                            prefix_steps=request.prefix_steps, prefix_schedule=request.prefix_schedule,
                             history=history)
 
     def _digest(self, images: Mapping[str, Any], state: np.ndarray) -> bytes:
@@ -432,10 +433,10 @@ class PolicyRuntime:
         return out
 
     def prepare(self, session_id: str, images: Mapping[str, Any], state: Any, *, noise: Any = None,
-                frame_id: int | None = None, reset: bool = False, prefix: Any = None,
-                prefix_steps: int | None = None, prefix_schedule: str | None = None,
+                frame_id: int | None = None, reset: bool = False, prefix: Prefix | None = None,
                 history: Sequence[tuple[Mapping[str, Any], Any]] | None = None) -> Observation:
         """Validate and preprocess one request. Raises ``InvalidField`` naming the field.
+        ``prefix``: its fields as they came (each is checked here, named as on the wire).
         ``history``: the earlier frames (images, state), oldest first, at most To - 1,
         for a request answered without the session's stored history."""
         t0 = time.perf_counter()
@@ -454,33 +455,33 @@ class PolicyRuntime:
                 raise InvalidField(f"noise must be standard-normal draws: every |value| <= {NOISE_LIMIT:g}", "noise")
         if frame_id is not None and (isinstance(frame_id, bool) or not isinstance(frame_id, (int, np.integer))):
             raise InvalidField("frame_id must be an integer", "frame_id")
-        guide = None if prefix is None else self._prefix(
-            prefix, prefix_steps, "soft" if prefix_schedule is None else prefix_schedule)
+        guide = None if prefix is None else self._prefix(prefix)
         key = self._digest(images, vec)
         return Observation(session_id, crops, vec, None if frame_id is None else int(frame_id), nz, bool(reset),
                            (time.perf_counter() - t0) * 1e3, id(self), guide,
                            history=None if earlier is None else [(c, v) for c, v, _ in earlier],
                            history_keys=[] if earlier is None else [k for _, _, k in earlier], key=key)
 
-    def _prefix(self, prefix: Any, steps: int | None, schedule: str) -> tuple[np.ndarray, np.ndarray]:
+    def _prefix(self, prefix: Prefix) -> tuple[np.ndarray, np.ndarray]:
         """The committed rows at their places in the chunk (row ``action_start`` is the
-        observation's tick) and their guidance weights (``clients.protocol.prefix_weights``)."""
+        observation's tick) and their guidance weights (``clients.chunks.prefix_weights``)."""
         if not self.manifest.supports_prefix:
             raise InvalidField(f"model {self.name!r} does not take a prefix (its bundle has no prefix-conditioned "
                                "sampler; export it again without --no-prefix)", "prefix")
-        rows = self._numeric(prefix, "prefix")
+        rows = self._numeric(prefix.actions, "prefix")
         self._in_range(rows, "prefix")
         start = layout.action_start(self.n_obs_steps)
         room = self.horizon - start
         if rows.ndim != 2 or rows.shape[1] != self.action_dim or not 1 <= rows.shape[0] <= room:
             raise InvalidField(f"prefix must be (rows, {self.action_dim}) with 1 to {room} rows (the chunk's rows "
                                f"from the observation's tick on), got shape {list(rows.shape)}", "prefix")
-        steps = rows.shape[0] if steps is None else steps
+        steps = rows.shape[0] if prefix.steps is None else prefix.steps
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 0 <= steps <= rows.shape[0]:
             raise InvalidField(f"prefix_steps must be an integer in [0, {rows.shape[0]}]", "prefix_steps")
-        if schedule not in PREFIX_SCHEDULES:
+        schedule = "soft" if prefix.schedule is None else prefix.schedule
+        if not isinstance(schedule, str) or schedule not in PREFIX_SCHEDULES:
             raise InvalidField(f"prefix_schedule must be one of {list(PREFIX_SCHEDULES)}", "prefix_schedule")
-        return place_prefix(rows, int(steps), schedule, self.horizon, start)
+        return Prefix(rows, int(steps), schedule).placed(self.horizon, start)
 
     # -- inference ------------------------------------------------------------------------
     def act(self, session_id: str, images: Mapping[str, Any], state: Any, **options: Any) -> ActResult:

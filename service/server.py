@@ -24,7 +24,7 @@ from . import PROTOCOL_VERSION, __version__
 from .bundle import BundleError
 from .config import DEFAULT_BUNDLE_DIR, ServeSettings
 from .core import InferenceCore, ReloadError
-from .http_app import create_app
+from .http_app import ServerParts, create_app
 from .live_view import LiveView
 from .metrics import ServiceMetrics
 from .runtime import PolicyRuntime
@@ -62,7 +62,9 @@ class PolicyServer:
             require_history=settings.require_history,
         )
         self.zenoh = None
-        self.app = create_app(self)
+        self.app = create_app(ServerParts(settings=settings, core=self.core, metrics=self.metrics,
+                                          model_info=self.model_info, reload=self.reload, fleet=self.fleet,
+                                          live_view=self.live_view))
         self._uvicorn = None
         self._http_thread: threading.Thread | None = None
         self.started_at = time.time()

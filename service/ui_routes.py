@@ -16,7 +16,6 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, StreamingResponse
@@ -24,9 +23,11 @@ from starlette.concurrency import run_in_threadpool
 
 from clients.errors import NotFound
 
-if TYPE_CHECKING:
-    from .http_app import Auth
-    from .server import PolicyServer
+from .config import ServeSettings
+from .core import InferenceCore
+from .http_auth import Auth
+from .live_view import LiveView
+from .metrics import ServiceMetrics
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +45,9 @@ _EVENT_SCHEMA = {"type": "object", "required": ["data"],
                  "properties": {"data": {"type": "string"}, "event": {"type": "string"}}}
 
 
-def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
-    view, core, settings = server.live_view, server.core, server.settings
+def add_ui_routes(app: FastAPI, *, settings: ServeSettings, core: InferenceCore, metrics: ServiceMetrics,
+                  live_view: LiveView | None, auth: Auth) -> None:
+    view = live_view
     if view is None:
         return
 
@@ -64,7 +66,7 @@ def add_ui_routes(app: FastAPI, server: PolicyServer, auth: Auth) -> None:
             now = time.monotonic()
             if cache["data"] is None or now - cache["at"] >= 0.5 / settings.ui_rate_hz:
                 try:
-                    snap = await run_in_threadpool(view.snapshot, core.runtime, server.metrics, core.queue_depth())
+                    snap = await run_in_threadpool(view.snapshot, core.runtime, metrics, core.queue_depth())
                     cache["data"] = json.dumps(snap, separators=(",", ":"), allow_nan=False)
                 except Exception:
                     log.exception("operator page: snapshot failed")

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from clients import protocol as P
+from clients.chunks import Prefix
 from clients.errors import BadRequest, InvalidField, ServiceError, UnsupportedVersion
 
 
@@ -512,18 +513,18 @@ def _prefix_map(*shape):
 
 def test_prefix_fields_decode_with_their_defaults():
     out = P.decode_request(msgpack_body(), "msgpack")
-    assert (out.prefix, out.prefix_steps, out.prefix_schedule) == (None, None, None)
+    assert out.prefix is None
     out = P.decode_request(msgpack_body(prefix=_prefix_map(3, 10)), "msgpack")
-    assert out.prefix.shape == (3, 10) and out.prefix_steps == 3 and out.prefix_schedule == "soft"
+    assert out.prefix.actions.shape == (3, 10) and out.prefix.steps == 3 and out.prefix.schedule == "soft"
     for steps, schedule in ((0, "hard"), (3, "soft"), (1, None)):
         extra = {} if schedule is None else {"prefix_schedule": schedule}
         out = P.decode_request(msgpack_body(prefix=_prefix_map(3, 10), prefix_steps=steps, **extra), "msgpack")
-        assert out.prefix_steps == steps and out.prefix_schedule == (schedule or "soft")
+        assert out.prefix.steps == steps and out.prefix.schedule == (schedule or "soft")
     for fmt in ("msgpack", "json"):
-        req = sample_request(prefix=np.ones((4, 10), np.float32), prefix_steps=2, prefix_schedule="hard")
+        req = sample_request(prefix=Prefix(np.ones((4, 10), np.float32), 2, "hard"))
         out = P.decode_request(P.encode_request(req, fmt), fmt)
-        np.testing.assert_array_equal(out.prefix, req.prefix)
-        assert (out.prefix_steps, out.prefix_schedule) == (2, "hard")
+        np.testing.assert_array_equal(out.prefix.actions, req.prefix.actions)
+        assert (out.prefix.steps, out.prefix.schedule) == (2, "hard")
 
 
 @pytest.mark.parametrize("changes,field", [

@@ -1,11 +1,15 @@
 """Prefix-conditioned sampling (issue 17): the guided sampler in torch and in the
 exported graph, the protocol fields, the runtime's checks, and a served request."""
 
+import json
+
+import httpx
 import numpy as np
 import pytest
 import torch
 
 from clients import protocol as P
+from clients.chunks import prefix_weights
 from clients.errors import InvalidField
 from clients.policy import Observation, Prefix
 from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
@@ -126,31 +130,31 @@ def test_the_runtime_refuses_bad_prefixes_naming_the_field(bundles):
     rt = PolicyRuntime(bundles["diffusion"][1])
     obs = observation()
     cases = [
-        (dict(prefix=np.zeros((16, 10), np.float32)), "prefix"),  # 16 rows: only 15 fit after action_start
-        (dict(prefix=np.zeros((3, 7), np.float32)), "prefix"),
-        (dict(prefix=np.full((3, 10), np.nan, np.float32)), "prefix"),
-        (dict(prefix=np.zeros((3, 10), np.float32), prefix_steps=4), "prefix_steps"),
-        (dict(prefix=np.zeros((3, 10), np.float32), prefix_schedule="smooth"), "prefix_schedule"),
-        (dict(prefix=np.zeros((3, 10), np.float32), prefix_schedule=""), "prefix_schedule"),  # not "soft"
+        (Prefix(np.zeros((16, 10), np.float32), 1), "prefix"),  # 16 rows: only 15 fit after action_start
+        (Prefix(np.zeros((3, 7), np.float32), 1), "prefix"),
+        (Prefix(np.full((3, 10), np.nan, np.float32), 1), "prefix"),
+        (Prefix(np.zeros((3, 10), np.float32), 4), "prefix_steps"),
+        (Prefix(np.zeros((3, 10), np.float32), 1, "smooth"), "prefix_schedule"),
+        (Prefix(np.zeros((3, 10), np.float32), 1, ""), "prefix_schedule"),  # not "soft"
     ]
-    for kwargs, field in cases:
+    for prefix, field in cases:
         with pytest.raises(InvalidField) as err:
-            rt.prepare("s", obs.images, obs.state, **kwargs)
-        assert err.value.field == field, kwargs
+            rt.prepare("s", obs.images, obs.state, prefix=prefix)
+        assert err.value.field == field, prefix
     with pytest.raises(InvalidField, match="does not take a prefix"):
-        PolicyRuntime(bundles["plain"][1]).prepare("s", obs.images, obs.state, prefix=np.zeros((3, 10), np.float32))
+        PolicyRuntime(bundles["plain"][1]).prepare("s", obs.images, obs.state,
+                                                   prefix=Prefix(np.zeros((3, 10), np.float32), 1))
 
 
 def test_protocol_prefix_fields_round_trip_and_are_checked():
     rows = committed(4)
-    req = P.ActRequest("s", {"agentview": np.zeros((2, 2, 3), np.uint8)}, [0.0] * 10, prefix=rows, prefix_steps=2,
-                       prefix_schedule="hard")
+    req = P.ActRequest("s", {"agentview": np.zeros((2, 2, 3), np.uint8)}, [0.0] * 10, prefix=Prefix(rows, 2, "hard"))
     for fmt in ("msgpack", "json"):
         back = P.decode_request(P.encode_request(req, fmt), fmt)
-        np.testing.assert_array_equal(back.prefix, rows)
-        assert (back.prefix_steps, back.prefix_schedule) == (2, "hard")
+        np.testing.assert_array_equal(back.prefix.actions, rows)
+        assert (back.prefix.steps, back.prefix.schedule) == (2, "hard")
     plain = P.decode_request(P.encode_request(P.ActRequest("s", req.images, req.state)))
-    assert plain.prefix is None and plain.prefix_steps is None
+    assert plain.prefix is None
     import msgpack
 
     body = msgpack.unpackb(P.encode_request(req))
@@ -165,10 +169,10 @@ def test_protocol_prefix_fields_round_trip_and_are_checked():
 
 
 def test_prefix_weights_follow_the_rtc_schedule():
-    w = P.prefix_weights(6, 2, "soft")
+    w = prefix_weights(6, 2, "soft")
     assert w[:2].tolist() == [1.0, 1.0]
     assert np.all(np.diff(w[2:]) < 0) and 0 < w[-1] < w[2] < 1
-    assert P.prefix_weights(6, 2, "hard").tolist() == [1, 1, 0, 0, 0, 0]
+    assert prefix_weights(6, 2, "hard").tolist() == [1, 1, 0, 0, 0, 0]
 
 
 def test_a_served_request_with_a_prefix_over_http_and_a_bad_one_gets_a_4xx(bundles):
@@ -182,6 +186,10 @@ def test_a_served_request_with_a_prefix_over_http_and_a_bad_one_gets_a_4xx(bundl
         assert policy.spec.prefix_conditioning == "ddim_inpaint"
         chunk = policy.act(observation(), prefix=Prefix(rows, steps=5, schedule="hard"))
         np.testing.assert_allclose(chunk.actions[chunk.start:chunk.start + 5], rows, atol=2e-6)
+        with httpx.stream("GET", srv.url + "/ui/events", timeout=10) as resp:  # the operator page's view of it
+            event = json.loads(next(iter(resp.iter_lines())).removeprefix("data: "))
+        (session,) = [s for s in event["sessions"] if s["id"] == "prefix-http"]
+        assert session["chunk"]["prefix_rows"] == 5
         with pytest.raises(ServiceError) as err:
             policy.act(observation(frame_id=1), prefix=Prefix(np.zeros((3, 4), np.float32), steps=1))
         assert isinstance(err.value, InvalidField) and err.value.field == "prefix"  # a 422, from the server

@@ -164,3 +164,25 @@ def test_graph_with_other_output_names_is_refused(bundle, pristine):
 def test_read_manifest_returns_raw_bytes(pristine):
     m, raw = read_manifest(pristine["plain"].path)
     assert json.loads(raw)["name"] == m.name
+
+
+def test_the_one_manifest_writer_lists_every_file_and_refuses_a_writers_bug(bundle):
+    """service.bundle.write_manifest (the exporter's and the synthetic bundles'): it fills
+    format, version, created and the hash of every file; a field the loader would refuse
+    fails the writer, naming the field, and leaves the manifest as it was."""
+    from service.bundle import FORMAT_VERSION
+    from service.bundle import write_manifest as write_checked
+
+    path = bundle()
+    fields = {k: v for k, v in read_json(path).items() if k not in ("format", "format_version", "files")}
+    (path / "notes.txt").write_text("kept with the graphs")
+    written = write_checked(path, fields, created="2026-12-24T00:00:00Z")
+    assert written.format_version == FORMAT_VERSION and written.created == "2026-12-24T00:00:00Z"
+    assert set(written.files) == {"encoder.onnx", "sampler.onnx", "notes.txt"}
+    verify_bundle(path)  # hashes match and nothing is unlisted
+    before = (path / "manifest.json").read_bytes()
+    bad = {**fields, "cameras": [{**fields["cameras"][0], "crop_hw": [90, 90]}, *fields["cameras"][1:]]}
+    with pytest.raises(BundleError, match="cameras.0"):
+        write_checked(path, bad)
+    assert (path / "manifest.json").read_bytes() == before
+    assert [p.name for p in path.parent.iterdir() if "partial" in p.name] == []

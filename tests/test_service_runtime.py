@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from clients.chunks import Prefix
 from clients.errors import InvalidField
 from service.runtime import PolicyRuntime
 from training.synthetic_bundle import random_images, random_state, write_test_bundle
@@ -357,18 +358,18 @@ def test_a_prefix_is_placed_at_the_observations_row_with_its_weights(tb, rt):
     im, st = frames(tb, 1, seed=11)[0]
     start = layout.action_start(rt.n_obs_steps)
     rows = np.arange(30, dtype=np.float32).reshape(3, 10)
-    target, weight = rt.prepare("s", im, st, prefix=rows, prefix_steps=1, prefix_schedule="hard").prefix
+    target, weight = rt.prepare("s", im, st, prefix=Prefix(rows, 1, "hard")).prefix
     assert target.shape == (16, 10) and weight.shape == (16,)
     np.testing.assert_array_equal(target[start:start + 3], rows)
     assert not target[:start].any() and not target[start + 3:].any()
     assert weight.tolist() == [0.0] * start + [1.0, 0.0, 0.0] + [0.0] * (16 - start - 3)
-    _, weight = rt.prepare("s", im, st, prefix=rows).prefix  # default: every row executes, soft
+    _, weight = rt.prepare("s", im, st, prefix=Prefix(rows, None, None)).prefix  # wire defaults: all rows, soft
     assert weight.tolist() == [0.0] * start + [1.0] * 3 + [0.0] * (16 - start - 3)
-    _, weight = rt.prepare("s", im, st, prefix=rows, prefix_steps=np.int64(0)).prefix
+    _, weight = rt.prepare("s", im, st, prefix=Prefix(rows, np.int64(0))).prefix
     assert 0 < weight[start + 1] < weight[start] < 1  # soft: decaying after the executed (no) rows
     room = 16 - start
-    assert rt.prepare("s", im, st, prefix=np.zeros((room, 10)), prefix_steps=room).prefix[1][start:].all()
-    target, weight = rt.prepare("s", im, st, prefix=np.full((1, 10), 2.0)).prefix  # a single row will do
+    assert rt.prepare("s", im, st, prefix=Prefix(np.zeros((room, 10)), room)).prefix[1][start:].all()
+    target, weight = rt.prepare("s", im, st, prefix=Prefix(np.full((1, 10), 2.0), 1)).prefix  # a single row will do
     assert target[start].tolist() == [2.0] * 10 and weight.tolist() == [0.0] * start + [1.0] + [0.0] * (room - 1)
 
 
@@ -388,8 +389,9 @@ def test_a_prefix_is_placed_at_the_observations_row_with_its_weights(tb, rt):
 def test_a_bad_prefix_is_refused_naming_the_field(tb, rt, kw, field):
     _takes_prefix(rt)
     im, st = frames(tb, 1, seed=12)[0]
+    prefix = Prefix(kw["prefix"], kw.get("prefix_steps"), kw.get("prefix_schedule"))  # the fields as they came
     with pytest.raises(InvalidField) as exc:
-        rt.prepare("s", im, st, **kw)
+        rt.prepare("s", im, st, prefix=prefix)
     assert exc.value.field == field
 
 

@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 import sys
-import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -20,12 +19,11 @@ from clients import layout
 from clients.cli_support import add_debug_flag, run_cli
 from clients.hashing import sha256_file
 from model.policy import FocusPoolPolicy
-from service.bundle import parse_manifest, verify_consistency
+from service.bundle import write_manifest
 
 from .checkpoint import load_policy
 from .graph_passes import drop_shape_reshapes
 
-FORMAT_VERSION = 1
 STATE_LAYOUT = layout.manifest_layout(layout.STATE_LAYOUT)
 ACTION_LAYOUT = layout.manifest_layout(layout.ACTION_LAYOUT)
 
@@ -201,18 +199,14 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
         (tmp / "encoder.int8.onnx").replace(tmp / "encoder.onnx")
         precision["features_vs_float32"] = _int8_difference(tmp / "encoder.onnx", encoder, enc_inputs,
                                                             int8_calibration[:32])
-    files = sorted(p.name for p in tmp.iterdir())
     graphs = {}
     for key in ("encoder", "sampler"):
         ins, outs = _graph_io(tmp / f"{key}.onnx")
         graphs[key] = {"file": f"{key}.onnx", "inputs": ins, "outputs": outs}
     attention_hw = list(enc_out[1].shape[-2:]) if attn_cams else None
-    manifest = {
-        "format": "focuspool-bundle",
-        "format_version": FORMAT_VERSION,
+    write_manifest(tmp, {
         "name": name,
         "trained": trained,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "cameras": [{"name": c, "image_hw": list(image_hw), "crop_hw": [crop_h, crop_w]} for c in cams],
         "state": STATE_LAYOUT,
         "n_obs_steps": cfg.n_obs_steps,
@@ -233,12 +227,7 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
         "normalizer": {**_normalizer_stats(policy, normalizer_stats), "folded_into_graphs": True},
         "graphs": graphs,
         "provenance": {**(provenance or {}), "export_parity_max_abs": parity},
-        "files": {f: sha256_file(tmp / f) for f in files},
-    }
-    # The loader's own models and consistency checks, before anything is written: an
-    # exporter bug fails here, naming the field, rather than at the server.
-    verify_consistency(parse_manifest(json.loads(json.dumps(manifest))))
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    })
 
 
 def action_embodiment(embodiment: dict[str, Any] | None) -> dict[str, Any]:

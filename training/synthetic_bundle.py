@@ -30,6 +30,7 @@ import numpy as np
 
 from clients import layout
 from clients.hashing import sha256_file
+from service import bundle as bundle_format
 
 DEFAULT_CAMERAS = (
     ("agentview", (84, 84), (76, 76)),
@@ -204,7 +205,7 @@ def write_test_bundle(
     outputs.insert(0, helper.make_tensor_value_info("features", f32, ["batch", feature_dim]))
     enc = helper.make_model(helper.make_graph(nodes, "encoder", inputs, outputs, inits), opset_imports=opset)
     enc.ir_version = 8
-    files = _save(enc, path / "encoder.onnx", external_data)
+    _save(enc, path / "encoder.onnx", external_data)
 
     # ---- sampler -------------------------------------------------------------------
     ha = horizon * action_dim
@@ -266,7 +267,7 @@ def write_test_bundle(
         opset_imports=opset,
     )
     smp.ir_version = 8
-    files += _save(smp, path / "sampler.onnx", external_data)
+    _save(smp, path / "sampler.onnx", external_data)
 
     # ---- manifest ------------------------------------------------------------------
     layout = [{"key": "pos", "dim": 3}, {"key": "rot6d", "dim": 6}, {"key": "gripper", "dim": 1}]
@@ -275,12 +276,9 @@ def write_test_bundle(
     enc_outputs = {"features": [-1, feature_dim]}
     if grid is not None:
         enc_outputs.update({f"attention_{c}": [-1, grid[0], grid[1]] for c, _, _ in cameras})
-    manifest = {
-        "format": "focuspool-bundle",
-        "format_version": 1,
+    bundle_format.write_manifest(path, {
         "name": name,
         "trained": trained,
-        "created": "2026-12-15T03:00:00Z",
         "cameras": [{"name": c, "image_hw": list(ihw), "crop_hw": list(chw)} for c, ihw, chw in cameras],
         "state": [{"key": k, "dim": d} for k, d in state],
         "n_obs_steps": n_obs_steps,
@@ -310,9 +308,7 @@ def write_test_bundle(
             },
         },
         "provenance": {"dataset_sha256": None, "training_config": {}, "step": 0, "evaluation": None},
-        "files": {f: sha256_file(path / f) for f in files},
-    }
-    write_manifest(path, manifest)
+    }, created="2026-12-15T03:00:00Z")  # fixed, so that two builds of one bundle are identical
     return TestBundle(path=path, cameras=cameras, state=state, n_obs_steps=n_obs_steps, horizon=horizon,
                       action_dim=action_dim, feature_dim=feature_dim, attention_hw=grid, weights=weights,
                       realistic=realistic)

@@ -17,7 +17,6 @@ import torch
 
 from clients import layout
 from clients.policy import Chunk, Observation, PolicySpec, Prefix
-from clients.protocol import place_prefix
 from model.policy import FocusPoolPolicy
 from service.runtime import crop_chw
 
@@ -91,8 +90,7 @@ class TorchPolicy:
         nz = None if noise is None else torch.as_tensor(np.asarray(noise, np.float32))[None].to(device)
         guide = None
         if prefix is not None:
-            target, weight = place_prefix(prefix.actions, prefix.steps, prefix.schedule, self.cfg.horizon,
-                                          layout.action_start(self.cfg.n_obs_steps))
+            target, weight = prefix.placed(self.cfg.horizon, layout.action_start(self.cfg.n_obs_steps))
             guide = (torch.from_numpy(target)[None].to(device), torch.from_numpy(weight)[None].to(device))
         action, attention = self.policy.predict_action(batch, noise=nz, prefix=guide)
         ms = (time.perf_counter() - t0) * 1e3

@@ -61,7 +61,7 @@ def attention_frame(images: dict[str, np.ndarray], attention: dict[str, np.ndarr
                     crop_hw: dict[str, tuple[int, int]], cameras: Sequence[str], scale: int = 3) -> np.ndarray:
     """The cameras side by side, each with its attention (when there is one) drawn over
     the centre crop the encoder read, upscaled ``scale`` times."""
-    from clients.protocol import crop_origin
+    from clients.layout import crop_origin
 
     panels = []
     for cam in cameras:
