@@ -252,6 +252,27 @@ class ExecutorStats:
 
 
 @dataclass
+class _Queued:
+    """The action queued for one tick: with blending (``ExecutorConfig.blend``), the
+    weighted sum of every chunk's row for it so far and the sum of their weights."""
+
+    weighted: np.ndarray  # sum of weight * row
+    weight: float  # sum of the weights
+    predictions: int  # how many chunks' rows went in (the next one weighs exp(-blend * predictions))
+    serial: int  # the latest of those chunks (motion statistics split at chunk boundaries)
+
+    @property
+    def action(self) -> np.ndarray:
+        return self.weighted / self.weight
+
+    def blend(self, row: np.ndarray, weight: float, serial: int) -> None:
+        self.weighted = self.weighted + weight * row
+        self.weight += weight
+        self.predictions += 1
+        self.serial = serial
+
+
+@dataclass
 class _Pending:
     obs_tick: int
     sent: float  # perf_counter when the observation went out
@@ -283,7 +304,7 @@ class ChunkExecutor:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="chunk-request") if self.config.clock == "wall" else None
         self.stats = ExecutorStats()
         self.last_chunk: Chunk | None = None
-        self._queue: dict[int, list] = {}  # tick -> [weighted sum, weight sum, predictions]
+        self._queue: dict[int, _Queued] = {}  # tick -> what is queued for it
         self._pending: _Pending | None = None
         self._started = False
         self._consecutive_failures = 0
@@ -395,9 +416,9 @@ class ChunkExecutor:
             self._record_motion(self._last_action, self._last_serial)
             return self._last_action.copy()
         self._held = 0
-        action = (slot[0] / slot[1]).astype(np.float32)
+        action = slot.action.astype(np.float32)
         self._last_action = action
-        self._record_motion(action, slot[3])
+        self._record_motion(action, slot.serial)
         return action.copy()
 
     def _record_motion(self, action: np.ndarray, serial: int) -> None:
@@ -515,8 +536,7 @@ class ChunkExecutor:
         room = self.last_chunk.actions.shape[0] - self.last_chunk.start
         rows = []
         while len(rows) < room and (tick + len(rows)) in self._queue:
-            slot = self._queue[tick + len(rows)]
-            rows.append(slot[0] / slot[1])
+            rows.append(self._queue[tick + len(rows)].action)
         if not rows:
             return None
         return Prefix(np.asarray(rows, np.float32), min(self._expected_delay(), len(rows)), self.config.prefix)
@@ -602,13 +622,9 @@ class ChunkExecutor:
                 continue
             slot = self._queue.get(t)
             if slot is None:
-                self._queue[t] = [row.copy(), 1.0, 1, self._serial]
+                self._queue[t] = _Queued(row.copy(), 1.0, 1, self._serial)
             else:
-                w = math.exp(-m * slot[2])
-                slot[0] = slot[0] + w * row
-                slot[1] += w
-                slot[2] += 1
-                slot[3] = self._serial
+                slot.blend(row, math.exp(-m * slot.predictions), self._serial)
                 self.stats.blended_steps += 1
 
     def _wait_for_tick(self) -> None:
