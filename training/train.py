@@ -138,6 +138,32 @@ class Trainer:
         # the sources as they are now, while the modules just imported are the ones on disk
         # (data loading can take minutes, during which a checkout may change)
         self.code = code_version()
+        self._setup_processes()
+        if not resume:
+            with self._run_dir_lock():  # --overwrite must not delete a live run's files
+                self._claim_out_dir(overwrite)
+        # claimed again under fit's lock: the lock is let go while the data loads, and a
+        # second fresh training of this directory may have finished a run there meanwhile
+        self._claim_at_fit = not resume
+        seed_all(cfg.seed)
+
+        self._load_data()
+        self._build_model()
+        self._build_optimizer()
+        self.step = 0
+        self._saved_step = -1
+        self._signal: int | None = None  # set by the handler, this process only
+        self._stopped = False  # all ranks agreed to stop at this step
+        self._pending_eval = -1  # an evaluation a stop skipped, run first on resume
+        self.best_success: float | None = None
+        if resume:
+            with self._run_dir_lock():  # a refused resume must not write into a live run's log
+                self._resume()
+
+    def _setup_processes(self) -> None:
+        """This process's rank and device, the arithmetic, and the process group of a
+        multi-process run."""
+        cfg = self.cfg
         self.rank = int(os.environ.get("RANK", 0))
         self.world = int(os.environ.get("WORLD_SIZE", 1))
         self.device = torch.device(cfg.device)
@@ -152,14 +178,11 @@ class Trainer:
         if self.world > 1 and not torch.distributed.is_initialized():
             backend = "nccl" if self.device.type == "cuda" else "gloo"
             torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
-        if not resume:
-            with self._run_dir_lock():  # --overwrite must not delete a live run's files
-                self._claim_out_dir(overwrite)
-        # claimed again under fit's lock: the lock is let go while the data loads, and a
-        # second fresh training of this directory may have finished a run there meanwhile
-        self._claim_at_fit = not resume
-        seed_all(cfg.seed)
 
+    def _load_data(self) -> None:
+        """The demo file's embodiment and the training windows (with attention targets),
+        and the report of how many frames have targets."""
+        cfg = self.cfg
         pcfg = cfg.policy
         grid = stage_grid(pcfg.encoder.stage, pcfg.encoder.image_hw[0])
         split, note = cfg.data_split, None
@@ -188,6 +211,11 @@ class Trainer:
             sigma=cfg.prior.sigma,
         )
         self._report_targets(cfg)
+
+    def _build_model(self) -> None:
+        """The policy with the data's normaliser (and pretrained trunks), its EMA copy and,
+        across processes, its DistributedDataParallel wrapper."""
+        cfg, pcfg = self.cfg, self.cfg.policy
         self.policy = FocusPoolPolicy(pcfg)
         self.policy.set_normalizer(self.dataset.stats)
         if cfg.pretrained:
@@ -202,6 +230,10 @@ class Trainer:
         self.model: torch.nn.Module = self.policy
         if self.world > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(self.policy)
+
+    def _build_optimizer(self) -> None:
+        """AdamW, the epoch order of the batches, the step budget and the LR schedule."""
+        cfg = self.cfg
         self.optimizer = torch.optim.AdamW(
             self.policy.parameters(), lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay
         )
@@ -217,15 +249,6 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lr_lambda(cfg.optim.warmup_steps, self.total_steps)
         )
-        self.step = 0
-        self._saved_step = -1
-        self._signal: int | None = None  # set by the handler, this process only
-        self._stopped = False  # all ranks agreed to stop at this step
-        self._pending_eval = -1  # an evaluation a stop skipped, run first on resume
-        self.best_success: float | None = None
-        if resume:
-            with self._run_dir_lock():  # a refused resume must not write into a live run's log
-                self._resume()
 
     def _claim_out_dir(self, overwrite: bool) -> None:
         """A fresh run must not mix its log, checkpoints or evaluations with an earlier run's.
@@ -531,12 +554,47 @@ class Trainer:
         every = self.cfg.eval.every_epochs
         return every > 0 and (epochs_done % every == 0 or self.step >= self.total_steps)
 
-    def _loop(self, stop_at: int, progress: Any) -> dict[str, float]:
+    def _epoch_loader(self) -> DataLoader:
+        """The batches of the epoch ``self.order`` is set to, from where it stands."""
         cfg = self.cfg
-        per_epoch = self.order.batches_per_epoch()
         loader_kwargs: dict[str, Any] = {}
         if cfg.num_workers > 0:
             loader_kwargs = {"persistent_workers": False, "prefetch_factor": 4}
+        return DataLoader(
+            SeededWindows(self.dataset, cfg.seed),
+            batch_size=cfg.batch_size,
+            sampler=self.order,
+            num_workers=cfg.num_workers,
+            drop_last=True,
+            # Its own generator: the loader must not draw from the global RNG, or a
+            # run resumed mid-epoch would drift from an uninterrupted one.
+            generator=torch.Generator().manual_seed(cfg.seed),
+            worker_init_fn=_own_process_group if cfg.num_workers > 0 else None,
+            **loader_kwargs,
+        )
+
+    def _train_step(self, batch: Any, autocast: Any) -> tuple[dict[str, torch.Tensor], float, float]:
+        """One optimisation step on ``batch``: the losses, the prior's weight and the
+        learning rate it trained with. Nothing non-finite reaches the weights."""
+        batch = _to_device(batch, self.device)
+        weight = prior_weight(self.cfg, self.step) if self.prior_active else 0.0
+        with autocast:
+            losses = self.model(batch, prior_weight=weight)
+        self._require_finite(losses, "loss")
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        self._require_finite(losses, "gradient")
+        lr = self.optimizer.param_groups[0]["lr"]  # the rate this step trains with, logged by the loop
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        if self.ema is not None:
+            self.ema.update(self.policy, self.step)
+        return losses, weight, lr
+
+    def _loop(self, stop_at: int, progress: Any) -> dict[str, float]:
+        cfg = self.cfg
+        per_epoch = self.order.batches_per_epoch()
         autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if self.arithmetic == "bfloat16"
             else contextlib.nullcontext()
@@ -555,37 +613,12 @@ class Trainer:
         while self.step < stop_at:
             epoch, in_epoch = divmod(self.step, per_epoch)
             self.order.epoch, self.order.start = epoch, in_epoch
-            loader = DataLoader(
-                SeededWindows(self.dataset, cfg.seed),
-                batch_size=cfg.batch_size,
-                sampler=self.order,
-                num_workers=cfg.num_workers,
-                drop_last=True,
-                # Its own generator: the loader must not draw from the global RNG, or a
-                # run resumed mid-epoch would drift from an uninterrupted one.
-                generator=torch.Generator().manual_seed(cfg.seed),
-                worker_init_fn=_own_process_group if cfg.num_workers > 0 else None,
-                **loader_kwargs,
-            )
             self.model.train()
             fetch_start = time.perf_counter()
-            for batch in loader:
+            for batch in self._epoch_loader():
                 got = time.perf_counter()
                 wait_time += got - fetch_start
-                batch = _to_device(batch, self.device)
-                weight = prior_weight(cfg, self.step) if self.prior_active else 0.0
-                with autocast:
-                    losses = self.model(batch, prior_weight=weight)
-                self._require_finite(losses, "loss")
-                self.optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-                self._require_finite(losses, "gradient")
-                lr = self.optimizer.param_groups[0]["lr"]  # the rate this step trains with, logged below
-                self.optimizer.step()
-                self.scheduler.step()
-                self.step += 1
-                if self.ema is not None:
-                    self.ema.update(self.policy, self.step)
+                losses, weight, lr = self._train_step(batch, autocast)
                 samples_seen += cfg.batch_size * self.world
                 step_time += time.perf_counter() - got
                 if self.step % cfg.log_every_steps == 0 or self.step == self.total_steps:
