@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from clients.stats import wilson_interval
-from training import suite
+from training import suite, suite_results
 
 
 def test_methods_cross_with_stages_unless_a_stage_is_fixed():
@@ -34,7 +34,7 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
     ]
     for r in rows:
         r.setdefault("robot", "Panda")
-    s = suite.summarise(rows)
+    s = suite_results.summarise(rows)
     fp = next(c for c in s["cells"] if c["method"] == "focuspool" and c["robot"] == "Panda")
     assert (fp["successes"], fp["episodes"], fp["seeds"]) == (54, 100, [0, 1])
     assert fp["ci95"] == list(wilson_interval(54, 100))
@@ -43,16 +43,16 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
     assert t["best_baseline"]["method"] == "spatial_softmax"
     assert t["relative_gain"] == pytest.approx(0.54 / 0.60 - 1)
     assert t["seeds_differ"]  # FocusPool-L2 pooled two training seeds, the baseline one
-    text = suite.render_markdown(s, rows)
+    text = suite_results.render_markdown(s, rows)
     assert "| stack/Panda | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% (training seeds differ) |" in text
     assert "| stack | XArm7 | focuspool | l2 | 1 | 5/50 = 10.0% |" in text
     assert "best stage" not in text  # one stage per method: nothing was picked
     assert "Not evaluated yet: stack/afa_l4_s0." in text and "arithmetic" not in text
     for r, a in zip(rows, ["float32", "float32", "bfloat16", "float32", "float32", "float32"], strict=True):
         r["arithmetic"] = a
-    assert "**Training arithmetic differs between these runs** (" in suite.render_markdown(s, rows)
+    assert "**Training arithmetic differs between these runs** (" in suite_results.render_markdown(s, rows)
     rows[2]["arithmetic"] = "float32"
-    assert "Training arithmetic: float32 in every run." in suite.render_markdown(s, rows)
+    assert "Training arithmetic: float32 in every run." in suite_results.render_markdown(s, rows)
 
 
 def test_the_headline_is_focuspool_l2_against_the_l4_baselines_and_best_stages_are_reported_apart():
@@ -62,13 +62,13 @@ def test_the_headline_is_focuspool_l2_against_the_l4_baselines_and_best_stages_a
 
     rows = [row("focuspool", "l1", 45), row("focuspool", "l2", 40), row("avgpool", "l2", 35),
             row("avgpool", "l4", 20), row("rvt2_crop", "l2", 25)]
-    t = suite.summarise(rows)["tasks"]["lift/Panda"]
+    t = suite_results.summarise(rows)["tasks"]["lift/Panda"]
     # L2 is the paper's FocusPool; AvgPool read out at L2 is not its headline readout, the crop at L2 is
     assert (t["focuspool"]["stage"], t["best_baseline"]["method"]) == ("l2", "rvt2_crop")
     assert t["relative_gain"] == pytest.approx(40 / 25 - 1) and "seeds_differ" not in t
     assert t["focuspool_best_stage"]["stage"] == "l1" and t["baseline_best_stage"]["stage"] == "l2"
     assert t["relative_gain_best_stages"] == pytest.approx(45 / 35 - 1)
-    text = suite.render_markdown(suite.summarise(rows), rows)
+    text = suite_results.render_markdown(suite_results.summarise(rows), rows)
     assert "| lift/Panda | 80.0% (l2) | 50.0% (rvt2_crop l2) | +60% |" in text
     assert "| lift/Panda | 90.0% (l1) | 70.0% (avgpool l2) | +29% |" in text
 
@@ -173,23 +173,23 @@ def test_the_headline_pairs_the_two_methods_episode_by_episode():
 
     rows = [row("focuspool", "l2", {0, 1, 2, 3, 4, 5, 6}), row("avgpool", "l4", {0, 1, 7}),
             row("spatial_softmax", "l4", {0, 8})]
-    t = suite.summarise(rows)["tasks"]["stack/Panda"]
+    t = suite_results.summarise(rows)["tasks"]["stack/Panda"]
     assert t["best_baseline"]["method"] == "avgpool"
     assert t["paired"] == {"episodes": 10, "both": 2, "focuspool_only": 5, "baseline_only": 1, "neither": 2,
                            "mcnemar_p": pytest.approx(mcnemar_exact(5, 1))}
-    text = suite.render_markdown(suite.summarise(rows), rows)
+    text = suite_results.render_markdown(suite_results.summarise(rows), rows)
     assert f"| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% | 5 / 1 of 10 (p = {mcnemar_exact(5, 1):.2f}) |" \
         in text
     # an episode that errored is in neither side's count: the pairing says how many it covers
     rows[0]["outcomes"].pop(200009)
-    text = suite.render_markdown(suite.summarise(rows), rows)
+    text = suite_results.render_markdown(suite_results.summarise(rows), rows)
     assert "| 5 / 1 of 9 (p = 0.22; 9 of 10 episodes paired) |" in text
     # evaluations without per-seed results (or on other seeds) cannot be paired
     for r in rows:
         r.pop("outcomes")
-    assert "paired" not in suite.summarise(rows)["tasks"]["stack/Panda"]
-    assert "| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% | - |" in suite.render_markdown(
-        suite.summarise(rows), rows)
+    assert "paired" not in suite_results.summarise(rows)["tasks"]["stack/Panda"]
+    assert "| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% | - |" in suite_results.render_markdown(
+        suite_results.summarise(rows), rows)
 
 
 def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_differ(tmp_path):
@@ -202,7 +202,7 @@ def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_
     cells = suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])
     reported = st.reported(cells)
     assert [c.name for c in reported] == ["focuspool_l2_s0", "avgpool_l4_s0", "spatial_softmax_l4_s0"]
-    summary = suite.write_results(out, reported, st.eval_dir)
+    summary = suite_results.write_results(out, reported, st.eval_dir)
     assert summary["tasks"]["lift/Panda"]["best_baseline"]["method"] == "avgpool"  # the stale one is left out
     text = (out / "results.md").read_text()
     assert "| lift/Panda | 80.0% (l2) | 40.0% (avgpool l4) | +100% | 20 / 0 of 50 (p < 0.001) |" in text
@@ -212,7 +212,7 @@ def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_
     ev = json.loads(avg_summary.read_text())
     ev["per_seed"][49].update(error="RuntimeError: boom")
     avg_summary.write_text(json.dumps(ev))
-    paired = suite.summarise(suite.collect_rows(reported, st.eval_dir))["tasks"]["lift/Panda"]["paired"]
+    paired = suite_results.summarise(suite_results.collect_rows(reported, st.eval_dir))["tasks"]["lift/Panda"]["paired"]
     assert (paired["episodes"], paired["of_episodes"]) == (49, 50)
     assert "**lift/avgpool_l4_s0 was trained with another recipe than lift/focuspool_l2_s0**: optim.lr (" in text
     assert "Evaluations left out, their run trained on since: lift/spatial_softmax_l4_s0 (of step 100" in text
@@ -247,20 +247,20 @@ def test_results_say_when_different_code_trained_the_runs_of_one_comparison(tmp_
              '{"event": "da', {"event": "data", "step": 60, "code": docs_only}])
     st = suite.Suite(suite._parser().parse_args(["--out", str(out)]))
     cells = st.reported([])
-    suite.write_results(out, cells, st.eval_dir)
+    suite_results.write_results(out, cells, st.eval_dir)
     assert ("lift/Panda: every run was trained by one version of model/, training/ and clients/ "
             "(aaaaaaaaaaaa@111111111)") in (out / "results.md").read_text()
     # a start by code from before versions were logged counts as another version
     log(avg, [{"event": "data", "step": 0}])
     log(fp, [{"event": "data", "step": 0}])
-    suite.write_results(out, cells, st.eval_dir)
+    suite_results.write_results(out, cells, st.eval_dir)
     assert "lift/Panda: which code trained its runs is not recorded" in (out / "results.md").read_text()
     log(fp, [{"event": "data", "step": 0, "code": old}, {"event": "data", "step": 60, "code": docs_only}])
     log(avg, [{"event": "data", "step": 0}, {"event": "data", "step": 90, "code": new}])
-    rows = suite.collect_rows(cells, st.eval_dir)
+    rows = suite_results.collect_rows(cells, st.eval_dir)
     assert {r["method"]: r["trained_by"] for r in rows} == {
         "focuspool": ["aaaaaaaaaaaa@111111111"], "avgpool": ["not recorded", "bbbbbbbbbbbb"], "spatial_softmax": []}
-    suite.write_results(out, cells, st.eval_dir)
+    suite_results.write_results(out, cells, st.eval_dir)
     text = (out / "results.md").read_text()
     assert ("lift/Panda: its runs were trained (or resumed) by 2 recorded version(s) of model/, training/ and "
             "clients/ and by code from before versions were recorded (avgpool_l4_s0: not recorded, bbbbbbbbbbbb; "
