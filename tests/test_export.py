@@ -144,16 +144,21 @@ def test_a_ddpm_policy_is_refused_before_anything_is_written(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
-def test_the_manifest_is_validated_by_the_loaders_models_before_it_is_written(tmp_path, monkeypatch):
+def test_the_manifest_is_validated_by_the_loaders_models_before_it_is_written(tmp_path, monkeypatch, caplog):
     """Export and loading share service.bundle's Manifest: an exporter that writes a manifest the
-    server would refuse fails at export, naming the field, and leaves nothing behind."""
+    server would refuse fails at export, naming the field, and leaves nothing behind. (The
+    graphs are exported first, without torch.onnx's lines about a missing torchvision.)"""
+    import logging
+
     import training.export as export
 
+    caplog.set_level(logging.WARNING)
     policy = make_policy("avgpool", "l2", "diffusion")
     monkeypatch.setattr(export, "STATE_LAYOUT", [{"key": "eef pos", "dim": 3}, *export.STATE_LAYOUT[1:]])
     with pytest.raises(ValueError, match=r"state\.0\.key"):
         export_bundle(policy, tmp_path / "b", name="b", trained=False)
     assert not (tmp_path / "b").exists() and not list(tmp_path.iterdir())
+    assert "torchvision is not installed" not in caplog.text
 
 
 def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):

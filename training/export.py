@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import shutil
 import sys
@@ -63,6 +64,17 @@ class SamplerGraph(nn.Module):
         sample = self.policy.sample_normalized(cond, noise, step_terms=self.step_terms, guide=guide)
         return self.policy.action_normalizer.unnormalize(sample)
 
+
+
+class _NoTorchvisionNotes(logging.Filter):
+    """torch.onnx logs "torchvision is not installed. Skipping ..." for each torchvision
+    operator it could not register, on every export; the policies use none of them."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "torchvision is not installed" not in record.getMessage()
+
+
+logging.getLogger("torch.onnx._internal.exporter._registration").addFilter(_NoTorchvisionNotes())
 
 
 def _export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str]) -> None:
