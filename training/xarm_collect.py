@@ -31,7 +31,7 @@ from clients.layout import CAMERAS
 #: layer's 0.25 m/s, and the twin's servo stream interpolates between ticks
 RATE_HZ = 10.0
 #: ``env_args["focuspool"]`` keys a resumed recording must share
-MATCH_KEYS = ("task", "robot", "backend", "frame", "image_size", "rate_hz", "cameras")
+MATCH_KEYS = ("task", "robot", "backend", "frame", "image_size", "rate_hz", "cameras", "wrist_camera")
 
 
 class ExpertDriver:

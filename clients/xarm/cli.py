@@ -421,7 +421,7 @@ def _record(args, limits: SafetyLimits) -> int:
     if not args.dry_run:
         try:
             writer = DemoWriter(args.out, env_args, resume=args.resume,
-                                match_keys=("robot", "backend", "image_size", "rate_hz", "cameras"))
+                                match_keys=("robot", "backend", "image_size", "rate_hz", "cameras", "wrist_camera"))
         except BaseException:  # a .partial that cannot be resumed: say so with the arm released
             _release(backend, cameras)
             raise
