@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers.exports import make_policy
 
-from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
+from model.config import HeadConfig, PolicyConfig
 from model.policy import FocusPoolPolicy
 from service.runtime import PolicyRuntime
 from training.checkpoint import save_checkpoint
@@ -19,50 +20,6 @@ from training.export import export_bundle
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-IDENTITY = [False] * 3 + [True] * 6 + [False]
-
-
-def make_policy(pooling: str, stage: str, head: str) -> FocusPoolPolicy:
-    torch.manual_seed(0)
-    cfg = PolicyConfig(
-        encoder=EncoderConfig(stage=stage, pooling=PoolingConfig(method=pooling)),
-        head=HeadConfig(
-            kind=head, sampler="flow" if head == "flow" else "ddim", down_dims=(32, 64, 128), inference_steps=4
-        ),
-    )
-    policy = FocusPoolPolicy(cfg)
-    policy.set_normalizer(
-        {
-            "state": {
-                "min": [-0.3, -0.3, 0.8] + [-1] * 6 + [0.0],
-                "max": [0.3, 0.3, 1.2] + [1] * 6 + [0.08],
-                "identity": IDENTITY,
-            },
-            "action": {
-                "min": [-0.3, -0.3, 0.8] + [-1] * 6 + [-1.0],
-                "max": [0.3, 0.3, 1.2] + [1] * 6 + [1.0],
-                "identity": IDENTITY,
-            },
-        }
-    )
-    return policy.eval()
-
-
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    """``exported(pooling, stage, head)``: make_policy's bundle, exported once per module (an
-    export takes 20-30 s; the tests only read the bundle)."""
-    made: dict[tuple[str, str, str], tuple[FocusPoolPolicy, Path]] = {}
-
-    def get(pooling: str, stage: str, head: str) -> tuple[FocusPoolPolicy, Path]:
-        key = (pooling, stage, head)
-        if key not in made:
-            policy = make_policy(*key)
-            out = tmp_path_factory.mktemp("bundles") / "-".join(key)
-            made[key] = (policy, export_bundle(policy, out, name="parity", trained=False))
-        return made[key]
-
-    return get
 
 
 def frames(n=2, seed=0):

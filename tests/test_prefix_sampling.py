@@ -6,39 +6,19 @@ import json
 import httpx
 import numpy as np
 import pytest
-import torch
 
 from clients import protocol as P
 from clients.chunks import prefix_weights
 from clients.errors import InvalidField
 from clients.policy import Observation, Prefix
-from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
-from model.policy import FocusPoolPolicy
 from service.local_policy import LocalBundlePolicy
 from service.runtime import PolicyRuntime
-from training.export import export_bundle
 from training.torch_policy import TorchPolicy
 
 # exports graphs and starts a server: left out of `pytest -m "not slow"`
 pytestmark = pytest.mark.slow
 
-IDENTITY = [False] * 3 + [True] * 6 + [False]
 CAMS = ("agentview", "robot0_eye_in_hand")
-
-
-def make_policy(head: str = "diffusion") -> FocusPoolPolicy:
-    torch.manual_seed(0)
-    cfg = PolicyConfig(
-        encoder=EncoderConfig(stage="l1", pooling=PoolingConfig(method="focuspool")),
-        head=HeadConfig(kind=head, sampler="flow" if head == "flow" else "ddim", down_dims=(32, 64, 128),
-                        inference_steps=4),
-    )
-    policy = FocusPoolPolicy(cfg)
-    lim = {"min": [-0.3, -0.3, 0.8] + [-1] * 6 + [-1.0], "max": [0.3, 0.3, 1.2] + [1] * 6 + [1.0],
-           "identity": IDENTITY}
-    policy.set_normalizer({"state": {**lim, "min": lim["min"][:9] + [0.0], "max": lim["max"][:9] + [0.08]},
-                           "action": lim})
-    return policy.eval()
 
 
 def observation(seed: int = 0, frame_id: int = 0) -> Observation:
@@ -49,15 +29,11 @@ def observation(seed: int = 0, frame_id: int = 0) -> Observation:
 
 
 @pytest.fixture(scope="module")
-def bundles(tmp_path_factory):
-    root = tmp_path_factory.mktemp("prefix")
-    out = {}
-    for head in ("diffusion", "flow"):
-        policy = make_policy(head)
-        out[head] = (policy, export_bundle(policy, root / head, name=head, trained=False))
-    out["plain"] = (out["diffusion"][0], export_bundle(out["diffusion"][0], root / "plain", name="plain",
-                                                       trained=False, prefix=False))
-    return out
+def bundles(exported):
+    """FocusPool-L1 with each head, prefix-conditioned, and the diffusion one without (the
+    session's shared exports, tests/helpers/exports.py)."""
+    return {"diffusion": exported("focuspool", "l1", "diffusion"), "flow": exported("focuspool", "l1", "flow"),
+            "plain": exported("focuspool", "l1", "diffusion", prefix=False)}
 
 
 def committed(rows: int, seed: int = 3) -> np.ndarray:
