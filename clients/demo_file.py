@@ -35,7 +35,7 @@ class DemoWriter:
     """Appends demos to ``<out>.partial`` and publishes the finished file."""
 
     #: ``env_args["focuspool"]`` keys that must agree before a partial file is resumed
-    #: what a resumed file must share with the run going on (wrist_camera: the XArm7 twin's mount)
+    #: (``wrist_camera``: the XArm7 twin's wrist-camera mount)
     MATCH_KEYS: tuple[str, ...] = ("task", "robot", "image_size", "fast_render", "horizon", "wrist_camera")
 
     def __init__(self, out: str | Path, env_args: dict, *, resume: bool, match_keys: Iterable[str] | None = None):

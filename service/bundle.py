@@ -346,7 +346,7 @@ def write_manifest(bundle_dir: str | os.PathLike, fields: dict[str, Any], *, cre
     naming the field, rather than at a server, and writes ``manifest.json`` through a
     temporary file (a reader never finds half of one)."""
     bundle_dir = Path(bundle_dir)
-    data = {
+    data = {  # name, trained and created first, as a reader of the file expects to find them
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "name": fields.get("name"),

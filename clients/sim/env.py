@@ -181,7 +181,7 @@ class _XArm7GripperWithPads(XArm7Gripper):
 #: (the cube shows as a sliver only once the fingers are around it). The twin puts it on
 #: a bracket 10 cm beside the tool axis, across the closing direction, 5 cm down from the
 #: flange, looking at the axis 30 cm out: the object sits between the fingers from the
-#: hover on, as in the Panda's hand view. docs/xarm.md ("Cameras") gives the real mount.
+#: hover on, as in the Panda's hand view. docs/xarm.md ("Where the wrist camera goes") says how to mount the real one.
 XARM7_WRIST_CAMERA = {"pos": (0.10, 0.0, 0.05), "look_at": (0.0, 0.0, 0.30), "up": (1.0, 0.0, 0.0)}
 
 
