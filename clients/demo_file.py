@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Iterable
 
@@ -31,20 +32,44 @@ class ResumeError(ValueError):
     """A ``.partial`` file that cannot be resumed: cut off, or collected with other settings."""
 
 
+def check_destination(out: Path, *, resume: bool, overwrite: bool, extend: bool = False) -> None:
+    """Refuse, before anything is opened, a recording that would replace a finished file
+    or mix with an interrupted one the user did not name."""
+    partial = out.with_name(out.name + ".partial")
+    if extend and not out.exists() and not partial.exists():
+        raise FileNotFoundError(f"--extend: {out} does not exist; record it first (without --extend)")
+    if out.exists() and not (overwrite or extend):
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it or --extend to add demos to it")
+    if partial.exists() and not (resume or overwrite or extend):
+        raise FileExistsError(
+            f"{partial} is left from an interrupted run; pass --resume to continue it or --overwrite to start over"
+        )
+
+
 class DemoWriter:
-    """Appends demos to ``<out>.partial`` and publishes the finished file."""
+    """Appends demos to ``<out>.partial`` and publishes the finished file.
+
+    ``extend=True`` goes on from the finished ``<out>`` itself: a copy becomes the
+    ``.partial`` file (the finished one stays until the longer file replaces it), its demos
+    count as complete, and the recording continues with the seeds after its last one.
+    ``finish`` then draws the train/valid split again over all demos. An extension that
+    was interrupted resumes from its ``.partial`` like any other recording."""
 
     #: ``env_args["focuspool"]`` keys that must agree before a partial file is resumed
     #: (``wrist_camera``: the XArm7 twin's wrist-camera mount)
     MATCH_KEYS: tuple[str, ...] = ("task", "robot", "image_size", "fast_render", "horizon", "wrist_camera")
 
-    def __init__(self, out: str | Path, env_args: dict, *, resume: bool, match_keys: Iterable[str] | None = None):
+    def __init__(self, out: str | Path, env_args: dict, *, resume: bool, match_keys: Iterable[str] | None = None,
+                 extend: bool = False):
         import h5py
 
         out = Path(out)
         self.out = out
         self.partial = out.with_name(out.name + ".partial")
-        if resume and self.partial.exists():
+        copied = extend and not self.partial.exists()
+        if copied:
+            self._reopen_finished()
+        if (resume or extend) and self.partial.exists():
             try:
                 self.f = h5py.File(self.partial, "a")
             except OSError as e:
@@ -53,14 +78,13 @@ class DemoWriter:
                     "being written. Delete it (or run without --resume) to start over."
                 ) from None
             self.data = self.f.require_group("data")
-            stored = json.loads(self.data.attrs.get("env_args", "{}")).get("focuspool", {})
-            wanted = env_args["focuspool"]
-            for key in (self.MATCH_KEYS if match_keys is None else tuple(match_keys)):
-                if stored.get(key) != wanted.get(key):
-                    raise ResumeError(
-                        f"{self.partial} was collected with {key}={stored.get(key)!r}, "
-                        f"this run asks for {wanted.get(key)!r}"
-                    )
+            try:
+                self._check_settings(env_args, self.MATCH_KEYS if match_keys is None else tuple(match_keys))
+            except ResumeError:
+                if copied:  # the copy made for this refused extension is not an interrupted recording
+                    self.f.close()
+                    self.partial.unlink()
+                raise
             self._drop_incomplete()
         else:
             self.f = h5py.File(self.partial, "w")
@@ -68,6 +92,34 @@ class DemoWriter:
             self.data.attrs["env_args"] = json.dumps(env_args)
             self.data.attrs["total"] = 0
             self.f.flush()
+
+    def _check_settings(self, env_args: dict, keys: tuple[str, ...]) -> None:
+        stored = json.loads(self.data.attrs.get("env_args", "{}")).get("focuspool", {})
+        wanted = env_args["focuspool"]
+        for key in keys:
+            if stored.get(key) != wanted.get(key):
+                raise ResumeError(
+                    f"{self.partial} was collected with {key}={stored.get(key)!r}, "
+                    f"this run asks for {wanted.get(key)!r}"
+                )
+
+    def _reopen_finished(self) -> None:
+        """The finished file as a ``.partial`` one: demos marked complete, the split dropped,
+        the next seed after the last one tried. Copied under a temporary name first, so a
+        copy cut off half-way is never taken for a partial recording."""
+        import h5py
+
+        tmp = self.partial.with_name(self.partial.name + ".copying")
+        shutil.copyfile(self.out, tmp)
+        with h5py.File(tmp, "a") as f:
+            data = f["data"]
+            for name in data:
+                data[name].attrs[COMPLETE_ATTR] = True
+            if "mask" in f:
+                del f["mask"]
+            seeds = [int(data[name].attrs["seed"]) for name in data]
+            data.attrs[NEXT_SEED_ATTR] = max(seeds, default=-1) + 1
+        os.replace(tmp, self.partial)
 
     def _drop_incomplete(self) -> None:
         names = sorted(self.data.keys(), key=lambda n: int(n.split("_")[1]))

@@ -271,6 +271,7 @@ def test_cli_config_resolution(tmp_path):
     assert _cli_config("--set", "action_mode=delta", "--set", "delta_frame=base").delta_frame == "base"
     with pytest.raises(ValueError, match="delta_frame.*action_mode='delta' only"):
         _cli_config("--set", "delta_frame=world")
+    assert _cli_config("--init-from", "runs/a/best").init_from == "runs/a/best"
 
 
 def test_environment_variables_sit_between_the_config_file_and_the_flags(tmp_path, monkeypatch):
@@ -608,3 +609,36 @@ def test_a_non_finite_loss_or_gradient_stops_training_and_writes_no_checkpoint(d
     # the saved weights are the finite ones
     policy, _ = load_policy(out / "latest")
     assert all(torch.isfinite(p).all() for p in policy.parameters())
+
+
+def test_a_fine_tuned_run_starts_from_the_checkpoints_weights_with_its_own_normaliser(demo_file, tmp_path):
+    Trainer(smoke_cfg(demo_file, tmp_path / "a", max_steps=2)).fit()
+    source = load_file(str(tmp_path / "a" / "best" / "policy.safetensors"))
+    more = tmp_path / "more.hdf5"  # another recording: other windows, other stats
+    write_synthetic_file(str(more), n_demos=6, length=43)
+    tuned = Trainer(smoke_cfg(more, tmp_path / "b", max_steps=2, init_from=str(tmp_path / "a" / "best")))
+    start = tuned.policy.state_dict()
+    for key, value in source.items():
+        if key.split(".")[0] in ("state_normalizer", "action_normalizer"):
+            assert not torch.equal(start[key], value), key  # fitted to this run's data, not carried over
+        else:
+            assert torch.equal(start[key], value), key
+    ema = tuned.ema.model.state_dict()
+    assert all(torch.equal(ema[k], start[k]) for k in start)  # the EMA starts where the model does
+    assert tuned.step == 0 and tuned.scheduler.last_epoch == 0  # a fresh schedule, not the source's
+    tuned.fit()
+    assert read_meta(tmp_path / "b" / "latest")["init_from"]["step"] == read_meta(tmp_path / "a" / "best")["step"]
+    # the run resumes without reloading the source, and keeps the record of where it began
+    (tmp_path / "a" / "best" / "policy.safetensors").unlink()
+    resumed = Trainer(smoke_cfg(more, tmp_path / "b", max_steps=3, init_from=str(tmp_path / "a" / "best")),
+                      resume=True)
+    assert resumed.init_source["checkpoint"] == str(tmp_path / "a" / "best")
+
+
+def test_fine_tuning_refuses_a_checkpoint_of_another_policy(demo_file, tmp_path):
+    Trainer(smoke_cfg(demo_file, tmp_path / "a", max_steps=1)).fit()
+    src = str(tmp_path / "a" / "best")
+    with pytest.raises(ValueError, match="policy config differs .*kernel_size"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "b", init_from=src, **{"policy.head.kernel_size": 3}))
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        Trainer(smoke_cfg(demo_file, tmp_path / "d", init_from=str(tmp_path)))

@@ -36,7 +36,7 @@ from typing import Iterator  # noqa: E402
 import numpy as np  # noqa: E402
 
 from clients.cli_support import add_debug_flag, run_cli  # noqa: E402
-from clients.demo_file import DemoWriter  # noqa: E402
+from clients.demo_file import DemoWriter, check_destination  # noqa: E402
 
 #: exit status when the cap on attempts ended the run before --episodes demos: a result to resume,
 #: not an error (clients.cli_support: 2 is a usage error, 1 a bug)
@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="first episode seed to try (default 0); further attempts use the following seeds")
     add("--resume", action="store_true",
         help="reopen <out>.partial, keep its complete demos and continue with the seeds after them")
+    add("--extend", action="store_true",
+        help="add demos to the finished <out> until it holds --episodes, with the seeds after its last one; "
+             "the file stays whole until the longer one replaces it, and the train/valid split is drawn again")
     add("--full-quality", action="store_true",
         help="render with robosuite's full quality (640x480 buffer, 4x MSAA, shadows) instead of the fast renderer")
     add("--image-size", type=int, default=84, help="camera image height and width in pixels (default 84)")
@@ -213,13 +216,8 @@ def collect(args: argparse.Namespace) -> int:
         raise ValueError("--episodes must be at least 1")
     out: Path = args.out
     partial = out.with_name(out.name + ".partial")
-    if out.exists() and not args.overwrite:
-        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
-    if partial.exists() and not (args.resume or args.overwrite):
-        raise FileExistsError(
-            f"{partial} is left from an interrupted run; pass --resume to continue it or --overwrite to start over"
-        )
-    if args.overwrite and not args.resume and partial.exists():
+    check_destination(out, resume=args.resume, overwrite=args.overwrite, extend=args.extend)
+    if args.overwrite and not (args.resume or args.extend) and partial.exists():
         partial.unlink()
     out.parent.mkdir(parents=True, exist_ok=True)
 
@@ -228,10 +226,10 @@ def collect(args: argparse.Namespace) -> int:
     env_kwargs = dict(
         task=task, robot=robot, render=True, image_size=args.image_size, fast_render=fast, horizon=args.horizon
     )
-    writer = DemoWriter(out, env_args, resume=args.resume)
+    writer = DemoWriter(out, env_args, resume=args.resume, extend=args.extend)
     have = writer.count
     start_seed = args.seed_start
-    if args.resume:
+    if args.resume or args.extend:
         tried = [s + 1 for s in writer.seeds()] + ([writer.next_seed] if writer.next_seed is not None else [])
         start_seed = max([start_seed, *tried])
         if have:

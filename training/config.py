@@ -85,6 +85,11 @@ class TrainConfig(_Strict):
     checkpoint_every_steps: int = Field(500, ge=1, description="how often 'latest' is rewritten")
     log_every_steps: int = Field(10, ge=1)
     pretrained: str | None = Field(None, description="local torchvision resnet18 state-dict file")
+    init_from: str | None = Field(
+        None, description="fine-tuning: a checkpoint directory (another run's best/ or latest/) whose EMA weights "
+                          "start this run, model and EMA alike; its policy config must be this "
+                          "run's, while the optimiser, LR schedule, step and normaliser start fresh from this "
+                          "run's data")
     action_mode: Literal["absolute", "delta"] = "absolute"
     delta_frame: Literal["auto", "world", "base"] = Field(
         "auto", description="the frame 7-d delta actions were commanded in: auto reads it from the file's env_args "

@@ -86,6 +86,8 @@ _COLLECTIVE_TIMEOUT = timedelta(hours=4)
 # What decides the data order or the targets: a resume that changed one would train on
 # other windows than its checkpoint's normaliser and sampler position describe
 _RESUME_FIXED = ("seed", "batch_size", "data_split", "action_mode")
+#: the policy's modules fitted to the data trained on, not learned: a fine-tuned run keeps its own
+_NORMALISERS = ("state_normalizer", "action_normalizer")
 
 
 def _described(arith: str) -> str:
@@ -145,6 +147,7 @@ class Trainer:
         # claimed again under fit's lock: the lock is let go while the data loads, and a
         # second fresh training of this directory may have finished a run there meanwhile
         self._claim_at_fit = not resume
+        self._resuming = resume
         seed_all(cfg.seed)
 
         self._load_data()
@@ -223,6 +226,9 @@ class Trainer:
             # (left random, that baseline alone would train a full ResNet from scratch)
             for trunk in (m for m in self.policy.modules() if isinstance(m, ResNet18Trunk)):
                 load_resnet18_file(trunk, cfg.pretrained)
+        # a resume takes its weights from its own checkpoint, and where they began from its meta
+        fine_tune = cfg.init_from and not self._resuming
+        self.init_source = self._load_initial_weights(cfg.init_from) if fine_tune else None
         self.policy.to(self.device)
         if self.world > 1:  # same initial weights everywhere, but each rank its own noise
             seed_all(cfg.seed + self.rank)
@@ -230,6 +236,28 @@ class Trainer:
         self.model: torch.nn.Module = self.policy
         if self.world > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(self.policy)
+
+    def _load_initial_weights(self, source: str) -> dict[str, Any]:
+        """Fine-tuning's start: another checkpoint's EMA weights, all but its normaliser,
+        which stays the one of this run's data (the one the bundle will serve with).
+        Returns what the checkpoints record of where the weights came from."""
+        meta = read_meta(source)
+        saved = meta["train_config"]
+        # (action_dim there tells 7-d deltas from 10-d absolute targets)
+        changed = policy_config_differences(saved["policy"], self.cfg.policy)
+        if changed:
+            raise ValueError(f"init_from {source}: its policy config differs from this run's in {', '.join(changed)}")
+        own = {k for k in self.policy.state_dict() if k.split(".")[0] in _NORMALISERS}
+        weights = {k: v for k, v in load_policy_weights(source).items() if k not in own}
+        missing, unexpected = self.policy.load_state_dict(weights, strict=False)
+        if set(missing) - own or unexpected:
+            raise ValueError(f"init_from {source}: its weights do not fit this policy (missing "
+                             f"{sorted(set(missing) - own)[:5]}, unexpected {unexpected[:5]})")
+        if self.rank == 0:
+            print(f"focuspool-train: weights from {source} (step {meta['step']}); optimiser, schedule and "
+                  "normaliser start fresh", file=sys.stderr)
+        return {"checkpoint": str(source), "step": int(meta["step"]), "dataset_sha256": meta["dataset_sha256"],
+                "code": meta.get("code")}
 
     def _build_optimizer(self) -> None:
         """AdamW, the epoch order of the batches, the step budget and the LR schedule."""
@@ -290,6 +318,7 @@ class Trainer:
             "evaluation": evaluation,
             "best_success": self.best_success,
             "code": self.code,
+            "init_from": self.init_source,
         }
 
     def save_latest(self) -> None:
@@ -368,6 +397,7 @@ class Trainer:
         if changed and self.rank == 0:
             print(f"focuspool-train: resuming with changed settings: {', '.join(changed)}", file=sys.stderr)
         self.policy.load_state_dict(state["model"])
+        self.init_source = meta.get("init_from")
         if self.ema is not None:
             self.ema.model.load_state_dict(load_policy_weights(latest))
         self.optimizer.load_state_dict(state["optimizer"])

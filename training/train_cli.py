@@ -24,7 +24,7 @@ def _build_cli_config(args: argparse.Namespace) -> TrainConfig:
     direct = {
         "data": args.data, "out": args.out, "epochs": args.epochs, "batch_size": args.batch_size,
         "device": args.device, "precision": args.precision, "num_workers": args.workers, "seed": args.seed,
-        "pretrained": args.pretrained,
+        "pretrained": args.pretrained, "init_from": args.init_from,
     }
     overrides.insert(0, {k: v for k, v in direct.items() if v is not None})
     if args.pooling:
@@ -75,6 +75,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, help="DataLoader worker processes")
     parser.add_argument("--seed", type=int, help="random seed (data order, crops, noise)")
     parser.add_argument("--pretrained", help="local torchvision resnet18 state-dict file for the backbones")
+    parser.add_argument("--init-from", metavar="CHECKPOINT",
+                        help="fine-tune: start from this checkpoint's weights (e.g. runs/A/best; same policy "
+                             "config), with a fresh optimiser, schedule and normaliser for this run's --data")
     parser.add_argument("--resume", action="store_true",
                         help="continue from OUT/latest (model, EMA, optimiser, scheduler, step, RNG); without "
                              "--preset/--config the run's saved config is used, and the flags given override it")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from clients.demo_file import DemoWriter
+from clients.demo_file import DemoWriter, check_destination
 from clients.layout import CAMERAS
 
 #: the recording's control rate (Hz): the expert's per-step motion was tuned for 20 Hz
@@ -73,12 +73,7 @@ def collect_through_xarm(args) -> int:
     if args.workers > 1:
         print("focuspool-collect: --through xarm runs one twin in real time; --workers is ignored", file=sys.stderr)
     out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists() and not (args.resume or args.overwrite):
-        raise FileExistsError(f"{partial} is left from an interrupted run; pass --resume to continue it or "
-                              "--overwrite to start over")
+    check_destination(out, resume=args.resume, overwrite=args.overwrite, extend=args.extend)
     out.parent.mkdir(parents=True, exist_ok=True)
     limits = load_limits("sim", None, [])
     backend = SimXArmBackend(task=task, image_size=args.image_size, seed=args.seed_start, horizon=args.horizon)
@@ -86,7 +81,7 @@ def collect_through_xarm(args) -> int:
     try:
         env_args = recording_env_args(backend, CAMERAS, args.image_size, args.rate, backend.env.env_args())
         env_args["focuspool"]["recorded_by"] = "focuspool-collect --through xarm (scripted expert)"
-        writer = DemoWriter(out, env_args, resume=args.resume, match_keys=MATCH_KEYS)
+        writer = DemoWriter(out, env_args, resume=args.resume, match_keys=MATCH_KEYS, extend=args.extend)
         return _episodes(args, backend, limits, writer, drive_episode)
     finally:
         backend.close()
