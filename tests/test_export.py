@@ -135,7 +135,8 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     policy = FocusPoolPolicy(PolicyConfig(head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2, sampler="ddim")))
     ckpt = save_checkpoint(tmp_path / "best", policy, {
         "step": 5, "dataset_sha256": sha256_file(data),
-        "embodiment": {"robot": "XArm7", "frame": "base", "rate_hz": 10.0}})
+        "embodiment": {"robot": "XArm7", "frame": "base", "rate_hz": 10.0},
+        "init_from": {"checkpoint": "runs/first/best", "step": 3500}})
     summary = {"task": "lift", "robot": "Panda", "transport": "zenoh_query", "episodes": 20, "successes": 17,
                "success_rate": 0.85, "ci95": [0.64, 0.95], "per_seed": [{"seed": 7}, {"seed": 26}]}
     (tmp_path / "summary.json").write_text(json.dumps(summary))
@@ -149,6 +150,7 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     prov = manifest["provenance"]
     assert prov["dataset"] == {"file": "demos.hdf5", "sha256": sha256_file(data), "demos": 3}
     assert prov["training_commit"] == "abc123" and prov["step"] == 5
+    assert prov["fine_tuned_from"] == {"checkpoint": "runs/first/best", "step": 3500}
     assert prov["closed_loop"]["successes"] == 17 and prov["closed_loop"]["seeds"] == [7, 26]
     files_before = {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"}
     summary["successes"] = 18

@@ -7,7 +7,13 @@ import sys
 import pytest
 
 from clients.stats import wilson_interval
-from training import suite, suite_results
+from training import suite, suite_cells, suite_results
+
+
+@pytest.fixture(autouse=True)
+def _no_repository_records(monkeypatch, tmp_path):
+    """The repository's own committed cells (docs/results/suite) stay out of these tests."""
+    monkeypatch.setattr(suite_cells, "DEFAULT_DIR", tmp_path / "repository-cells")
 
 
 def test_methods_cross_with_stages_unless_a_stage_is_fixed():
@@ -331,7 +337,7 @@ def test_bad_arguments_exit_2_naming_them(capsys):
 def test_a_real_run_then_the_same_command_resumes(tmp_path, capsys):
     out = tmp_path / "suite"
     argv = ["--tasks", "lift", "--methods", "focuspool:l2", "--preset", "smoke", "--demos", "2",
-            "--episodes", "1", "--workers", "1", "--out", str(out)]
+            "--episodes", "1", "--workers", "1", "--out", str(out), "--cells", "none"]
     assert suite.main(argv) == 0
     first = capsys.readouterr().out
     assert "collect 2 lift demos" in first and "train lift_panda/focuspool_l2_s0" in first
@@ -373,8 +379,102 @@ def test_a_failed_cell_is_named_and_the_suite_exits_3(tmp_path, capsys):
     bad.write_text("not hdf5")
     out = tmp_path / "suite"
     rc = suite.main(["--tasks", "lift", "--data", f"lift={bad}", "--methods", "focuspool:l2", "--preset", "smoke",
-                     "--episodes", "1", "--out", str(out)])
+                     "--episodes", "1", "--out", str(out), "--cells", str(tmp_path / "cells")])
     assert rc == suite.EXIT_CELLS_FAILED == 3
     err = capsys.readouterr().err
     assert "focuspool-suite: failed: train lift_panda/focuspool_l2_s0" in err and "exit 2" in err
     assert (out / "results.md").is_file()
+
+
+def test_an_evaluated_cell_is_recorded_and_a_recorded_cell_is_skipped_and_reported(tmp_path, capsys):
+    out, cells = tmp_path / "suite", tmp_path / "cells"
+    run = _fake_run(out, "focuspool", "l2", successes=40)
+    (run / "train.done.json").write_text("{}")
+    (out / "data").mkdir()
+    (out / "data" / "lift_panda.hdf5").write_bytes(b"")
+    argv = ["--tasks", "lift", "--methods", "focuspool:l2", "--out", str(out), "--cells", str(cells)]
+    st = suite.Suite(suite._parser().parse_args(argv))
+    st._call = lambda *a: pytest.fail(f"nothing is left to run: {a}")
+    assert st.run(suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])) == 0
+    record = json.loads((cells / "lift_focuspool_l2.json").read_text())
+    assert (record["successes"], record["episodes"], record["checkpoint_step"]) == (40, 50, 100)
+    assert record["evaluation"] == {"seed_start": 200000, "episodes": 50, "noise_stream": 0, "sampler": None,
+                                    "inference_steps": None}
+    assert [e["seed"] for e in record["per_seed"]] == list(range(200000, 200050)) and not record["per_seed_lost"]
+    assert record["train_config"]["policy"]["encoder"]["pooling"]["method"] == "focuspool" and record["cpu"]
+
+    # the machine changes: the run is gone, the record stays and stands in for it
+    import shutil
+
+    shutil.rmtree(out)
+    capsys.readouterr()
+    assert suite.main([*argv, "--dry-run"]) == 0
+    assert "lift_panda/focuspool_l2_s0: committed" in capsys.readouterr().out
+    again = suite.Suite(suite._parser().parse_args(argv))
+    again._call = lambda *a: pytest.fail(f"a committed cell is not run again: {a}")
+    assert again.run(suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])) == 0
+    assert "committed in" in capsys.readouterr().out
+    assert "| lift | Panda | focuspool | l2 | 1 | 40/50 = 80.0% |" in (out / "results.md").read_text()
+    # another evaluation (unseeded noise) is another measurement: not skipped
+    other = suite.Suite(suite._parser().parse_args([*argv, "--noise-stream", "none"]))
+    assert other.committed(suite.grid(["lift"], "Panda", [("focuspool", "l2")], [0])[0]) is None
+
+
+def _lost(method, stage, successes):
+    return suite_cells.lost_record(
+        suite_results.Cell("stack", "Panda", method, stage, 0), episodes=50, successes=successes,
+        evaluation=suite_cells.protocol(200000, 50, 0), note="run lost with the machine", trained_steps=6150)
+
+
+def test_a_lost_result_is_reported_with_its_counts_and_never_paired(tmp_path):
+    cells = tmp_path / "cells"
+    for record in (_lost("focuspool", "l2", 37), _lost("avgpool", "l4", 38)):
+        suite_cells.write_record(cells, record)
+    records = suite_cells.read_records(cells)
+    table = suite_cells.render_table(records)
+    assert "| stack/Panda | 74.0% (l2) | 76.0% (avgpool l4) | -3% | - |" in table  # counts, no pairing
+    assert "Per-seed outcomes lost with their runs (counts only, never paired): stack/avgpool_l4, " in table
+    doc = tmp_path / "results.md"
+    doc.write_text("# Results\n\nby hand\n")
+    suite_cells.write_table(doc, records)
+    suite_cells.write_table(doc, records)  # a second time replaces the block, nothing else
+    text = doc.read_text()
+    assert text.startswith("# Results\n\nby hand\n") and text.count(suite_cells.TABLE_BEGIN) == 1
+    assert suite.main(["--cells", str(cells), "--table", str(doc)]) == 0 and doc.read_text() == text
+
+
+def test_a_record_that_is_not_whole_stops_the_suite_naming_the_file_and_field(tmp_path, capsys):
+    cells = tmp_path / "cells"
+    path = suite_cells.write_record(cells, _lost("avgpool", "l4", 38))
+    record = json.loads(path.read_text())
+    for broken, field in (({**record, "successes": None}, "'successes'"),
+                          ({**record, "per_seed_lost": False}, "'per_seed' must list all 50"),
+                          ({**record, "successes": 51}, "is not a count")):
+        path.write_text(json.dumps(broken))
+        assert suite.main(["--cells", str(cells), "--dry-run"]) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and field in err
+    path.write_text('{"schema": 1, "task": "st')  # cut off
+    assert suite.main(["--cells", str(cells), "--dry-run"]) == 2
+    assert "not JSON" in capsys.readouterr().err
+    # a record being written is never read as one
+    assert not list(cells.glob("*.partial"))
+
+
+def test_commit_puts_the_record_alone_into_git(tmp_path):
+    import subprocess
+
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True,
+                               text=True).stdout
+
+    git("init", "-q")
+    git("config", "user.email", "t@example.org")
+    git("config", "user.name", "t")
+    (tmp_path / "other.txt").write_text("staged, not the suite's")
+    git("add", "other.txt")
+    path = suite_cells.write_record(tmp_path / "docs" / "results" / "suite", _lost("avgpool", "l4", 38))
+    assert suite_cells.git_commit_record(path, "suite: stack avgpool-l4") is None
+    assert git("show", "--name-only", "--format=%s", "HEAD").split() == [
+        "suite:", "stack", "avgpool-l4", "docs/results/suite/stack_avgpool_l4.json"]
+    assert git("diff", "--cached", "--name-only").split() == ["other.txt"]  # still staged

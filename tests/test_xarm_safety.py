@@ -626,3 +626,169 @@ def test_a_planning_step_that_raises_brakes_instead_of_stopping_the_stream():
     r.step(START.pos + [0.0, 0.25, 0.0], START.rot)
     assert r.limited["trajectory_error"] == 1
     assert before - float(np.linalg.norm(r.vel)) == pytest.approx(LIMITS.max_accel * dt, rel=1e-6)
+
+
+# --------------------------------------------------------- the mutation run's survivors (docs/mutation.md)
+@pytest.mark.parametrize("field,value", [("workspace_max", (0.5, float("nan"), 0.3)),
+                                         ("workspace_min", (0.1, float("-inf"), 0.0)),
+                                         ("cone_axis", ("0", 0.0, -1.0))])
+def test_a_limit_vector_with_a_non_number_in_it_is_refused_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"{field} must be three finite numbers"):
+        SafetyLimits(**{field: value})
+
+
+def test_the_gripper_range_cannot_go_past_fully_closed():
+    with pytest.raises(ValueError, match="gripper_min/gripper_max"):
+        SafetyLimits(gripper_max=1.5)
+
+
+# a direction whose unit vector's dot products round past +-1 (arccos of them would be NaN)
+ROUNDING = np.array([1.304, 0.947, -0.704])
+
+
+def test_the_tilt_is_exact_where_the_dot_product_rounds_past_one():
+    away = SafetyLayer(SafetyLimits(tool_axis=tuple(ROUNDING), cone_axis=tuple(-ROUNDING)))
+    assert away.tilt(np.eye(3)) == pytest.approx(np.pi)  # pointing straight away, not NaN
+    along = SafetyLayer(SafetyLimits(tool_axis=tuple(ROUNDING), cone_axis=tuple(ROUNDING)))
+    assert along.tilt(np.eye(3)) == 0.0
+
+
+def test_axes_given_at_any_length_act_as_their_directions():
+    long = SafetyLayer(SafetyLimits(tool_axis=(0.0, 0.0, 2.0), cone_axis=(0.0, 0.0, -3.0)))
+    tilted = rotation.axis_angle_to_matrix([0.4, 0.0, 0.0]) @ START.rot
+    assert long.tilt(tilted) == pytest.approx(SafetyLayer(SafetyLimits()).tilt(tilted)) == pytest.approx(0.4)
+
+
+def test_a_target_pointing_straight_away_from_a_slanted_cone_is_turned_onto_its_edge():
+    import dataclasses
+
+    # no basis vector is perpendicular to this tool axis: the fallback turn must be normalised
+    lim = dataclasses.replace(LIMITS, tool_axis=tuple(ROUNDING), cone_axis=tuple(-ROUNDING), max_rot_step_rad=4.0)
+    s = SafetyLayer(lim)
+    across = np.cross(ROUNDING, [1.0, 0.0, 0.0])
+    s.reset(Target(START.pos, rotation.axis_angle_to_matrix(across / np.linalg.norm(across) * np.pi), -1.0))
+    away = np.eye(3)  # the tool axis along ROUNDING: straight away from the cone
+    assert s.tilt(away) == pytest.approx(np.pi)
+    safe, why = s.filter(action(START.pos, away))
+    assert "orientation" in why and s.tilt(safe.rot) == pytest.approx(lim.max_tilt_rad, abs=1e-6)
+
+
+def test_the_arm_may_not_start_just_outside_the_cone():
+    just_out = rotation.axis_angle_to_matrix([LIMITS.max_tilt_rad + 0.01, 0.0, 0.0]) @ START.rot
+    with pytest.raises(SafetyError, match="max_tilt_rad"):
+        SafetyLayer(LIMITS).reset(Target(START.pos, just_out, -1.0))
+
+
+def test_every_servo_counter_moves_by_one_a_tick_at_most_and_only_when_its_limit_acts():
+    r = RateLimiter(LIMITS, 0.01)
+    r.reset(START.pos, START.rot)
+
+    def run(pos, rot, ticks):
+        for _ in range(ticks):
+            before = dict(r.limited)
+            r.step(pos, rot)
+            for key in set(before) | set(r.limited):
+                assert 0 <= r.limited[key] - before.get(key, 0) <= 1, key
+
+    run(START.pos, START.rot, 20)  # at rest on its target: nothing limits
+    assert sum(r.limited.values()) == 0
+    run(START.pos + [0.2, 0.0, 0.0], START.rot, 150)  # a long move, well inside the box
+    assert r.limited["speed"] > 0 and r.limited["accel"] > 0 and r.limited["workspace_brake"] == 0
+    run(START.pos + [0.2, 0.0, 0.0], rotation.rpy_to_matrix([np.pi, 0.0, 2.0]), 200)
+    assert r.limited["angular_speed"] > 0 and r.limited["angular_accel"] > 0
+    run(np.array([0.9, 0.0, 0.1]), START.rot, 100)  # toward a target past the x face
+    assert r.limited["workspace_brake"] > 0 and r.pos[0] <= LIMITS.workspace_max[0]
+
+
+def test_the_speed_and_accel_counters_count_the_ticks_at_their_limits():
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    at_speed = at_accel = 0
+    for _ in range(150):
+        r.step(START.pos + [0.2, 0.0, 0.0], START.rot)
+        at_speed += float(np.linalg.norm(r.vel)) >= LIMITS.max_speed * (1 - 1e-6)
+        at_accel += float(np.linalg.norm(r.acc)) >= LIMITS.max_accel * (1 - 1e-6)
+    assert r.limited["speed"] == at_speed > 10 and r.limited["accel"] == at_accel > 0
+
+
+def test_at_the_wall_from_the_first_tick_the_command_stays_on_it_and_the_next_plan_starts_from_it():
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    face = np.array([LIMITS.workspace_max[0], 0.0, 0.1])
+    r.reset(face, START.rot)
+    pos, _ = r.step(face + [0.1, 0.0, 0.0], START.rot)  # the target is outside: no motion into the wall
+    assert pos[0] == LIMITS.workspace_max[0] and np.all(r.vel == 0.0)
+    # sliding along the wall: each tick the brake changes Ruckig's velocity, the next plan
+    # starts from the acceleration that was commanded, not from the one Ruckig wanted
+    for _ in range(40):
+        before, vel = r.limited["workspace_brake"], r.vel.copy()
+        r.step(face + [0.1, 0.2, 0.0], START.rot)
+        if r.limited["workspace_brake"] > before:
+            np.testing.assert_allclose(r.acc, (r.vel - vel) / dt, atol=1e-12)
+    assert r.limited["workspace_brake"] > 0 and r.pos[0] == LIMITS.workspace_max[0]
+
+
+def test_with_no_direction_to_the_target_the_axis_limits_split_the_cartesian_ones_evenly():
+    r = RateLimiter(LIMITS, 0.01)
+    r.reset(START.pos, START.rot)
+    r.step(START.pos, START.rot)  # the target is where the command is
+    for name, limit in (("max_acceleration", LIMITS.max_accel), ("max_jerk", LIMITS.max_jerk)):
+        axes = np.array(getattr(r._in, name))
+        assert axes.shape == (3,) and np.linalg.norm(axes) == pytest.approx(limit), name
+
+
+def test_a_diagonal_move_keeps_the_cartesian_limits_and_ramps_into_its_cruise():
+    """On a diagonal each axis gets its share of the limits, so Ruckig itself plans within
+    max_speed; a planner allowed more per axis would be cut at max_speed, an acceleration
+    dropping to zero in one tick (a jerk of max_accel / dt)."""
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    goal = START.pos + [0.15, 0.15, 0.15]
+    path = np.array([START.pos, *[r.step(goal, START.rot)[0] for _ in range(250)]])
+    vel = np.diff(path, axis=0) / dt
+    acc = np.diff(vel, axis=0) / dt
+    assert np.linalg.norm(vel, axis=1).max() <= LIMITS.max_speed * (1 + 1e-6)
+    assert np.linalg.norm(acc, axis=1).max() <= LIMITS.max_accel * (1 + 1e-6)
+    assert np.linalg.norm(np.diff(acc, axis=0), axis=1).max() / dt <= LIMITS.max_jerk * 1.05
+    np.testing.assert_allclose(path[-1], goal, atol=1e-4)
+
+
+def test_a_failed_plan_brakes_at_max_accel_and_counts_it_as_such():
+    dt = 0.01
+    r = RateLimiter(LIMITS, dt)
+    r.reset(START.pos, START.rot)
+    for _ in range(60):
+        r.step(START.pos + [0.0, 0.25, 0.0], START.rot)
+
+    class FailingPlanner:
+        def update(self, inp, out):
+            raise RuntimeError("[ruckig] error in step 2 in dof: 1")
+
+    r._otg, accel, vel = FailingPlanner(), r.limited["accel"], r.vel.copy()
+    r.step(START.pos + [0.0, 0.25, 0.0], START.rot)
+    assert r.limited["accel"] == accel + 1
+    np.testing.assert_allclose(r.acc, (r.vel - vel) / dt, atol=1e-12)  # no stale plan carried over
+
+
+def test_a_tracking_error_of_exactly_the_limit_is_allowed_however_long_it_lasts():
+    from clients.xarm.safety import MotionMonitor
+
+    m = MotionMonitor(LIMITS, joint_limits=None)
+    commanded = np.array([0.0, 0.0, LIMITS.max_tracking_error_m])
+    assert np.linalg.norm(commanded) == LIMITS.max_tracking_error_m  # exactly, in floating point
+    for t in np.arange(0.0, 3.0, 0.1):
+        m.check(np.zeros(3), commanded, np.zeros(7), float(t))
+
+
+def test_a_joint_exactly_its_margin_from_a_limit_is_allowed_and_closer_is_not():
+    from clients.xarm.safety import MotionMonitor
+
+    m = MotionMonitor(LIMITS, joint_limits=(np.zeros(7), np.full(7, 3.0)))
+    q = np.full(7, 1.5)
+    q[2] = LIMITS.joint_margin_rad  # margin q - 0 is exactly joint_margin_rad
+    m.check(np.zeros(3), None, q, 0.0)
+    q[2] = np.nextafter(LIMITS.joint_margin_rad, 0.0)
+    with pytest.raises(SafetyError, match="joint 3"):
+        m.check(np.zeros(3), None, q, 0.1)

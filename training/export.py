@@ -430,6 +430,8 @@ def _export_cli(args: argparse.Namespace) -> int:
             "training_config": meta.get("train_config"),
             "training_commit": args.training_commit,
             "step": meta.get("step"),
+            # a fine-tuned run: the checkpoint it started from (focuspool-train --init-from)
+            "fine_tuned_from": meta.get("init_from"),
             "evaluation": meta.get("evaluation"),
             "closed_loop": _evaluation_record(args.evaluation) if args.evaluation else None,
         },

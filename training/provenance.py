@@ -67,3 +67,12 @@ def short(version: dict[str, Any]) -> str:
     if version.get("git_commit"):
         name += f"@{str(version['git_commit'])[:9]}{'+changes' if version.get('git_dirty') else ''}"
     return name
+
+
+def cpu_model() -> str:
+    """The CPU's model name as the kernel reports it (``?`` where it does not)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "?")
+    except OSError:
+        return "?"

@@ -41,6 +41,7 @@ from clients.hashing import sha256_file
 from clients.lifetime import die_with_parent
 from model.config import PoolingMethod
 
+from . import suite_cells
 from .checkpoint import read_meta
 from .config import (
     build_config,
@@ -188,6 +189,10 @@ class Suite:
         self.device = auto_device() if args.device == "auto" else args.device
         self.preset = args.preset if args.preset != "auto" else ("paper" if self.device.startswith("cuda") else "cpu")
         self.failures: list[str] = []
+        self.cells_dir = None if args.cells is None else Path(args.cells)
+        self.records = suite_cells.read_records(self.cells_dir) if self.cells_dir else []
+        self.protocol = suite_cells.protocol(args.eval_seed_start, args.episodes, args.noise_stream)
+        self._step_s: float | None = None  # wall time of the last step run
 
     # -------------------------------------------------------------------- paths
     def data_path(self, cell: Cell) -> Path:
@@ -221,7 +226,7 @@ class Suite:
             f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
             f.flush()
             rc = run_step(cmd, f)
-        dt = time.monotonic() - t0
+        dt = self._step_s = time.monotonic() - t0
         if rc == STOPPED:
             raise KeyboardInterrupt  # the step stopped as asked and saved what it had
         if rc != 0:
@@ -316,6 +321,35 @@ class Suite:
         return self._call(f"evaluate {cell.group}/{cell.name} on seeds {self.a.eval_seed_start}+{self.a.episodes}",
                           cmd, self.run_dir(cell).parent / f"{cell.name}.eval.log")
 
+    def committed(self, cell: Cell) -> dict | None:
+        return suite_cells.committed(self.records, cell, self.protocol)
+
+    def commit_cell(self, cell: Cell) -> None:
+        """The evaluated cell into the repository's records (and, with --commit, into git)."""
+        if self.cells_dir is None:
+            return
+        summary = json.loads((self.eval_dir(cell) / "summary.json").read_text())
+        record = suite_cells.build_record(cell, self.run_dir(cell), summary, self.protocol, self._step_s)
+        path = suite_cells.write_record(self.cells_dir, record)
+        self.records = [r for r in self.records if not suite_cells.same_cell(r, cell)
+                        or not suite_cells.same_protocol(r, self.protocol)] + [record]
+        print(f"focuspool-suite: {cell.group}/{cell.name}: {record['successes']}/{record['episodes']} recorded in "
+              f"{path}", flush=True)
+        if self.a.commit:
+            error = suite_cells.git_commit_record(
+                path, f"suite: {cell.task} {cell.method}-{cell.stage} (seed {cell.seed}): "
+                      f"{record['successes']}/{record['episodes']} on held-out seeds")
+            if error:
+                self.failures.append(f"git commit {path}: {error}")
+                print(f"focuspool-suite: could not commit {path}: {error}", file=sys.stderr, flush=True)
+
+    def results(self, cells: list[Cell], plot: bool = False) -> dict:
+        """The table of this grid's runs and of every committed cell evaluated alike; a
+        committed cell's record stands in for its run."""
+        rows = [suite_cells.row(r) for r in self.records if suite_cells.same_protocol(r, self.protocol)]
+        mine = [c for c in self.reported(cells) if self.committed(c) is None]
+        return write_results(self.out, mine, self.eval_dir, plot=plot, committed_rows=rows)
+
     def selection_overlap(self, cell: Cell) -> str | None:
         """Held-out seeds that the run's own in-training evaluation (which picks ``best``)
         also used would make the held-out figure a selected one."""
@@ -350,12 +384,16 @@ class Suite:
               f"({noise})", flush=True)
         for i, cell in enumerate(cells, 1):
             print(f"focuspool-suite: [{i}/{len(cells)}] {cell.group}/{cell.name}", flush=True)
+            if self.committed(cell) is not None:
+                name = suite_cells.record_name(cell)
+                print(f"focuspool-suite: committed in {self.cells_dir / name}: skipped", flush=True)
+                continue
             if (self.run_dir(cell) / "train.done.json").is_file():
                 self.check_recipe(cell)
-            if self.ensure_data(cell) and self.ensure_trained(cell):
-                self.ensure_evaluated(cell)
-            write_results(self.out, self.reported(cells), self.eval_dir)
-        write_results(self.out, self.reported(cells), self.eval_dir, plot=True)
+            if self.ensure_data(cell) and self.ensure_trained(cell) and self.ensure_evaluated(cell):
+                self.commit_cell(cell)
+            self.results(cells)
+        self.results(cells, plot=True)
         for f in self.failures:
             print(f"focuspool-suite: failed: {f}", file=sys.stderr)
         print(f"focuspool-suite: results in {self.out / 'results.md'}", flush=True)
@@ -375,6 +413,10 @@ def _noise_stream(text: str) -> int | None:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} is negative; streams are numbered from 0")
     return value
+
+
+def _cells_dir(text: str) -> str | None:
+    return None if text.lower() == "none" else text
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -410,6 +452,13 @@ def _parser() -> argparse.ArgumentParser:
     add("--workers", type=int, default=2, help="parallel simulator processes for collection and evaluation")
     add("--out", default="runs/suite", help="suite directory (default runs/suite)")
     add("--dry-run", action="store_true", help="print the grid and what is done, run nothing")
+    add("--cells", type=_cells_dir, default=str(suite_cells.DEFAULT_DIR), metavar="DIR|none",
+        help="where finished cells are recorded, one JSON file each, and read back: a cell recorded there "
+             "with the same evaluation is skipped (default docs/results/suite, the repository's; none: off)")
+    add("--commit", action="store_true", help="git-commit each cell's record as it is written (that file only)")
+    add("--table", nargs="?", const="docs/results.md", default=None, metavar="FILE",
+        help="write the table of the records in --cells into FILE (default docs/results.md) between its "
+             "markers, and exit")
     add_debug_flag(p)
     return p
 
@@ -435,9 +484,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args: argparse.Namespace, cells: list[Cell]) -> int:
     suite = Suite(args)
+    if args.table is not None:
+        if suite.cells_dir is None:
+            raise ValueError("--table needs --cells, the directory of the records")
+        suite_cells.write_table(Path(args.table), suite.records)
+        print(f"focuspool-suite: the table of {len(suite.records)} committed cell(s) written into {args.table}")
+        return 0
     if args.dry_run:
         for c in cells:
-            state = ("evaluated" if (suite.eval_dir(c) / "summary.json").is_file() else
+            state = ("committed" if suite.committed(c) is not None else
+                     "evaluated" if (suite.eval_dir(c) / "summary.json").is_file() else
                      "trained" if (suite.run_dir(c) / "train.done.json").is_file() else
                      f"partly trained ({progress_note(suite.run_dir(c))})" if (suite.run_dir(c) / "latest").exists()
                      else "to do")

@@ -338,8 +338,11 @@ def _code_notes(rows: list[dict]) -> list[str]:
     return notes
 
 
-def write_results(out: Path, cells: list[Cell], eval_dir, plot: bool = False) -> dict:
-    rows = collect_rows(cells, eval_dir)
+def write_results(out: Path, cells: list[Cell], eval_dir, plot: bool = False,
+                  committed_rows: list[dict] | None = None) -> dict:
+    """``committed_rows``: cells kept in the repository (``training.suite_cells``), which
+    stand in for those cells' runs."""
+    rows = [*collect_rows(cells, eval_dir), *(committed_rows or [])]
     summary = summarise(rows)
     for name, text in (("results.json", json.dumps({"rows": rows, **summary}, indent=1)),
                        ("results.md", render_markdown(summary, rows))):

@@ -318,7 +318,8 @@ class RateLimiter:
             # the binding raises ValueError for result codes its enum lacks (e.g. -101, too long)
             # and RuntimeError when a planning step fails: brake, as for an error result
             result = self._error_result
-        if result in self._ok_results:
+        planned = result in self._ok_results
+        if planned:
             vel, acc = np.array(self._out.new_velocity), np.array(self._out.new_acceleration)
         else:  # an input Ruckig cannot plan from (it says why in `result`): brake instead of guessing
             self.limited["trajectory_error"] += 1
@@ -339,20 +340,21 @@ class RateLimiter:
             self.limited["workspace_brake"] += 1
         new = np.clip(self.pos + bounded * dt, self._lo, self._hi)
         moved = (new - self.pos) / dt
-        # what really happened is the next plan's start: Ruckig's own state unless a cap changed it
-        self.acc = acc if np.allclose(moved, np.array(self._out.new_velocity)) else (moved - self.vel) / dt
+        # what really happened is the next plan's start: Ruckig's own state unless a cap changed
+        # it (or there was no plan, and its output is a tick old)
+        self.acc = acc if planned and np.allclose(moved, np.array(self._out.new_velocity)) else (moved - self.vel) / dt
         self.vel, self.pos = moved, new
 
     def _rotate(self, target: np.ndarray) -> None:
         lim, dt = self.limits, self.dt
         error = rotation.matrix_to_axis_angle(target @ self.rot.T)  # in the base frame
         angle = float(np.linalg.norm(error))
+        # no faster than what can still stop on the target, which is below angle / dt for any
+        # angle (up to rounding): the target is braked onto, never reached in one jump
         cap = min(lim.max_ang_speed, float(self.stopping_speed(angle, lim.max_ang_accel, dt)))
-        want = error / dt
-        if angle / dt > cap:
-            want = error * (cap / angle)
-            if cap == lim.max_ang_speed:
-                self.limited["angular_speed"] += 1
+        want = error * (cap / angle) if angle > 0.0 else np.zeros(3)
+        if cap == lim.max_ang_speed:
+            self.limited["angular_speed"] += 1
         change = want - self.ang_vel
         n = float(np.linalg.norm(change))
         if n > lim.max_ang_accel * dt:
