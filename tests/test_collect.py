@@ -223,3 +223,26 @@ def test_refuses_to_clobber_and_reports_a_capped_run(tmp_path, capsys):
     assert not out.exists()
     with h5py.File(tmp_path / "x.hdf5.partial", "r") as f:
         assert len(f["data"]) == 1
+
+
+def test_extend_adds_demos_with_the_following_seeds_to_a_finished_file(collected, tmp_path):
+    out = tmp_path / "lift_panda.hdf5"
+    out.write_bytes(collected["out"].read_bytes())
+    with h5py.File(out, "r") as f:
+        before = [int(f["data"][n].attrs["seed"]) for n in sorted(f["data"], key=lambda n: int(n.split("_")[1]))]
+        first = f["data/demo_0/actions"][()]
+    args = ["--task", "lift", "--robot", "Panda", "--episodes", str(EPISODES + 1), "--workers", "0",
+            "--out", str(out), "--seed-start", "5"]
+    refused = subprocess.run(_cli(*args), cwd=REPO, env=_env(), capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "--extend" in refused.stderr  # a finished file is not replaced silently
+    done = subprocess.run(_cli(*args, "--extend"), cwd=REPO, env=_env(), capture_output=True, text=True,
+                          timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    with h5py.File(out, "r") as f:
+        names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+        seeds = [int(f["data"][n].attrs["seed"]) for n in names]
+        assert len(names) == EPISODES + 1 and seeds[:EPISODES] == before and seeds[-1] > max(before)
+        assert np.array_equal(f["data/demo_0/actions"][()], first)  # the recorded demos as they were
+        assert len(f["mask/train"]) + len(f["mask/valid"]) == EPISODES + 1
+        assert "next_seed" not in f["data"].attrs and "complete" not in f["data"][names[-1]].attrs
+    assert not (tmp_path / "lift_panda.hdf5.partial").exists()

@@ -637,9 +637,10 @@ def test_a_limit_vector_with_a_non_number_in_it_is_refused_naming_the_field(fiel
         SafetyLimits(**{field: value})
 
 
-def test_the_gripper_range_cannot_go_past_fully_closed():
+@pytest.mark.parametrize("edge", [{"gripper_max": 1.5}, {"gripper_min": -1.5}])
+def test_the_gripper_range_cannot_go_past_fully_open_or_closed(edge):
     with pytest.raises(ValueError, match="gripper_min/gripper_max"):
-        SafetyLimits(gripper_max=1.5)
+        SafetyLimits(**edge)
 
 
 # a direction whose unit vector's dot products round past +-1 (arccos of them would be NaN)
