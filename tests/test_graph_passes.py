@@ -5,6 +5,7 @@ import shutil
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
 from torch import nn
 
@@ -29,6 +30,7 @@ def run(path, x):
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_group_norm_reshapes_lose_their_shape_nodes_and_compute_the_same_bits(tmp_path):
     torch.manual_seed(0)
     block = GroupNormBlock().eval()

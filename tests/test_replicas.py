@@ -62,6 +62,7 @@ def wait_for(policy, ids, timeout=10.0):
     assert policy.client.replicas.wait(lambda live: set(ids) <= live, timeout), policy.client.replicas.ids()
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_robots_spread_over_replicas_and_move_when_one_leaves(tb, router):
     obs = frames(tb, 3, seed=1)
     request = Observation(**{**obs[2].__dict__, "history": (obs[1],)})
@@ -90,6 +91,7 @@ def test_robots_spread_over_replicas_and_move_when_one_leaves(tb, router):
                 p.close()
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_stream_frames_are_handled_by_the_robots_replica_only(tb, router):
     obs = frames(tb, 4, seed=2)
     # robots that all rank str-a first: str-b must leave every one of their frames alone
@@ -198,6 +200,7 @@ def test_a_replica_refuses_requests_without_their_frames(tb, router):
             assert p.act(Observation(**{**obs[1].__dict__, "history": (obs[0],)})).actions.shape == (16, 10)
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_a_joining_replica_takes_its_robots_and_the_fleet_view_lists_every_replica(tb, router):
     import httpx
 

@@ -434,6 +434,7 @@ def test_image_files_are_sized_from_their_header_and_decoded_exactly(client, tb)
     np.testing.assert_array_equal(P.decode_image_file(P.encode_image_file(img, "png")["data"], "x"), img)
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_a_decompression_bomb_costs_the_server_no_memory_and_others_are_served(tb, tmp_path):
     import threading
 
@@ -497,6 +498,7 @@ def test_a_decompression_bomb_costs_the_server_no_memory_and_others_are_served(t
             proc.wait()
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_slow_and_idle_clients_are_closed_on_the_direct_port_and_others_keep_being_served(tb):
     """Before, a half-sent request stayed open indefinitely and idle connections were
     never closed: a few hundred of them held the server's descriptors."""

@@ -263,6 +263,7 @@ def test_probes_metrics_and_docs(tb, client, rng):
     assert client.get("/docs").status_code == 200
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_concurrent_requests_are_micro_batched(tb, tmp_path, rng):
     # A wide window and a barrier so the test does not depend on how busy the machine is;
     # max_age_s is widened because thread and client start-up between building the bodies

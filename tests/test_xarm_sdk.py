@@ -208,6 +208,7 @@ def test_the_stop_does_not_wait_behind_a_blocked_servo_call():
     assert stop[0] - t0 <= 0.3 + 0.01 + 0.25  # the deadline, one servo period, and a loaded machine's margin
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_gripper_commands_are_binarised_with_hysteresis_and_rate_limited():
     b, c = backend()
     b.enable()
@@ -297,6 +298,7 @@ def test_unreachable_arm_is_a_clear_error():
         ArmSettings(servo_rate_hz=10)
 
 
+@pytest.mark.slow  # over 1.5 s: a real server or a long real-time loop
 def test_through_the_whole_loop_the_tool_stays_in_its_cone_and_turns_within_the_angular_limits():
     """A policy that asks for the tool turned 1.2 rad away from pointing down, and back
     and forth about its axis: every servo command stays within max_tilt_rad of down, and
