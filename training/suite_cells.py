@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .config import arithmetic
 from .provenance import code_version, cpu_model, short
 from .suite_results import NOT_RECORDED, Cell, checkpoint_meta, render_markdown, summarise, trained_by
 
@@ -188,8 +189,6 @@ def row(record: dict) -> dict:
                         if not e.get("error")},
            "committed": True}
     if tc.get("precision") is not None or tc.get("device") is not None:
-        from .config import arithmetic
-
         out["arithmetic"] = arithmetic(tc.get("precision", "auto"), str(tc.get("device", "cpu")).split(":")[0])
     if record["per_seed_lost"]:
         out["per_seed_lost"] = True
