@@ -402,6 +402,7 @@ def test_an_evaluated_cell_is_recorded_and_a_recorded_cell_is_skipped_and_report
                                     "inference_steps": None}
     assert [e["seed"] for e in record["per_seed"]] == list(range(200000, 200050)) and not record["per_seed_lost"]
     assert record["train_config"]["policy"]["encoder"]["pooling"]["method"] == "focuspool" and record["cpu"]
+    assert record["wall_s"]["evaluate"] is None  # evaluated before this command: its time is not known here
 
     # the machine changes: the run is gone, the record stays and stands in for it
     import shutil

@@ -192,7 +192,7 @@ class Suite:
         self.cells_dir = None if args.cells is None else Path(args.cells)
         self.records = suite_cells.read_records(self.cells_dir) if self.cells_dir else []
         self.protocol = suite_cells.protocol(args.eval_seed_start, args.episodes, args.noise_stream)
-        self._step_s: float | None = None  # wall time of the last step run
+        self._step_s: float | None = None  # wall time of the last step run (the record's evaluation time)
 
     # -------------------------------------------------------------------- paths
     def data_path(self, cell: Cell) -> Path:
@@ -298,6 +298,7 @@ class Suite:
                   "kept as it is (delete its directory to train it again)", file=sys.stderr, flush=True)
 
     def ensure_evaluated(self, cell: Cell) -> bool:
+        self._step_s = None  # the evaluation's own wall time, or unknown where it ran before
         out = self.eval_dir(cell)
         if (out / "summary.json").is_file():
             done = json.loads((out / "summary.json").read_text()).get("step")

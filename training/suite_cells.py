@@ -200,10 +200,10 @@ def render_table(records: list[dict]) -> str:
     if not records:
         return "No cell is committed yet.\n"
     blocks = []
-    for key in sorted({json.dumps(protocol(**{k: r["evaluation"].get(k) for k in ("seed_start", "episodes",
-                                                                              "noise_stream")}))
-                       for r in records}):
-        ev = json.loads(key)
+    measured = {(r["evaluation"]["seed_start"], r["evaluation"]["episodes"], r["evaluation"].get("noise_stream"))
+                for r in records}
+    for seed_start, episodes, noise_stream in sorted(measured, key=str):
+        ev = protocol(seed_start, episodes, noise_stream)
         mine = [r for r in records if same_protocol(r, ev)]
         rows = [row(r) for r in mine]
         noise = "unseeded noise" if ev["noise_stream"] is None else f"noise stream {ev['noise_stream']}"
