@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader
 from training.config import build_config
 from training.data.synthetic import write_synthetic_file
 from training.determinism import SeededWindows
+from training.provenance import cpu_description
 from training.train import Trainer, _to_device
 
 
@@ -62,7 +63,7 @@ def measure(args: argparse.Namespace, tmp: str) -> int:
     modes = {"float32": contextlib.nullcontext, "bfloat16": lambda: torch.autocast("cpu", dtype=torch.bfloat16)}
     modes = {k: v for k, v in modes.items() if k in args.precisions}
     print(f"{args.method}-{args.stage}, {args.preset} preset, batch {cfg.batch_size}, "
-          f"{torch.get_num_threads()} threads, CPU: {_cpu_name()}")
+          f"{torch.get_num_threads()} threads, CPU: {cpu_description()}")
     for rnd in (1, 2):
         for name, ctx in modes.items():
             times = []
@@ -77,18 +78,6 @@ def measure(args: argparse.Namespace, tmp: str) -> int:
             print(f"round {rnd}  {name:<9} median step {statistics.median(times[1:]):.3f} s  "
                   f"(loss {losses['loss'].item():.4f}; load average {os.getloadavg()[0]:.2f})", flush=True)
     return 0
-
-
-def _cpu_name() -> str:
-    """The CPU model and its wide-vector units, since the step time depends on them."""
-    try:
-        info = open("/proc/cpuinfo").read()
-    except OSError:
-        return "unknown"
-    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
-    units = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return f"{name} ({', '.join(units) or 'no AVX2'})"
 
 
 if __name__ == "__main__":

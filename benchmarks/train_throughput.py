@@ -1,26 +1,50 @@
-"""Training throughput: samples per second and the share of step time spent waiting
-for data, for the `cpu` and `paper` presets, through the real Trainer and DataLoader.
+"""Training throughput, two measurements.
+
+Presets (the default): samples per second and the share of step time spent waiting for
+data, for the `cpu` and `paper` presets, through the real Trainer and DataLoader.
 
     .venv/bin/python benchmarks/train_throughput.py                       # synthetic demo file
     .venv/bin/python benchmarks/train_throughput.py --data data/lift_panda.hdf5 --steps 30
 
 The first `--skip` logged steps (warm-up, worker start) are left out of the figures.
+
+Speed-up (`--speedup`): one `cpu`-preset training step (forward, backward, optimiser, on
+one batch) with the optimised FocusPool against the reference implementation it replaced
+(`model/reference.py`), in the same process, the two alternating over two rounds, for
+each method at L1, L2 and L4. Methods without an optimised path print their own step
+against itself (x close to 1: the noise floor). One line per row:
+
+    train speed-up: method=focuspool stage=l1 x=2.31 (optimised 1.62 s, reference 3.74 s)
+
+    .venv/bin/python benchmarks/train_throughput.py --speedup --quick     # under 10 min on 2 cores
+    .venv/bin/python benchmarks/train_throughput.py --speedup --methods focuspool afa avgpool --steps 5
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
-from training.config import build_config  # noqa: E402
-from training.data.synthetic import write_synthetic_file  # noqa: E402
-from training.train import Trainer  # noqa: E402
+from model.reference import reference_pooling
+from training.config import build_config
+from training.data.synthetic import write_synthetic_file
+from training.determinism import SeededWindows
+from training.provenance import cpu_description
+from training.train import Trainer, _to_device
+
+SPEEDUP_METHODS = ("focuspool", "afa", "avgpool", "spatial_softmax", "rcp")
+SPEEDUP_STAGES = ("l1", "l2", "l4")
 
 
 def measure(preset: str, data: str, out: Path, steps: int, skip: int, workers: int) -> dict:
@@ -42,15 +66,79 @@ def measure(preset: str, data: str, out: Path, steps: int, skip: int, workers: i
     }
 
 
+def step_seconds(trainer: Trainer, batch: dict, steps: int) -> float:
+    """Median time of one optimiser step on ``batch`` over ``steps`` steps, the first
+    left out as warm-up."""
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        losses = trainer.model(batch, prior_weight=0.0)
+        trainer.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        trainer.optimizer.step()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times[1:])
+
+
+def speedup_row(method: str, stage: str, data: str, out: Path, steps: int) -> dict:
+    """The optimised step against the reference one for a method and stage, alternating
+    over two rounds."""
+    cfg = build_config("cpu", overrides=[{
+        "data": data, "out": str(out), "progress": False, "eval": {"every_epochs": 0},
+        "policy": {"encoder": {"stage": stage, "pooling": {"method": method}}}}])
+    trainer = Trainer(cfg)
+    loader = DataLoader(SeededWindows(trainer.dataset, cfg.seed), batch_size=cfg.batch_size,
+                        sampler=trainer.order, drop_last=True)
+    batch = _to_device(next(iter(loader)), trainer.device)
+    fast, ref = [], []
+    for _ in range(2):
+        fast.append(step_seconds(trainer, batch, steps))
+        with reference_pooling(trainer.model) if method in ("focuspool", "afa") else contextlib.nullcontext():
+            ref.append(step_seconds(trainer, batch, steps))
+    return {"method": method, "stage": stage, "optimised_s": min(fast), "reference_s": min(ref),
+            "rounds": [r / f for f, r in zip(fast, ref)], "x": min(ref) / min(fast)}
+
+
+def speedup(args: argparse.Namespace) -> int:
+    methods = args.methods or (("focuspool", "avgpool") if args.quick else SPEEDUP_METHODS)
+    steps = args.steps if args.steps is not None else (3 if args.quick else 5)
+    if steps < 2:
+        raise SystemExit("--steps must be at least 2 with --speedup (the first step of each round is warm-up)")
+    load0 = os.getloadavg()
+    print(f"CPU: {cpu_description()}; {torch.get_num_threads()} threads; cpu preset, float32, "
+          f"{steps} steps a round (the first left out), two rounds; load average {load0[0]:.2f}", flush=True)
+    with tempfile.TemporaryDirectory(prefix="focuspool-speedup-") as tmp:
+        data = args.data or str(Path(tmp) / "synthetic.hdf5")
+        if args.data is None:
+            write_synthetic_file(data, n_demos=8, length=100)
+        for method in methods:
+            for stage in args.stages:
+                row = speedup_row(method, stage, data, Path(tmp) / f"{method}_{stage}", steps)
+                print(f"train speed-up: method={method} stage={stage} x={row['x']:.2f} (optimised "
+                      f"{row['optimised_s']:.2f} s, reference {row['reference_s']:.2f} s; rounds "
+                      f"{', '.join(f'{r:.2f}' for r in row['rounds'])})", flush=True)
+    print(f"load average {load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", help="demo file (default: a synthetic one, 20 demos x 150 frames)")
+    ap.add_argument("--speedup", action="store_true", help="the optimised step against the reference implementation")
+    ap.add_argument("--quick", action="store_true", help="with --speedup: FocusPool and AvgPool only, 3 steps a round")
+    ap.add_argument("--methods", nargs="+", choices=SPEEDUP_METHODS, help="with --speedup: which methods")
+    ap.add_argument("--stages", nargs="+", choices=("l1", "l2", "l3", "l4"), default=list(SPEEDUP_STAGES),
+                    help="with --speedup: which stages")
     ap.add_argument("--presets", nargs="+", default=["cpu", "paper"])
-    ap.add_argument("--steps", type=int, default=12, help="optimiser steps per preset")
+    ap.add_argument("--steps", type=int, help="optimiser steps per preset (default 12); with --speedup, per round "
+                                                 "(default 5, 3 with --quick)")
     ap.add_argument("--paper-steps", type=int, default=4, help="steps for the paper preset (~30 s each on 2 cores)")
     ap.add_argument("--skip", type=int, default=2, help="warm-up steps left out")
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
     args = ap.parse_args()
+    if args.speedup:
+        return speedup(args)
+    args.steps = 12 if args.steps is None else args.steps
     results = []
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:

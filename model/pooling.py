@@ -116,10 +116,27 @@ class FocusPool(nn.Module):
         nn.init.normal_(self.query_tokens, std=0.02)
 
     def forward(self, features: torch.Tensor, cond: torch.Tensor) -> PoolOutput:
-        b, _, h, w = features.shape
-        tokens = _tokens(features, self.fourier)
-        keys = self.key(tokens).view(b, h * w, self.heads, self.head_dim).transpose(1, 2)
-        values = self.value(tokens).view(b, h * w, self.heads, self.head_dim).transpose(1, 2)
+        """The same sums as ``model.reference.focuspool_forward`` (the test oracle),
+        ordered for speed: see the comments."""
+        b, c, h, w = features.shape
+        flat = features.flatten(2).transpose(1, 2)  # (B, N, C), a view
+        pos = self.fourier(grid_coordinates(h, w, features.device)).to(features.dtype)  # (N, P)
+        # The key projection of [feature, position] split in two: the position half is
+        # the same for every image, so it is computed once per call, not once per image.
+        key_linear, key_norm = self.key[0], self.key[1]
+        keys = key_norm(F.linear(flat, key_linear.weight[:, :c]) + F.linear(pos, key_linear.weight[:, c:],
+                                                                            key_linear.bias))
+        # Every head's logits in one matmul against the keys as they lie (B, N, heads *
+        # head_dim): each head's query sits in its own rows of a block-diagonal (heads *
+        # head_dim, heads) matrix, zeros elsewhere. Splitting the keys by head instead
+        # would copy them in every refinement step, forward and backward.
+        head_of_row = torch.arange(self.heads * self.head_dim, device=features.device) // self.head_dim
+        head_mask = (head_of_row[:, None] == torch.arange(self.heads, device=features.device)).to(features.dtype)
+        # Values are never computed per token: they are linear in the token and each
+        # head's attention sums to one, so projecting the attention-weighted token gives
+        # the same context for a fraction of the work.
+        value_weight = self.value.weight.view(self.heads, self.head_dim, -1).transpose(1, 2)  # (heads, C+P, hd)
+        value_bias = self.value.bias.view(self.heads, self.head_dim).mean(dim=0)
 
         query = self.query_tokens.expand(b, -1, -1)  # (B, heads, head_dim)
         if self.state_film is not None:
@@ -131,13 +148,17 @@ class FocusPool(nn.Module):
 
         scale = 1.0 / math.sqrt(self.head_dim)
         for step in range(self.refine_steps):
-            q = self.query_proj(self.query_norm(query)).view(b, self.heads, 1, self.head_dim)
-            attn = torch.softmax((q @ keys.transpose(-1, -2)) * scale, dim=-1)  # (B, heads, 1, N)
-            context = (attn @ values).mean(dim=(1, 2))  # (B, head_dim)
+            q = self.query_proj(self.query_norm(query))  # (B, heads * head_dim)
+            weights = torch.softmax(torch.bmm(keys, q[:, :, None] * head_mask) * scale, dim=1)  # (B, N, heads)
+            weights = weights.transpose(1, 2)  # (B, heads, N)
+            pooled = torch.cat((weights @ flat, weights @ pos), dim=-1)  # (B, heads, C+P)
+            # one matrix per head, the batch as its rows (a broadcast matmul would copy the
+            # weights once per image)
+            context = torch.bmm(pooled.transpose(0, 1), value_weight).mean(dim=0) + value_bias  # (B, head_dim)
             if step + 1 < self.refine_steps:
                 gamma, beta = self.refine_film(self.refine_norm(context)).chunk(2, dim=-1)
                 query = (1 + gamma) * query + beta
-        attention = attn.mean(dim=(1, 2)).view(b, h, w)
+        attention = weights.mean(dim=1).view(b, h, w)
         return PoolOutput(self.out(context), attention, None)
 
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from helpers.exports import make_policy
 
-from model.config import HeadConfig, PolicyConfig
+from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
 from model.policy import FocusPoolPolicy
 from service.runtime import PolicyRuntime
 from training.checkpoint import save_checkpoint
@@ -47,14 +47,16 @@ def torch_obs(seq):
 
 @pytest.mark.parametrize(
     "pooling,stage,head",
-    [("focuspool", "l2", "diffusion"), ("focuspool", "l1", "flow"), ("spatial_softmax", "l4", "diffusion"),
-     ("rvt2_crop", "l2", "diffusion")],
+    # each export takes 15-60 s: the FocusPool-L1 pair is shared with test_prefix_sampling.py and
+    # the int8 test; the trunk's stages differ only in their number of blocks
+    [("focuspool", "l1", "diffusion"), ("focuspool", "l1", "flow"), ("spatial_softmax", "l2", "diffusion"),
+     ("rvt2_crop", "l1", "diffusion")],
 )
 def test_runtime_matches_torch_predict_action(exported, pooling, stage, head):
     policy, bundle = exported(pooling, stage, head)
     manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["model"]["pooling"] == pooling and manifest["model"]["stage"] == stage
-    assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 4,
+    assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 2,
                                    "prefix": "flow_guidance" if head == "flow" else "ddim_inpaint"}
     assert set(manifest["files"]) >= {"encoder.onnx", "sampler.onnx"}
 
@@ -74,7 +76,7 @@ def test_runtime_matches_torch_predict_action(exported, pooling, stage, head):
 
 
 def test_export_cli_from_checkpoint(tmp_path):
-    policy = make_policy("focuspool", "l2", "diffusion")
+    policy = make_policy("avgpool", "l1", "diffusion")  # the cheapest graphs to export
     ckpt = save_checkpoint(tmp_path / "ckpt", policy, {"step": 12, "dataset_sha256": "ab" * 32, "image_hw": [84, 84]})
     out = tmp_path / "bundle"
     export = [sys.executable, "-m", "training.export", "--ckpt", str(ckpt)]
@@ -110,7 +112,7 @@ def test_the_manifest_is_validated_by_the_loaders_models_before_it_is_written(tm
     import training.export as export
 
     caplog.set_level(logging.WARNING)
-    policy = make_policy("avgpool", "l2", "diffusion")
+    policy = make_policy("avgpool", "l1", "diffusion")
     monkeypatch.setattr(export, "STATE_LAYOUT", [{"key": "eef pos", "dim": 3}, *export.STATE_LAYOUT[1:]])
     with pytest.raises(ValueError, match=r"state\.0\.key"):
         export_bundle(policy, tmp_path / "b", name="b", trained=False)
@@ -132,7 +134,8 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     with h5py.File(data, "w") as f:
         for k in range(3):
             f.create_group(f"data/demo_{k}")
-    policy = FocusPoolPolicy(PolicyConfig(head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2, sampler="ddim")))
+    policy = FocusPoolPolicy(PolicyConfig(encoder=EncoderConfig(stage="l1", pooling=PoolingConfig(method="avgpool")),
+                                          head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2, sampler="ddim")))
     ckpt = save_checkpoint(tmp_path / "best", policy, {
         "step": 5, "dataset_sha256": sha256_file(data),
         "embodiment": {"robot": "XArm7", "frame": "base", "rate_hz": 10.0},
@@ -171,7 +174,7 @@ def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path, 
 
     data = tmp_path / "syn.hdf5"
     write_synthetic_file(str(data), n_demos=4, length=30)
-    policy, fp32 = exported("focuspool", "l2", "diffusion")
+    policy, fp32 = exported("focuspool", "l1", "diffusion")
     feeds = calibration_feeds(data, policy.cfg.encoder.cameras, tuple(policy.cfg.encoder.image_hw), frames=24)
     assert len(feeds) == 24 and feeds[0]["image_agentview"].shape == (1, 3, 76, 76)
     q8 = export_bundle(policy, tmp_path / "q8", name="q8", trained=False, int8_calibration=feeds)

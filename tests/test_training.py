@@ -412,6 +412,15 @@ def test_sigterm_saves_latest_and_the_run_resumes_from_its_own_config(demo_file,
 _WINDOWS: dict[str, int] = {}
 
 
+@pytest.fixture(scope="module")
+def small_demo_file(tmp_path_factory):
+    """Fewer windows than ``demo_file``: the evaluation tests train on all of them in every
+    step (one batch an epoch), a dozen times."""
+    path = tmp_path_factory.mktemp("small") / "syn.hdf5"
+    write_synthetic_file(str(path), n_demos=3, length=20)
+    return path
+
+
 def _one_batch_per_epoch(demo_file, out, **extra):
     """Epoch == step, with a 2-step simulator evaluation after every one."""
     if str(demo_file) not in _WINDOWS:  # a probe trainer per file, not per run
@@ -421,17 +430,17 @@ def _one_batch_per_epoch(demo_file, out, **extra):
                                                                       "eval.max_steps": 2, **extra})
 
 
-def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unchanged(demo_file, tmp_path,
+def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unchanged(small_demo_file, tmp_path,
                                                                                        monkeypatch):
-    straight = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "a", max_steps=3))
+    straight = Trainer(_one_batch_per_epoch(small_demo_file, tmp_path / "a", max_steps=3))
     straight.fit()
     # Step 1 is also a checkpoint step: the stop must rewrite `latest` with the evaluation pending.
-    stopped = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1))
+    stopped = Trainer(_one_batch_per_epoch(small_demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1))
     stopped._signal = signal.SIGTERM  # as if the handler had run during step 1
     assert stopped.fit()["interrupted"] and read_meta(tmp_path / "b/latest")["step"] == 1
     assert not [r for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
     resumed = Trainer(
-        _one_batch_per_epoch(demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1), resume=True
+        _one_batch_per_epoch(small_demo_file, tmp_path / "b", max_steps=3, checkpoint_every_steps=1), resume=True
     )
     resumed.fit()
     evals = [r["step"] for r in read_metrics(tmp_path / "b/metrics.jsonl") if r.get("event") == "eval"]
@@ -439,7 +448,7 @@ def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unch
     # A stop that arrives during that pending evaluation: once it has run, `latest` no
     # longer says pending, and the next resume does not run it again.
     d = tmp_path / "d"
-    first = Trainer(_one_batch_per_epoch(demo_file, d, max_steps=3, checkpoint_every_steps=1))
+    first = Trainer(_one_batch_per_epoch(small_demo_file, d, max_steps=3, checkpoint_every_steps=1))
     first._signal = signal.SIGTERM
     first.fit()
     real = Trainer._evaluate
@@ -449,19 +458,19 @@ def test_a_stop_at_an_evaluation_epoch_evaluates_on_resume_and_the_curve_is_unch
         self._signal = signal.SIGTERM
 
     monkeypatch.setattr(Trainer, "_evaluate", stopped_during)
-    assert Trainer(_one_batch_per_epoch(demo_file, d, max_steps=3, checkpoint_every_steps=1),
+    assert Trainer(_one_batch_per_epoch(small_demo_file, d, max_steps=3, checkpoint_every_steps=1),
                    resume=True).fit()["interrupted"]
     monkeypatch.undo()
     assert load_train_state(d / "latest")["pending_eval"] == -1
     assert [r["step"] for r in read_metrics(d / "metrics.jsonl") if r.get("event") == "eval"] == [1]
-    again = Trainer(_one_batch_per_epoch(demo_file, d, max_steps=3, checkpoint_every_steps=1), resume=True)
+    again = Trainer(_one_batch_per_epoch(small_demo_file, d, max_steps=3, checkpoint_every_steps=1), resume=True)
     assert again._pending_eval == -1  # nothing to run again first
     # A run that ended right after an evaluation (its `latest` saved just before it) and
     # resumed: the evaluation drew sampling noise, which must not have moved the training RNG.
-    after_eval = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "c", max_steps=3))
+    after_eval = Trainer(_one_batch_per_epoch(small_demo_file, tmp_path / "c", max_steps=3))
     after_eval.fit(until_step=1)
     assert [r["step"] for r in read_metrics(tmp_path / "c/metrics.jsonl") if r.get("event") == "eval"] == [1]
-    after_eval = Trainer(_one_batch_per_epoch(demo_file, tmp_path / "c", max_steps=3), resume=True)
+    after_eval = Trainer(_one_batch_per_epoch(small_demo_file, tmp_path / "c", max_steps=3), resume=True)
     after_eval.fit()
     a = _params(straight.policy)
     for other in (resumed, after_eval):
@@ -474,11 +483,11 @@ class _Killed(BaseException):
     """What the process sees of a SIGKILL: nothing runs after it (no handler, no finally that saves)."""
 
 
-def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(demo_file, tmp_path, monkeypatch):
+def test_a_kill_during_an_evaluation_evaluates_that_checkpoint_on_resume(small_demo_file, tmp_path, monkeypatch):
     from training.checkpoint import load_train_state
     from training.train import PENDING_EVAL_FILE
 
-    cfg = _one_batch_per_epoch(demo_file, tmp_path / "run", max_steps=1)
+    cfg = _one_batch_per_epoch(small_demo_file, tmp_path / "run", max_steps=1)
     real = Trainer._evaluate
 
     def killed(self, epochs_done):

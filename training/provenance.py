@@ -71,8 +71,20 @@ def short(version: dict[str, Any]) -> str:
 
 def cpu_model() -> str:
     """The CPU's model name as the kernel reports it (``?`` where it does not)."""
+    return _cpuinfo_field("model name") or "?"
+
+
+def cpu_description() -> str:
+    """The CPU model and its wide-vector units, on which a step's time depends:
+    ``AMD EPYC (avx2, avx512f, avx512_bf16)``."""
+    flags = (_cpuinfo_field("flags") or "").split()
+    units = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"{cpu_model()} ({', '.join(units) or 'no AVX2'})"
+
+
+def _cpuinfo_field(name: str) -> str | None:
     try:
         with open("/proc/cpuinfo") as f:
-            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "?")
+            return next((line.split(":", 1)[1].strip() for line in f if line.split(":", 1)[0].strip() == name), None)
     except OSError:
-        return "?"
+        return None

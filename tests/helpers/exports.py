@@ -17,13 +17,14 @@ IDENTITY = [False] * 3 + [True] * 6 + [False]
 
 
 def make_policy(pooling: str = "focuspool", stage: str = "l1", head: str = "diffusion") -> FocusPoolPolicy:
-    """A randomly initialised policy (seed 0) with a 4-step sampler and plausible normaliser
-    ranges for a Panda-like workspace."""
+    """A randomly initialised policy (seed 0) with a 2-step sampler (the export unrolls
+    every step: two keep it cheap and still a loop) and plausible normaliser ranges for a
+    Panda-like workspace."""
     torch.manual_seed(0)
     cfg = PolicyConfig(
         encoder=EncoderConfig(stage=stage, pooling=PoolingConfig(method=pooling)),
         head=HeadConfig(kind=head, sampler="flow" if head == "flow" else "ddim", down_dims=(32, 64, 128),
-                        inference_steps=4),
+                        inference_steps=2),
     )
     policy = FocusPoolPolicy(cfg)
     action = {"min": [-0.3, -0.3, 0.8] + [-1] * 6 + [-1.0], "max": [0.3, 0.3, 1.2] + [1] * 6 + [1.0],
