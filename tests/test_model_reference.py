@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 
-from model.config import EncoderConfig, PolicyConfig, PoolingConfig
+from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
 from model.policy import FocusPoolPolicy
 from model.pooling import FocusPool
 from model.reference import focuspool_forward, reference_pooling
@@ -63,10 +63,11 @@ def test_focuspool_matches_the_reference_forward_and_backward(stage, variant):
 def test_the_training_loss_and_its_gradients_match_under_the_reference_switch():
     """The whole policy in float32, the arithmetic training runs in: the switch reaches
     every camera's pool, and loss and gradients agree to float32 tolerance."""
-    cfg = PolicyConfig(encoder=EncoderConfig(stage="l2", pooling=PoolingConfig(method="focuspool")))
+    cfg = PolicyConfig(encoder=EncoderConfig(stage="l2", pooling=PoolingConfig(method="focuspool")),
+                       head=HeadConfig(down_dims=(16, 32, 64)))  # a small UNet: the pools are what is compared
     torch.manual_seed(0)
     policy = FocusPoolPolicy(cfg).train()
-    b, to = 4, cfg.n_obs_steps
+    b, to = 2, cfg.n_obs_steps
     batch = {"obs": {"images": {c: torch.rand(b, to, 3, 76, 76) for c in cfg.encoder.cameras},
                      "state": torch.randn(b, to, cfg.state_dim)},
              "action": torch.randn(b, cfg.horizon, cfg.action_dim)}
@@ -81,6 +82,7 @@ def test_the_training_loss_and_its_gradients_match_under_the_reference_switch():
     loss, grads = loss_and_grads()
     with reference_pooling(policy) as switched:
         assert switched == len(cfg.encoder.cameras)
+        assert all(pool.forward.__func__ is focuspool_forward for pool in policy.encoder.pools.values())
         ref_loss, ref_grads = loss_and_grads()
     assert "forward" not in vars(policy.encoder.pools[cfg.encoder.cameras[0]])  # switched back
     torch.testing.assert_close(loss, ref_loss, rtol=1e-5, atol=1e-6)
