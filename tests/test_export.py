@@ -168,6 +168,24 @@ def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
     assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 2  # wrong data
 
 
+def test_an_xarm_run_recorded_in_a_bundle_keeps_the_time_each_episode_had(tmp_path):
+    """--annotate with a `focuspool-xarm run --out` file: the episode length goes into the
+    record with the counts (39/50 in 15 s and 49/50 in 30 s are different claims)."""
+    from training.export import main
+    from training.synthetic_bundle import write_test_bundle
+
+    tb = write_test_bundle(tmp_path / "b")
+    totals = {"episodes": 50, "successes": 49, "success_rate": 0.98, "ci95": [0.89, 1.0], "seeds": [600000, 600049],
+              "stopped": 0, "clipped": {"step": 822}, "rate_limited": {"accel": 397}, "max_tracking_error_m": 0.04}
+    run = {"kind": "focuspool-xarm run", "task": "lift", "backend": "sim", "rate_hz": 10.0, "duration_s": 30.0,
+           "totals": totals, "episodes": []}
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    assert main(["--annotate", str(tb.path), "--evaluation", str(tmp_path / "run.json")]) == 0
+    record = json.loads((tb.path / "manifest.json").read_text())["provenance"]["closed_loop"]
+    assert record["kind"] == "xarm_run" and record["duration_s"] == 30.0
+    assert (record["successes"], record["episodes"], record["seeds"]) == (49, 50, [600000, 600049])
+
+
 def test_an_int8_encoder_bundle_is_marked_close_to_float32_and_serves(tmp_path, exported):
     from training.data.synthetic import write_synthetic_file
     from training.quantize import calibration_feeds

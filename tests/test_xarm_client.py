@@ -521,4 +521,5 @@ def test_a_run_with_videos_writes_each_episode_with_the_policys_attention(server
     # both cameras side by side, the attention (red) drawn over the crop
     assert first.shape[1] > first.shape[0] and ((first[..., 0] > first[..., 1] + 60) & (first[..., 0] > first[..., 2]
                                                                                        + 60)).sum() > 50
-    assert json.loads(summary.read_text())["totals"]["episodes"] == 2
+    record = json.loads(summary.read_text())
+    assert record["totals"]["episodes"] == 2 and record["duration_s"] == 1.5

@@ -348,7 +348,7 @@ def _evaluation_record(path: str) -> dict[str, Any]:
     if obj.get("kind") == "focuspool-xarm run" and "successes" in obj.get("totals", {}):
         t = obj["totals"]
         return {"kind": "xarm_run", "task": obj.get("task"), "robot": "XArm7", "backend": obj.get("backend"),
-                "rate_hz": obj.get("rate_hz"), **compact(t),
+                "rate_hz": obj.get("rate_hz"), "duration_s": obj.get("duration_s"), **compact(t),
                 **{k: t[k] for k in ("stopped", "clipped", "rate_limited", "max_tracking_error_m")}}
     raise ValueError(f"{path} is neither a summary.json, a parity.json nor a focuspool-xarm run --out file of "
                      "a simulated run")

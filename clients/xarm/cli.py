@@ -365,6 +365,8 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
         tmp.write_text(json.dumps({"kind": "focuspool-xarm run", "task": args.task if args.backend == "sim" else None,
                                    "server": args.server, "backend": args.backend, "dry_run": args.dry_run,
                                    "model": spec.name, "rate_hz": config.rate_hz,
+                                   # a success rate means little without the time each episode had
+                                   "duration_s": args.duration,
                                    "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
                                    "controller": dict(getattr(backend, "controller", {})),
                                    "totals": totals, "episodes": summaries}, indent=2, default=str))
