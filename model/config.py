@@ -56,11 +56,17 @@ class HeadConfig(_Strict):
     clip_sample: bool = True
     sampler: Literal["ddpm", "ddim", "flow"] = "ddim"
     inference_steps: int = Field(10, ge=1)
+    #: DDIM's first timestep. None: the leading spacing, t = i * T / k (DDIM-5 of 100:
+    #: 80, 60, 40, 20, 0). Given, the k steps are spaced evenly below it and the last is
+    #: start / k (2 steps from 80: 80, 40): few-step sampling (docs/training.md, "Few steps")
+    ddim_start: int | None = Field(None, ge=1)
 
     @model_validator(mode="after")
     def _sampler_fits_head(self) -> "HeadConfig":
         if (self.kind == "flow") != (self.sampler == "flow"):
             raise ValueError(f"sampler {self.sampler!r} does not fit head kind {self.kind!r}")
+        if self.ddim_start is not None and self.sampler != "ddim":
+            raise ValueError(f"ddim_start is a DDIM setting; the sampler is {self.sampler!r}")
         return self
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import torch
 from torch import nn
@@ -50,14 +50,20 @@ class FocusPoolPolicy(nn.Module):
             s = stats[key]
             norm.fit(s["min"], s["max"], s.get("identity"))
 
-    def use_sampler(self, sampler: str | None = None, steps: int | None = None) -> None:
-        """Switch the inference sampler and/or its step count; the weights do not change
-        (a diffusion head samples with DDPM or DDIM, a flow head only with flow)."""
+    def use_sampler(self, sampler: str | None = None, steps: int | None = None,
+                    ddim_start: int | None | Literal["keep"] = "keep") -> None:
+        """Switch the inference sampler, its step count and/or DDIM's first timestep
+        (``HeadConfig.ddim_start``: "keep" the head's, None for the leading spacing);
+        the weights do not change (a diffusion head samples with DDPM or DDIM, a flow
+        head only with flow)."""
         head = self.cfg.head
         sampler = sampler or head.sampler
         if (sampler == "flow") != (head.kind == "flow"):
             raise ValueError(f"sampler {sampler!r} does not fit a {head.kind} head")
-        new_head = head.model_copy(update={"sampler": sampler, "inference_steps": steps or head.inference_steps})
+        if ddim_start == "keep":
+            ddim_start = head.ddim_start if sampler == "ddim" else None
+        new_head = head.model_copy(update={"sampler": sampler, "inference_steps": steps or head.inference_steps,
+                                           "ddim_start": ddim_start})
         self.cfg = PolicyConfig.model_validate({**self.cfg.model_dump(), "head": new_head.model_dump()})
 
     def global_condition(
@@ -75,7 +81,7 @@ class FocusPoolPolicy(nn.Module):
         h = self.cfg.head
         if isinstance(self.sampler, FlowMatchingSampler):
             return self.sampler.net_timesteps(h.inference_steps)
-        return self.sampler.net_timesteps(h.sampler, h.inference_steps)
+        return self.sampler.net_timesteps(h.sampler, h.inference_steps, h.ddim_start)
 
     def step_terms(self) -> list[list[torch.Tensor]]:
         """The denoiser's FiLM terms of every inference timestep: they depend on the
@@ -104,7 +110,8 @@ class FocusPoolPolicy(nn.Module):
         h = self.cfg.head
         if isinstance(self.sampler, FlowMatchingSampler):
             return self.sampler.sample(net, cond, noise, h.inference_steps, guide=guide)
-        return self.sampler.sample(net, cond, noise, h.sampler, h.inference_steps, step_noise, guide=guide)
+        return self.sampler.sample(net, cond, noise, h.sampler, h.inference_steps, step_noise, guide=guide,
+                                   start=h.ddim_start)
 
     @property
     def prefix_kind(self) -> str | None:

@@ -57,16 +57,31 @@ class DiffusionSampler:
         pred = net(self.add_noise(x0, noise, t), t.float(), cond)
         return F.mse_loss(pred, noise)
 
-    def ddim_timesteps(self, steps: int) -> list[int]:
+    def ddim_timesteps(self, steps: int, start: int | None = None) -> list[int]:
+        """DDIM's timesteps, first to last. ``start`` None: the leading spacing of
+        Diffusion Policy's scheduler, ``i * T // steps`` (5 of 100: 80 ... 0). Given, the
+        steps are spaced evenly below it down to ``start / steps`` (2 from 80: 80, 40).
+
+        Why a start: with 2 steps the leading spacing begins at t = 50, where the net
+        expects an input that is still half signal, and gets pure noise; starting where
+        the 5-step default starts keeps the first step's input as it was trained (Lin et
+        al. 2024 make the same point for image models). The last training step is no
+        start here: the cosine schedule's signal there is 5e-4 of the input, and an
+        epsilon-predicting net's estimate of x0 is divided by it."""
         if not 1 <= steps <= self.num_train_timesteps:
             raise ValueError(f"DDIM steps must be in [1, {self.num_train_timesteps}], got {steps}")
-        ratio = self.num_train_timesteps // steps
-        return [i * ratio for i in reversed(range(steps))]
+        if start is None:
+            ratio = self.num_train_timesteps // steps
+            return [i * ratio for i in reversed(range(steps))]
+        if not steps <= start < self.num_train_timesteps:
+            raise ValueError(f"ddim_start must be in [{steps}, {self.num_train_timesteps - 1}] for {steps} steps, "
+                             f"got {start}")
+        return [round(start * (steps - i) / steps) for i in range(steps)]
 
-    def net_timesteps(self, method: str, steps: int) -> list[float]:
+    def net_timesteps(self, method: str, steps: int, start: int | None = None) -> list[float]:
         """The timestep values ``sample`` feeds the net, in call order."""
         if method == "ddim":
-            return [float(t) for t in self.ddim_timesteps(steps)]
+            return [float(t) for t in self.ddim_timesteps(steps, start)]
         return [float(t) for t in reversed(range(self.num_train_timesteps))]
 
     def _predict_x0(self, x: torch.Tensor, eps: torch.Tensor, abar: float) -> torch.Tensor:
@@ -82,8 +97,10 @@ class DiffusionSampler:
         steps: int = 10,
         step_noise: torch.Tensor | None = None,
         guide: Guide | None = None,
+        start: int | None = None,
     ) -> torch.Tensor:
-        """Denoise ``noise`` (B, T, A). DDPM always runs every training timestep and
+        """Denoise ``noise`` (B, T, A) (``start``: DDIM's first timestep, ``ddim_timesteps``).
+        DDPM always runs every training timestep and
         draws fresh noise per step unless ``step_noise`` (num_train_timesteps, B, T, A)
         is given; DDIM (eta = 0) is deterministic given ``noise``.
 
@@ -96,7 +113,7 @@ class DiffusionSampler:
         abars = self.alphas_cumprod.tolist()
         x = noise
         if method == "ddim":
-            ts = self.ddim_timesteps(steps)
+            ts = self.ddim_timesteps(steps, start)
             for i, t in enumerate(ts):
                 eps = net(x, torch.full((1,), float(t), device=x.device), cond)
                 x0 = self._predict_x0(x, eps, abars[t])

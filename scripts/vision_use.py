@@ -25,18 +25,37 @@ from training.checkpoint import load_policy
 from training.data.dataset import DemoDataset
 
 
-def errors(policy, images: dict, state: torch.Tensor, noise: torch.Tensor, truth: np.ndarray,
-           batch: int = 64) -> tuple[float, float]:
+def executed(policy, images: dict, state: torch.Tensor, noise: torch.Tensor, batch: int = 64) -> np.ndarray:
+    """The predicted actions each window executes (``[To - 1, To - 1 + n_action_steps)``)."""
     to, n = policy.cfg.n_obs_steps, policy.cfg.n_action_steps
     out = []
-    for b in range(0, len(state), batch):
-        obs = {"images": {c: v[b:b + batch] for c, v in images.items()}, "state": state[b:b + batch]}
-        action, _ = policy.predict_action(obs, noise=noise[b:b + batch])
-        out.append(action.numpy()[:, to - 1:to - 1 + n])
-    pred = np.concatenate(out)
+    with torch.no_grad():
+        for b in range(0, len(state), batch):
+            obs = {"images": {c: v[b:b + batch] for c, v in images.items()}, "state": state[b:b + batch]}
+            action, _ = policy.predict_action(obs, noise=noise[b:b + batch])
+            out.append(action.numpy()[:, to - 1:to - 1 + n])
+    return np.concatenate(out)
+
+
+def errors(policy, images: dict, state: torch.Tensor, noise: torch.Tensor, truth: np.ndarray) -> tuple[float, float]:
+    pred = executed(policy, images, state, noise)
     xy = np.linalg.norm(pred[..., :2] - truth[..., :2], axis=-1).mean()
     z = np.abs(pred[..., 2] - truth[..., 2]).mean()
     return float(xy) * 100, float(z) * 100
+
+
+def demo_windows(policy, data: str, split: str, count: int,
+                 rng: np.random.Generator) -> tuple[dict, torch.Tensor, np.ndarray]:
+    """``count`` windows drawn with ``rng`` from the demo file (centre crop, as at run
+    time): their images per camera, states and demonstrated executed actions."""
+    dataset = DemoDataset(data, split=split, random_crop=False, n_obs_steps=policy.cfg.n_obs_steps,
+                          horizon=policy.cfg.horizon, n_action_steps=policy.cfg.n_action_steps)
+    items = [dataset[int(i)] for i in rng.choice(len(dataset), min(count, len(dataset)), replace=False)]
+    images = {c: torch.stack([it["obs"]["images"][c] for it in items]) for c in items[0]["obs"]["images"]}
+    state = torch.stack([it["obs"]["state"] for it in items])
+    to, n = policy.cfg.n_obs_steps, policy.cfg.n_action_steps
+    truth = torch.stack([it["action"] for it in items]).numpy()[:, to - 1:to - 1 + n]
+    return images, state, truth
 
 
 def main() -> None:
@@ -52,18 +71,12 @@ def main() -> None:
     policy, _ = load_policy(args.ckpt)
     policy.eval()
     policy.use_sampler("ddim", args.steps)
-    data = DemoDataset(args.data, split=args.split, random_crop=False, n_obs_steps=policy.cfg.n_obs_steps,
-                       horizon=policy.cfg.horizon, n_action_steps=policy.cfg.n_action_steps)
     rng = np.random.default_rng(args.seed)
-    items = [data[int(i)] for i in rng.choice(len(data), min(args.windows, len(data)), replace=False)]
-    images = {c: torch.stack([it["obs"]["images"][c] for it in items]) for c in items[0]["obs"]["images"]}
-    state = torch.stack([it["obs"]["state"] for it in items])
-    to, n = policy.cfg.n_obs_steps, policy.cfg.n_action_steps
-    truth = torch.stack([it["action"] for it in items]).numpy()[:, to - 1:to - 1 + n]
-    noise = torch.randn(len(items), policy.cfg.horizon, policy.cfg.action_dim)
-    swap = torch.from_numpy(rng.permutation(len(items)))
+    images, state, truth = demo_windows(policy, args.data, args.split, args.windows, rng)
+    noise = torch.randn(len(state), policy.cfg.horizon, policy.cfg.action_dim)
+    swap = torch.from_numpy(rng.permutation(len(state)))
     print(f"{args.ckpt} on {args.data} ({args.split}), "
-          f"{len(items)} windows, DDIM-{args.steps}")
+          f"{len(state)} windows, DDIM-{args.steps}")
     variants = {"as recorded": images}
     variants.update({f"{c} swapped": {**images, c: images[c][swap]} for c in images})
     variants["all cameras swapped"] = {c: v[swap] for c, v in images.items()}

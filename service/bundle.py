@@ -95,6 +95,9 @@ class ActionSpec(_Model):
 class SamplerSpec(_Model):
     kind: str
     steps: int | None = None
+    #: DDIM's first timestep where the steps are spaced below it (few-step sampling); None:
+    #: the leading spacing. Recorded for people and tools: the graph has the steps unrolled
+    start: int | None = None
     #: prefix-conditioned sampling (docs/bundle.md): how the sampler graph's ``prefix``
     #: and ``prefix_weight`` inputs guide it; None: the graph has no such inputs
     prefix: Literal["ddim_inpaint", "flow_guidance"] | None = None

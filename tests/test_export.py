@@ -80,13 +80,15 @@ def test_export_cli_from_checkpoint(tmp_path):
     ckpt = save_checkpoint(tmp_path / "ckpt", policy, {"step": 12, "dataset_sha256": "ab" * 32, "image_hw": [84, 84]})
     out = tmp_path / "bundle"
     export = [sys.executable, "-m", "training.export", "--ckpt", str(ckpt)]
-    proc = subprocess.run([*export, "--out", str(out), "--sampler", "ddim", "--steps", "2"],
+    proc = subprocess.run([*export, "--out", str(out), "--sampler", "ddim", "--steps", "2", "--ddim-start", "80"],
                           cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["trained"] is True and manifest["provenance"]["step"] == 12
     assert manifest["provenance"]["dataset_sha256"] == "ab" * 32
-    assert manifest["sampler"] == {"kind": "ddim", "steps": 2, "prefix": "ddim_inpaint"}
+    assert manifest["sampler"] == {"kind": "ddim", "steps": 2, "start": 80, "prefix": "ddim_inpaint"}
+    assert manifest["model"]["policy_config"]["head"]["ddim_start"] == 80
+    # the export's own check: the graphs against torch sampling at 80, 40
     assert manifest["provenance"]["export_parity_max_abs"] < 1e-4
     bad = subprocess.run([*export, "--out", str(tmp_path / "b2"), "--sampler", "flow"],
                          cwd=REPO, capture_output=True, text=True, timeout=600)

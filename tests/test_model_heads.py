@@ -25,12 +25,42 @@ def _noise_oracle(sampler, x0):
     return net
 
 
-@pytest.mark.parametrize("method,steps", [("ddim", 10), ("ddim", 1), ("ddpm", 100)])
-def test_diffusion_with_perfect_noise_oracle_recovers_clean_actions(method, steps):
+@pytest.mark.parametrize("method,steps,start", [("ddim", 10, None), ("ddim", 1, None), ("ddpm", 100, None),
+                                               ("ddim", 2, 80), ("ddim", 1, 80)])
+def test_diffusion_with_perfect_noise_oracle_recovers_clean_actions(method, steps, start):
     sampler = DiffusionSampler(100)
     x0 = _clean_target()
-    out = sampler.sample(_noise_oracle(sampler, x0), None, torch.randn_like(x0), method, steps)
+    out = sampler.sample(_noise_oracle(sampler, x0), None, torch.randn_like(x0), method, steps, start=start)
     assert torch.allclose(out, x0, atol=1e-4)
+
+
+def test_ddim_steps_spaced_below_a_start():
+    s = DiffusionSampler(100)
+    assert s.ddim_timesteps(5) == [80, 60, 40, 20, 0]  # the leading default, unchanged
+    assert s.ddim_timesteps(2, start=80) == [80, 40]
+    assert s.ddim_timesteps(1, start=80) == [80]
+    assert s.ddim_timesteps(3, start=80) == [80, 53, 27]
+    assert s.net_timesteps("ddim", 2, 90) == [90.0, 45.0]
+    for steps, start in ((2, 100), (3, 2), (2, 0)):
+        with pytest.raises(ValueError, match="ddim_start must be in"):
+            s.ddim_timesteps(steps, start=start)
+
+
+def test_a_policy_samples_with_its_ddim_start_and_keeps_it_when_steps_change():
+    policy = _small_policy("diffusion", "ddim")
+    obs, noise = _obs(), torch.randn(2, 16, 10)
+    policy.use_sampler("ddim", 2)
+    leading, _ = policy.predict_action(obs, noise)
+    policy.use_sampler("ddim", 2, ddim_start=80)
+    assert policy.cfg.head.ddim_start == 80 and policy.net_timesteps() == [80.0, 40.0]
+    started, _ = policy.predict_action(obs, noise)
+    assert not torch.equal(leading, started)
+    policy.use_sampler(steps=1)
+    assert policy.net_timesteps() == [80.0]
+    policy.use_sampler("ddim", 5, ddim_start=None)
+    assert policy.net_timesteps() == [80.0, 60.0, 40.0, 20.0, 0.0]
+    with pytest.raises(ValidationError, match="ddim_start is a DDIM setting"):
+        HeadConfig(kind="flow", sampler="flow", ddim_start=80)
 
 
 def test_cosine_schedule_properties():

@@ -86,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sampler", choices=["ddpm", "ddim", "flow"], help="inference sampler (default: the "
                                                                             "checkpoint's)")
     parser.add_argument("--steps", type=int, help="inference steps of the sampler (default: the checkpoint's)")
+    parser.add_argument("--ddim-start", type=int, metavar="T",
+                        help="DDIM's first timestep, the steps spaced evenly below it (focuspool-export --ddim-start)")
     parser.add_argument("--videos", type=int, default=0, help="record the first N episodes with attention overlays")
     parser.add_argument("--noise-stream", type=int, metavar="N",
                         help="draw each chunk's initial noise from stream N (depends on stream, seed and tick only: "
@@ -106,7 +108,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.episodes < 1 or args.workers < 1:
         raise ValueError("--episodes and --workers must be at least 1")
     policy, meta = load_policy(args.ckpt)
-    policy.use_sampler(args.sampler, args.steps)
+    policy.use_sampler(args.sampler, args.steps, "keep" if args.ddim_start is None else args.ddim_start)
     ev = meta.get("train_config", {}).get("eval", {})
     task = args.task or ev.get("task", "lift")
     robot = args.robot or ev.get("robot", "Panda")
@@ -126,6 +128,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "step": meta.get("step"),
         "sampler": policy.cfg.head.sampler,
         "inference_steps": policy.cfg.head.inference_steps,
+        "ddim_start": policy.cfg.head.ddim_start,
         "noise_stream": args.noise_stream,
         **result.summary(),
     }

@@ -227,6 +227,7 @@ def _write_bundle(policy: FocusPoolPolicy, tmp: Path, *, name: str, trained: boo
         "action": {"dim": cfg.action_dim, "layout": ACTION_LAYOUT, "gripper": "-1 open, +1 closed",
                    **action_embodiment(embodiment)},
         "sampler": {"kind": cfg.head.sampler, "steps": cfg.head.inference_steps,
+                    **({"start": cfg.head.ddim_start} if cfg.head.ddim_start is not None else {}),
                     **({"prefix": policy.prefix_kind} if prefix else {})},
         "precision": precision,
         "model": {
@@ -372,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
                         "a DDPM checkpoint, as the paper preset trains, needs --sampler ddim)")
     parser.add_argument("--steps", type=int, help="sampling steps unrolled into sampler.onnx (default: the "
                                                   "checkpoint's)")
+    parser.add_argument("--ddim-start", type=int, metavar="T",
+                        help="DDIM's first timestep, the steps spaced evenly below it (2 from 80: 80, 40); default: "
+                        "the checkpoint's, else the leading spacing (5 of 100: 80, 60, 40, 20, 0). For 1-3 steps; "
+                        "check the result closed-loop (docs/training.md, \"Few steps\")")
     parser.add_argument("--name", help="bundle name (default: the output directory's name)")
     parser.add_argument("--data", help="the demonstration file the checkpoint was trained on: its demo count is "
                         "recorded (its sha256 must match the checkpoint's)")
@@ -408,7 +413,7 @@ def _export_cli(args: argparse.Namespace) -> int:
         policy, meta = FocusPoolPolicy(build_config(args.untrained).policy), {"step": 0}
     else:
         policy, meta = load_policy(args.ckpt)
-    policy.use_sampler(args.sampler, args.steps)
+    policy.use_sampler(args.sampler, args.steps, "keep" if args.ddim_start is None else args.ddim_start)
     calibration = None
     if args.int8_encoder:
         if not args.data:
