@@ -14,32 +14,23 @@ An offline screen only: a schedule it passes still needs the closed-loop check.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
-from vision_use import demo_windows, executed
+from vision_use import demo_windows, executed, window_arguments
 
 from training.checkpoint import load_policy
 
 
-def schedule_of(text: str) -> tuple[int, int | None]:
-    """"80,40" -> (2 steps, start 80); "80,60,40,20,0" -> (5 steps, None), the leading spacing."""
-    from model.samplers import DiffusionSampler
-
+def schedule_of(text: str, sampler) -> tuple[int, int | None]:
+    """"80,40" -> (2 steps, start 80); "80,60,40,20,0" -> (5 steps, None), the leading
+    spacing of ``sampler`` (the policy's DiffusionSampler)."""
     ts = [int(t) for t in text.split(",")]
-    leading = DiffusionSampler().ddim_timesteps(len(ts))
-    return len(ts), None if ts == leading else ts[0]
+    return len(ts), None if ts == sampler.ddim_timesteps(len(ts)) else ts[0]
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", required=True)
-    p.add_argument("--data", required=True)
-    p.add_argument("--split", default="valid", help="demo split (default valid)")
-    p.add_argument("--windows", type=int, default=192)
+    p = window_arguments(__doc__, "valid", 192)
     p.add_argument("--schedules", nargs="+", default=["80,60,40,20,0", "80,40", "50,0", "80"])
-    p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     torch.manual_seed(args.seed)
     policy, _ = load_policy(args.ckpt)
@@ -48,7 +39,7 @@ def main() -> None:
     noise = torch.randn(len(state), policy.cfg.horizon, policy.cfg.action_dim)
     first = None
     for text in args.schedules:
-        steps, start = schedule_of(text)
+        steps, start = schedule_of(text, policy.sampler)
         policy.use_sampler("ddim", steps, start)
         wanted = [int(t) for t in text.split(",")]
         if policy.net_timesteps() != [float(t) for t in wanted]:

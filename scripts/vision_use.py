@@ -58,14 +58,21 @@ def demo_windows(policy, data: str, split: str, count: int,
     return images, state, truth
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def window_arguments(doc: str, split: str, windows: int) -> argparse.ArgumentParser:
+    """The arguments of a check on a checkpoint's demo windows: --ckpt, --data, --split,
+    --windows and --seed."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("--ckpt", required=True)
     p.add_argument("--data", required=True)
-    p.add_argument("--split", default="train", help="demo split (default train; valid where the file has one)")
-    p.add_argument("--windows", type=int, default=256)
-    p.add_argument("--steps", type=int, default=5, help="DDIM steps (default 5, the shipped sampler)")
+    p.add_argument("--split", default=split, help=f"demo split (default {split}; train or valid)")
+    p.add_argument("--windows", type=int, default=windows)
     p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main() -> None:
+    p = window_arguments(__doc__, "train", 256)
+    p.add_argument("--steps", type=int, default=5, help="DDIM steps (default 5, the shipped sampler)")
     args = p.parse_args()
     torch.manual_seed(args.seed)
     policy, _ = load_policy(args.ckpt)
