@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Literal, Mapping
 
 import torch
@@ -43,6 +44,10 @@ class FocusPoolPolicy(nn.Module):
         self.sampler = (
             FlowMatchingSampler() if h.kind == "flow" else DiffusionSampler(h.num_train_timesteps, h.clip_sample)
         )
+        #: set by the trainer for ``precision: bfloat16_encoder``: the training loss runs the
+        #: vision encoder under autocast to this dtype and the head in float32. Inference
+        #: (predict_action, the exported graphs) always runs in the weights' float32.
+        self.encoder_autocast: torch.dtype | None = None
 
     def set_normalizer(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         """``stats = {"state": {"min", "max", "identity"}, "action": {...}}``."""
@@ -134,7 +139,12 @@ class FocusPoolPolicy(nn.Module):
         {cam: (B, To)}; it is computed whenever targets are present so it can be logged."""
         focus = ({cam: (batch["attn_point"][cam], batch["attn_valid"][cam]) for cam in batch["attn_point"]}
                  if "attn_point" in batch else None)
-        cond, attention, aux = self.global_condition(batch["obs"], focus)
+        with self._encoder_arithmetic():
+            cond, attention, aux = self.global_condition(batch["obs"], focus)
+        if self.encoder_autocast is not None:
+            # the head, its loss and the auxiliary loss in float32: the trunk's convolutions
+            # are where the time is, the denoiser's regression is where precision matters
+            cond, aux = cond.float(), (None if aux is None else aux.float())
         action = self.action_normalizer.normalize(batch["action"])
         action_loss = self.sampler.training_loss(self.denoiser, action, cond)
         losses = {"action_loss": action_loss}
@@ -148,6 +158,11 @@ class FocusPoolPolicy(nn.Module):
             loss = loss + self.cfg.rcp_aux_weight * aux
         losses["loss"] = loss
         return losses
+
+    def _encoder_arithmetic(self) -> contextlib.AbstractContextManager[Any]:
+        if self.encoder_autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.action_normalizer.scale.device.type, dtype=self.encoder_autocast)
 
     def prior_loss(
         self,

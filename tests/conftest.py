@@ -17,7 +17,10 @@ SHARED_GROUPS = {"exported": "exports"}
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's `--dist loadgroup`, keep each test module on one worker (its
     module-scoped fixtures are then built once), and every module that uses a shared
-    session fixture in that fixture's group. A test's own `xdist_group` mark wins."""
+    session fixture in that fixture's group. A test's own `xdist_group` mark wins.
+    Without xdist (`-p no:xdist`) or under another distribution nothing is marked."""
+    if getattr(config.option, "dist", "no") != "loadgroup":
+        return
     by_module: dict[str, str] = {}
     for item in items:
         module = item.nodeid.split("::", 1)[0]

@@ -78,10 +78,12 @@ class TrainConfig(_Strict):
     num_workers: int = Field(2, ge=0, description="DataLoader worker processes")
     seed: int = 0
     device: str = "cpu"
-    precision: Literal["auto", "float32", "bfloat16"] = Field(
+    precision: Literal["auto", "float32", "bfloat16", "bfloat16_encoder"] = Field(
         "auto", description="training arithmetic: auto is bfloat16 autocast on CUDA and float32 on the CPU; "
-                            "bfloat16 on the CPU runs autocast on its bf16 units (AMX), about twice as fast "
-                            "there (benchmarks/train_precision.py); weights, EMA and checkpoints stay float32")
+                            "bfloat16 runs the whole loss under bfloat16 autocast, bfloat16_encoder only the "
+                            "vision encoder (the diffusion head and its loss in float32); on a CPU with bf16 "
+                            "units (AVX512_BF16, AMX) either is about twice as fast as float32 "
+                            "(benchmarks/train_precision.py); weights, EMA and checkpoints stay float32")
     checkpoint_every_steps: int = Field(500, ge=1, description="how often 'latest' is rewritten")
     log_every_steps: int = Field(10, ge=1)
     pretrained: str | None = Field(None, description="local torchvision resnet18 state-dict file")
@@ -111,10 +113,16 @@ class TrainConfig(_Strict):
         return value
 
 
-def arithmetic(precision: str, device_type: str) -> Literal["float32", "bfloat16"]:
-    """What a run computes in: "bfloat16" (under autocast) or "float32", from
-    ``TrainConfig.precision`` and the device type ("cpu" or "cuda")."""
-    return "bfloat16" if precision == "bfloat16" or (precision == "auto" and device_type == "cuda") else "float32"
+Arithmetic = Literal["float32", "bfloat16", "bfloat16_encoder"]
+
+
+def arithmetic(precision: str, device_type: str) -> Arithmetic:
+    """What a run computes in: "bfloat16" (the loss under autocast), "bfloat16_encoder"
+    (the vision encoder under autocast) or "float32", from ``TrainConfig.precision`` and
+    the device type ("cpu" or "cuda")."""
+    if precision in ("bfloat16", "bfloat16_encoder"):
+        return precision  # type: ignore[return-value]
+    return "bfloat16" if precision == "auto" and device_type == "cuda" else "float32"
 
 
 def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:

@@ -82,6 +82,13 @@ def cpu_description() -> str:
     return f"{cpu_model()} ({', '.join(units) or 'no AVX2'})"
 
 
+def bf16_units() -> list[str]:
+    """The CPU's native bfloat16 units (``avx512_bf16``, ``amx_bf16``); empty where
+    bfloat16 arithmetic would be emulated."""
+    flags = (_cpuinfo_field("flags") or "").split()
+    return [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
+
+
 def _cpuinfo_field(name: str) -> str | None:
     try:
         with open("/proc/cpuinfo") as f:

@@ -440,7 +440,7 @@ def _parser() -> argparse.ArgumentParser:
     add("--preset", default="auto", choices=("auto", "paper", "cpu", "smoke"),
         help="training preset; auto: paper on a GPU, cpu otherwise")
     add("--device", default="auto", help="auto (cuda when present, else cpu), cpu, cuda or cuda:N")
-    add("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
+    add("--precision", default="auto", choices=("auto", "float32", "bfloat16", "bfloat16_encoder"),
         help="training arithmetic for new runs (auto: bfloat16 autocast on CUDA, float32 on the CPU); resuming "
              "a run in another is refused, and results.md says when its runs differ")
     add("--set", nargs="*", default=[], metavar="KEY=VALUE", help="extra training overrides for every run")

@@ -41,7 +41,7 @@ from .data.targets import stage_grid
 from .determinism import EpochOrder, SeededWindows, rng_state, seed_all, set_rng_state
 from .ema import EMA
 from .pretrained import load_resnet18_file
-from .provenance import code_version
+from .provenance import bf16_units, code_version
 
 
 def prior_weight(cfg: TrainConfig, step: int) -> float:
@@ -90,8 +90,21 @@ _RESUME_FIXED = ("seed", "batch_size", "data_split", "action_mode")
 _NORMALISERS = ("state_normalizer", "action_normalizer")
 
 
+def _bf16_units_note(arith: str, device_type: str) -> str:
+    """Which bf16 units a CPU bfloat16 run computes on: without AVX512_BF16 or AMX
+    autocast is emulated, and slower than float32."""
+    if device_type != "cpu" or arith == "float32":
+        return ""
+    units = bf16_units()
+    if units:
+        return f"; this CPU's bf16 units: {', '.join(units)}"
+    return ("; WARNING: this CPU has no bf16 units (no avx512_bf16, no amx_bf16): bfloat16 is emulated "
+            "here and slower than float32")
+
+
 def _described(arith: str) -> str:
-    return "bfloat16 autocast" if arith == "bfloat16" else arith
+    return {"bfloat16": "bfloat16 autocast",
+            "bfloat16_encoder": "bfloat16 autocast in the vision encoder, the head in float32"}.get(arith, arith)
 
 
 LOCK_FILE = ".train.lock"
@@ -177,7 +190,8 @@ class Trainer:
         self.arithmetic = arithmetic(cfg.precision, self.device.type)
         if self.rank == 0:
             print(f"focuspool-train: arithmetic: {_described(self.arithmetic)} on {self.device.type} "
-                  f"(precision={cfg.precision})", file=sys.stderr)
+                  f"(precision={cfg.precision}){_bf16_units_note(self.arithmetic, self.device.type)}",
+                  file=sys.stderr)
         if self.world > 1 and not torch.distributed.is_initialized():
             backend = "nccl" if self.device.type == "cuda" else "gloo"
             torch.distributed.init_process_group(backend, timeout=_COLLECTIVE_TIMEOUT)
@@ -629,6 +643,7 @@ class Trainer:
             torch.autocast(self.device.type, dtype=torch.bfloat16) if self.arithmetic == "bfloat16"
             else contextlib.nullcontext()
         )
+        self.policy.encoder_autocast = torch.bfloat16 if self.arithmetic == "bfloat16_encoder" else None
         if self._pending_eval >= 0:
             epochs_done, self._pending_eval = self._pending_eval, -1
             # `latest` still says pending: rewritten before the evaluation (as at any epoch's

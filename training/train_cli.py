@@ -70,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--epochs", type=int, help="training epochs")
     parser.add_argument("--batch-size", type=int, help="batch size per process")
     parser.add_argument("--device", help="cpu, cuda or cuda:N")
-    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"],
+    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16", "bfloat16_encoder"],
                         help="training arithmetic (default auto: bfloat16 autocast on CUDA, float32 on the CPU)")
     parser.add_argument("--workers", type=int, help="DataLoader worker processes")
     parser.add_argument("--seed", type=int, help="random seed (data order, crops, noise)")
