@@ -10,11 +10,15 @@ The first `--skip` logged steps (warm-up, worker start) are left out of the figu
 
 Speed-up (`--speedup`): one `cpu`-preset training step (forward, backward, optimiser, on
 one batch) with the optimised FocusPool against the reference implementation it replaced
-(`model/reference.py`), in the same process, the two alternating over two rounds, for
-each method at L1, L2 and L4. Methods without an optimised path print their own step
-against itself (x close to 1: the noise floor). One line per row:
+(`model/reference.py`) in float32, in the same process, alternating over two rounds, for
+each method at L1, L2 and L4. The optimised step runs in the arithmetic `--precision`
+names: `auto` (the default) is `bfloat16_encoder` (the vision encoder under bfloat16
+autocast, the head in float32) on a CPU with bf16 units (AVX512_BF16, AMX) and float32
+elsewhere; the float32 optimised step is timed beside it, so the line shows what the
+same-numerics reordering gives alone. Methods without an optimised pooling path have
+their float32 step as the reference. One line per row:
 
-    train speed-up: method=focuspool stage=l1 x=2.31 (optimised 1.62 s, reference 3.74 s)
+    train speed-up: method=focuspool stage=l2 x=1.95 (bfloat16_encoder 0.61 s; float32 0.94 s, x1.27; reference 1.19 s)
 
     .venv/bin/python benchmarks/train_throughput.py --speedup --quick     # under 10 min on 2 cores
     .venv/bin/python benchmarks/train_throughput.py --speedup --methods focuspool afa avgpool --steps 5
@@ -40,7 +44,7 @@ from model.reference import reference_pooling
 from training.config import build_config
 from training.data.synthetic import write_synthetic_file
 from training.determinism import SeededWindows
-from training.provenance import cpu_description
+from training.provenance import bf16_units, cpu_description
 from training.train import Trainer, _to_device
 
 SPEEDUP_METHODS = ("focuspool", "afa", "avgpool", "spatial_softmax", "rcp")
@@ -80,9 +84,9 @@ def step_seconds(trainer: Trainer, batch: dict, steps: int) -> float:
     return statistics.median(times[1:])
 
 
-def speedup_row(method: str, stage: str, data: str, out: Path, steps: int) -> dict:
-    """The optimised step against the reference one for a method and stage, alternating
-    over two rounds."""
+def speedup_row(method: str, stage: str, data: str, out: Path, steps: int, precision: str) -> dict:
+    """The optimised step (in ``precision``, and in float32) against the float32 reference
+    step for a method and stage, alternating over two rounds."""
     cfg = build_config("cpu", overrides=[{
         "data": data, "out": str(out), "progress": False, "eval": {"every_epochs": 0},
         "policy": {"encoder": {"stage": stage, "pooling": {"method": method}}}}])
@@ -90,13 +94,19 @@ def speedup_row(method: str, stage: str, data: str, out: Path, steps: int) -> di
     loader = DataLoader(SeededWindows(trainer.dataset, cfg.seed), batch_size=cfg.batch_size,
                         sampler=trainer.order, drop_last=True)
     batch = _to_device(next(iter(loader)), trainer.device)
-    fast, ref = [], []
+    fast, fp32, ref = [], [], []
     for _ in range(2):
-        fast.append(step_seconds(trainer, batch, steps))
+        if precision == "bfloat16_encoder":
+            trainer.policy.encoder_autocast = torch.bfloat16
+            fast.append(step_seconds(trainer, batch, steps))
+            trainer.policy.encoder_autocast = None
+        fp32.append(step_seconds(trainer, batch, steps))
         with reference_pooling(trainer.model) if method in ("focuspool", "afa") else contextlib.nullcontext():
             ref.append(step_seconds(trainer, batch, steps))
-    return {"method": method, "stage": stage, "optimised_s": min(fast), "reference_s": min(ref),
-            "rounds": [r / f for f, r in zip(fast, ref)], "x": min(ref) / min(fast)}
+    fast = fast or fp32
+    return {"method": method, "stage": stage, "precision": precision, "optimised_s": min(fast),
+            "float32_s": min(fp32), "reference_s": min(ref), "rounds": [r / f for f, r in zip(fast, ref)],
+            "x": min(ref) / min(fast), "x_float32": min(ref) / min(fp32)}
 
 
 def speedup(args: argparse.Namespace) -> int:
@@ -104,18 +114,25 @@ def speedup(args: argparse.Namespace) -> int:
     steps = args.steps if args.steps is not None else (3 if args.quick else 5)
     if steps < 2:
         raise SystemExit("--steps must be at least 2 with --speedup (the first step of each round is warm-up)")
+    precision = args.precision
+    if precision == "auto":
+        precision = "bfloat16_encoder" if bf16_units() else "float32"
     load0 = os.getloadavg()
-    print(f"CPU: {cpu_description()}; {torch.get_num_threads()} threads; cpu preset, float32, "
-          f"{steps} steps a round (the first left out), two rounds; load average {load0[0]:.2f}", flush=True)
+    units = ", ".join(bf16_units()) or "none: bfloat16 would be emulated"
+    print(f"CPU: {cpu_description()}; bf16 units: {units}; {torch.get_num_threads()} threads; cpu preset; "
+          f"optimised step in {precision}, reference in float32; {steps} steps a round (the first left out), "
+          f"two rounds; load average {load0[0]:.2f}", flush=True)
     with tempfile.TemporaryDirectory(prefix="focuspool-speedup-") as tmp:
         data = args.data or str(Path(tmp) / "synthetic.hdf5")
         if args.data is None:
             write_synthetic_file(data, n_demos=8, length=100)
         for method in methods:
             for stage in args.stages:
-                row = speedup_row(method, stage, data, Path(tmp) / f"{method}_{stage}", steps)
-                print(f"train speed-up: method={method} stage={stage} x={row['x']:.2f} (optimised "
-                      f"{row['optimised_s']:.2f} s, reference {row['reference_s']:.2f} s; rounds "
+                row = speedup_row(method, stage, data, Path(tmp) / f"{method}_{stage}", steps, precision)
+                fp32 = (f"; float32 {row['float32_s']:.2f} s, x{row['x_float32']:.2f}"
+                        if precision != "float32" else "")
+                print(f"train speed-up: method={method} stage={stage} x={row['x']:.2f} ({precision} "
+                      f"{row['optimised_s']:.2f} s{fp32}; reference {row['reference_s']:.2f} s; rounds "
                       f"{', '.join(f'{r:.2f}' for r in row['rounds'])})", flush=True)
     print(f"load average {load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after")
     return 0
@@ -129,6 +146,9 @@ def main() -> int:
     ap.add_argument("--methods", nargs="+", choices=SPEEDUP_METHODS, help="with --speedup: which methods")
     ap.add_argument("--stages", nargs="+", choices=("l1", "l2", "l3", "l4"), default=list(SPEEDUP_STAGES),
                     help="with --speedup: which stages")
+    ap.add_argument("--precision", choices=("auto", "float32", "bfloat16_encoder"), default="auto",
+                    help="with --speedup: the optimised step's arithmetic (auto: bfloat16_encoder where the CPU has "
+                         "bf16 units, else float32)")
     ap.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     ap.add_argument("--steps", type=int, help="optimiser steps per preset (default 12); with --speedup, per round "
                                                  "(default 5, 3 with --quick)")

@@ -437,6 +437,8 @@ def _export_cli(args: argparse.Namespace) -> int:
             "step": meta.get("step"),
             # a fine-tuned run: the checkpoint it started from (focuspool-train --init-from)
             "fine_tuned_from": meta.get("init_from"),
+            # a distilled student (focuspool-distill): its teacher, settings and teacher-student gap
+            "distilled": meta.get("distilled"),
             "evaluation": meta.get("evaluation"),
             "closed_loop": _evaluation_record(args.evaluation) if args.evaluation else None,
         },
