@@ -101,11 +101,12 @@ class FocusPoolPolicy(nn.Module):
         step_noise: torch.Tensor | None = None,
         step_terms: list[list[torch.Tensor]] | None = None,
         guide: Guide | None = None,
+        clip_last: bool = True,
     ) -> torch.Tensor:
         """Runs the inference sampler. The observation's FiLM terms are computed once per
         chunk and each timestep's once per schedule, not at every denoising step.
         ``guide`` (normalized target, weight): prefix-conditioned sampling
-        (``model.samplers``)."""
+        (``model.samplers``); ``clip_last`` (DDIM): see ``DiffusionSampler.sample``."""
         glob = self.denoiser.global_terms(cond)
         terms = iter(step_terms if step_terms is not None else self.step_terms())
 
@@ -116,7 +117,7 @@ class FocusPoolPolicy(nn.Module):
         if isinstance(self.sampler, FlowMatchingSampler):
             return self.sampler.sample(net, cond, noise, h.inference_steps, guide=guide)
         return self.sampler.sample(net, cond, noise, h.sampler, h.inference_steps, step_noise, guide=guide,
-                                   start=h.ddim_start)
+                                   start=h.ddim_start, clip_last=clip_last)
 
     @property
     def prefix_kind(self) -> str | None:

@@ -84,9 +84,9 @@ class DiffusionSampler:
             return [float(t) for t in self.ddim_timesteps(steps, start)]
         return [float(t) for t in reversed(range(self.num_train_timesteps))]
 
-    def _predict_x0(self, x: torch.Tensor, eps: torch.Tensor, abar: float) -> torch.Tensor:
+    def _predict_x0(self, x: torch.Tensor, eps: torch.Tensor, abar: float, clip: bool = True) -> torch.Tensor:
         x0 = (x - math.sqrt(1 - abar) * eps) / math.sqrt(abar)
-        return x0.clamp(-1, 1) if self.clip_sample else x0
+        return x0.clamp(-1, 1) if self.clip_sample and clip else x0
 
     def sample(
         self,
@@ -98,8 +98,11 @@ class DiffusionSampler:
         step_noise: torch.Tensor | None = None,
         guide: Guide | None = None,
         start: int | None = None,
+        clip_last: bool = True,
     ) -> torch.Tensor:
-        """Denoise ``noise`` (B, T, A) (``start``: DDIM's first timestep, ``ddim_timesteps``).
+        """Denoise ``noise`` (B, T, A) (``start``: DDIM's first timestep, ``ddim_timesteps``;
+        ``clip_last`` False leaves DDIM's final clean estimate unclipped, the earlier ones
+        clipped as always: distillation regresses on it, training.distill).
         DDPM always runs every training timestep and
         draws fresh noise per step unless ``step_noise`` (num_train_timesteps, B, T, A)
         is given; DDIM (eta = 0) is deterministic given ``noise``.
@@ -116,7 +119,7 @@ class DiffusionSampler:
             ts = self.ddim_timesteps(steps, start)
             for i, t in enumerate(ts):
                 eps = net(x, torch.full((1,), float(t), device=x.device), cond)
-                x0 = self._predict_x0(x, eps, abars[t])
+                x0 = self._predict_x0(x, eps, abars[t], clip=clip_last or i + 1 < len(ts))
                 if guide is not None:
                     x0 = x0 + guide[1] * (guide[0] - x0)
                 if i + 1 == len(ts):

@@ -96,14 +96,9 @@ class Conditions:
 
 def _sample(policy: FocusPoolPolicy, cond: torch.Tensor, noise: torch.Tensor, clip: bool) -> torch.Tensor:
     """The policy's sampler on (cond, noise), differentiable; ``clip`` False leaves the
-    clean estimates unclipped, so the regression has a gradient where a clip would cut it."""
-    sampler = policy.sampler
-    saved = sampler.clip_sample
-    sampler.clip_sample = clip and saved
-    try:
-        return policy.sample_normalized(cond, noise)
-    finally:
-        sampler.clip_sample = saved
+    final clean estimate unclipped (the earlier ones clipped, as served), so the
+    regression has a gradient where a clip would cut it."""
+    return policy.sample_normalized(cond, noise, clip_last=clip)
 
 
 def served_difference(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
