@@ -199,3 +199,23 @@ def test_config_rejects_bad_values_naming_the_field():
         HeadConfig(kind="flow", sampler="ddim")
     with pytest.raises(ValidationError, match="unknown_field"):
         PolicyConfig(unknown_field=1)
+
+
+def test_ddim_clip_last_false_leaves_only_the_final_estimate_unclipped():
+    """Distillation regresses on the last clean estimate unclipped; the earlier ones are
+    clipped as they are when served, or the student learns another trajectory."""
+    sampler = DiffusionSampler(100, clip_sample=True)
+    noise = torch.randn(3, 16, 10, generator=torch.Generator().manual_seed(0))
+
+    def net(x, t, cond):  # an epsilon that throws every clean estimate past the clip bounds
+        return -3.0 * x
+
+    served = sampler.sample(net, None, noise, "ddim", 2, start=80)
+    raw = sampler.sample(net, None, noise, "ddim", 2, start=80, clip_last=False)
+    assert served.abs().max() <= 1 and raw.abs().max() > 1
+    torch.testing.assert_close(raw.clamp(-1, 1), served)
+    ab = sampler.alphas_cumprod.tolist()
+    x0 = ((noise + 3 * math.sqrt(1 - ab[80]) * noise) / math.sqrt(ab[80])).clamp(-1, 1)  # the first step, clipped
+    eps = (noise - math.sqrt(ab[80]) * x0) / math.sqrt(1 - ab[80])
+    x40 = math.sqrt(ab[40]) * x0 + math.sqrt(1 - ab[40]) * eps
+    torch.testing.assert_close(raw, (x40 + 3 * math.sqrt(1 - ab[40]) * x40) / math.sqrt(ab[40]))
