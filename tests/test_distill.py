@@ -58,8 +58,11 @@ def test_an_interrupted_distillation_resumes_where_it_stopped_and_refuses_anothe
         Distiller(_cfg(teacher, out, steps=8, start=60)).fit()
 
 
-def test_bad_settings_are_refused_naming_the_setting(teacher, tmp_path, capsys):
+def test_bad_settings_are_refused_naming_the_setting_before_anything_is_read(tmp_path, capsys):
+    teacher = tmp_path / "no-such-run" / "best"  # never opened: the settings are checked first
     assert main(["--teacher", str(teacher), "--out", str(tmp_path / "x"), "--student-steps", "5"]) == 2
     assert "student_steps must be at least 1 and fewer than teacher_steps (5)" in capsys.readouterr().err
     with pytest.raises(ValueError, match="crops must be at least 1"):
         _cfg(teacher, tmp_path, crops=0).check()
+    assert main(["--teacher", str(teacher), "--out", str(tmp_path / "x")]) == 2
+    assert "no-such-run" in capsys.readouterr().err  # a missing teacher is named
