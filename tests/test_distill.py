@@ -22,8 +22,8 @@ def teacher(tmp_path_factory):
 
 
 def _cfg(teacher, out, **kw):
-    base = {"crops": 2, "steps": 20, "batch_size": 16, "lr": 1e-3, "checkpoint_every": 10, "log_every": 1,
-            "progress": False}
+    base = {"student_steps": 1, "crops": 2, "steps": 20, "batch_size": 16, "lr": 1e-3, "checkpoint_every": 10,
+            "log_every": 1, "progress": False}
     return DistillConfig(teacher=str(teacher), out=str(out), **{**base, **kw})
 
 

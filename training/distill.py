@@ -7,10 +7,10 @@ to reach the teacher's chunk from the same z in ``student_steps`` steps from tim
 ``start`` (regression onto the teacher's output, as in Luhman & Luhman 2021, "Knowledge
 distillation in iterative generative models"). The vision encoder and pooling are the
 teacher's and stay frozen, so the observation's condition is computed once per training
-window and crop, and a bundle of the student shares the teacher's encoder graph; only
-the sampler graph changes.
+window and crop, and a bundle of the student has the teacher's encoder weights; only
+its sampler graph differs.
 
-    focuspool-distill --teacher runs/lift/best --out runs/lift_1step
+    focuspool-distill --teacher runs/lift/best --out runs/lift_2step
 
 writes ``<out>/best`` (and ``<out>/latest`` while it runs; an interrupted run resumes from
 it), a checkpoint that ``focuspool-eval`` and ``focuspool-export`` take as they take any:
@@ -49,12 +49,14 @@ class DistillConfig:
     out: str
     data: str | None = None  #: the demos whose observations condition the student (default: the teacher's)
     teacher_steps: int = 5  #: the teacher's DDIM steps (the leading spacing, as the shipped bundles run)
-    student_steps: int = 1
+    #: the defaults are the recipe measured on Lift (docs/results.md): 2 steps held the
+    #: teacher's success there, 1 step did not
+    student_steps: int = 2
     start: int = 80  #: the student's first DDIM timestep
     crops: int = 4  #: views of each training window: the centre crop and crops - 1 random ones
-    steps: int = 3000
+    steps: int = 2000
     batch_size: int = 256
-    lr: float = 1e-4
+    lr: float = 3e-4
     seed: int = 0
     checkpoint_every: int = 500
     log_every: int = 100  #: steps between lines of <out>/distill.jsonl
@@ -263,11 +265,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teacher", required=True, help="the trained policy's checkpoint (a run's best/ or latest/)")
     ap.add_argument("--out", required=True, help="the student's run directory")
     ap.add_argument("--data", help="demo file (default: the one the teacher trained on)")
-    for name in ("teacher_steps", "student_steps", "start", "crops", "steps", "batch_size", "seed",
-                 "checkpoint_every", "log_every"):
-        ap.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name))
-    ap.add_argument("--lr", type=float, default=defaults.lr)
-    ap.add_argument("--no-progress", action="store_true")
+    helps = {
+        "teacher_steps": "the teacher's DDIM steps, leading spacing (default %(default)s, as the bundles run)",
+        "student_steps": "the student's DDIM steps (default %(default)s; 2 held the teacher's success on Lift, "
+                         "1 did not: docs/results.md)",
+        "start": "the student's first DDIM timestep (default %(default)s)",
+        "crops": "views of each training window: the centre crop and crops - 1 random ones (default %(default)s)",
+        "steps": "optimiser steps (default %(default)s)",
+        "batch_size": "conditions per step, each with fresh noise (default %(default)s)",
+        "seed": "noise, crops and batch order (default %(default)s)",
+        "checkpoint_every": "steps between rewrites of <out>/latest, which a rerun resumes (default %(default)s)",
+        "log_every": "steps between lines of <out>/distill.jsonl (default %(default)s)",
+    }
+    for name, text in helps.items():
+        ap.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name), help=text)
+    ap.add_argument("--lr", type=float, default=defaults.lr,
+                    help="AdamW's rate, cosine-decayed to 0 (default %(default)s)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     cfg = DistillConfig(teacher=args.teacher, out=args.out, data=args.data, teacher_steps=args.teacher_steps,
                         student_steps=args.student_steps, start=args.start, crops=args.crops, steps=args.steps,
