@@ -6,9 +6,8 @@ import copy
 
 import pytest
 import torch
+from helpers.training import small_policy_and_batch
 
-from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
-from model.policy import FocusPoolPolicy
 from model.pooling import FocusPool
 from model.reference import focuspool_forward, reference_pooling
 
@@ -63,14 +62,8 @@ def test_focuspool_matches_the_reference_forward_and_backward(stage, variant):
 def test_the_training_loss_and_its_gradients_match_under_the_reference_switch():
     """The whole policy in float32, the arithmetic training runs in: the switch reaches
     every camera's pool, and loss and gradients agree to float32 tolerance."""
-    cfg = PolicyConfig(encoder=EncoderConfig(stage="l2", pooling=PoolingConfig(method="focuspool")),
-                       head=HeadConfig(down_dims=(16, 32, 64)))  # a small UNet: the pools are what is compared
-    torch.manual_seed(0)
-    policy = FocusPoolPolicy(cfg).train()
-    b, to = 2, cfg.n_obs_steps
-    batch = {"obs": {"images": {c: torch.rand(b, to, 3, 76, 76) for c in cfg.encoder.cameras},
-                     "state": torch.randn(b, to, cfg.state_dim)},
-             "action": torch.randn(b, cfg.horizon, cfg.action_dim)}
+    policy, batch = small_policy_and_batch("focuspool", "l2")
+    cfg = policy.cfg
 
     def loss_and_grads():
         policy.zero_grad(set_to_none=True)

@@ -3,22 +3,10 @@ diffusion head and its loss in float32, and inference stays float32."""
 
 import pytest
 import torch
+from helpers.training import small_policy_and_batch
 
-from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
 from model.policy import FocusPoolPolicy
 from training.config import arithmetic
-
-
-def _policy_and_batch() -> tuple[FocusPoolPolicy, dict]:
-    cfg = PolicyConfig(encoder=EncoderConfig(stage="l2", pooling=PoolingConfig(method="focuspool")),
-                       head=HeadConfig(down_dims=(16, 32, 64)))
-    torch.manual_seed(0)
-    policy = FocusPoolPolicy(cfg).train()
-    b, to = 2, cfg.n_obs_steps
-    batch = {"obs": {"images": {c: torch.rand(b, to, 3, 76, 76) for c in cfg.encoder.cameras},
-                     "state": torch.randn(b, to, cfg.state_dim)},
-             "action": torch.randn(b, cfg.horizon, cfg.action_dim)}
-    return policy, batch
 
 
 def _dtypes_seen(policy: FocusPoolPolicy) -> tuple[dict[str, list[torch.dtype]], list]:
@@ -40,7 +28,7 @@ def _loss_and_grads(policy: FocusPoolPolicy, batch: dict) -> tuple[torch.Tensor,
 
 
 def test_the_encoder_runs_in_bfloat16_and_the_head_and_loss_in_float32():
-    policy, batch = _policy_and_batch()
+    policy, batch = small_policy_and_batch()
     loss32, grads32 = _loss_and_grads(policy, batch)
     seen, hooks = _dtypes_seen(policy)
     policy.encoder_autocast = torch.bfloat16
@@ -63,7 +51,7 @@ def test_the_encoder_runs_in_bfloat16_and_the_head_and_loss_in_float32():
 
 
 def test_inference_stays_float32_with_the_encoder_scope_set():
-    policy, batch = _policy_and_batch()
+    policy, batch = small_policy_and_batch()
     policy.encoder_autocast = torch.bfloat16
     seen, hooks = _dtypes_seen(policy)
     action, _ = policy.eval().predict_action(batch["obs"])
