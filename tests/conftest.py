@@ -15,12 +15,14 @@ SHARED_GROUPS = {"exported": "exports"}
 
 
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist's `--dist loadgroup`, keep each test module on one worker (its
+    """Keep each test module on one pytest-xdist worker under `--dist loadgroup` (its
     module-scoped fixtures are then built once), and every module that uses a shared
     session fixture in that fixture's group. A test's own `xdist_group` mark wins.
-    Without xdist (`-p no:xdist`) or under another distribution nothing is marked."""
-    if getattr(config.option, "dist", "no") != "loadgroup":
-        return
+
+    Marked on every run: collection happens in the workers, whose options say
+    `dist = "no"` whatever the controller was given, so a check of the distribution mode
+    here would leave every worker's items unmarked. Other modes ignore the mark, and
+    pyproject.toml registers it for runs without xdist."""
     by_module: dict[str, str] = {}
     for item in items:
         module = item.nodeid.split("::", 1)[0]

@@ -178,16 +178,23 @@ def test_the_shipped_default_bundle_loads():
     assert info["path"] == str(DEFAULT_BUNDLE_DIR) and isinstance(info["trained"], bool)
 
 
-def test_the_shipped_xarm7_bundle_loads_names_its_arm_and_carries_its_closed_loop_record():
+@pytest.mark.parametrize("name,steps", [("xarm7_bundle", 2), ("xarm7_bundle_ddim5", 5)])
+def test_the_shipped_xarm7_bundles_load_name_their_arm_and_carry_their_closed_loop_record(name, steps):
+    """The xArm7 default (the 2-step student) and the DDIM-5 teacher it was distilled from,
+    kept beside it: each verifies, is for the arm's base frame, and carries its 50-episode
+    record on the twin."""
     from service.bundle import verify_bundle
 
-    m = verify_bundle(XARM7_BUNDLE_DIR)
+    path = XARM7_BUNDLE_DIR.with_name(name)
+    m = verify_bundle(path)
     assert (m.action.robot, m.action.frame, m.action.rate_hz) == ("XArm7", "base", 10.0) and m.trained
-    size = sum(p.stat().st_size for p in XARM7_BUNDLE_DIR.iterdir())
+    assert m.sampler.kind == "ddim" and m.sampler.steps == steps
+    assert ("distilled" in m.provenance) == (steps == 2)  # the student says what it was distilled from
+    size = sum(p.stat().st_size for p in path.iterdir())
     assert size < 40 * 2**20  # the design card's bundle budget
     record = m.provenance["closed_loop"]
     assert record["kind"] == "xarm_run" and record["episodes"] == 50 and record["stopped"] == 0
-    assert record["successes"] == round(record["success_rate"] * 50)
+    assert record["successes"] == round(record["success_rate"] * 50) and record["duration_s"] == 30.0
 
 
 def test_cli_check_refuses_a_tampered_bundle(tmp_path):
