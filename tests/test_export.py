@@ -10,8 +10,6 @@ import pytest
 import torch
 from helpers.exports import make_policy
 
-from model.config import EncoderConfig, HeadConfig, PolicyConfig, PoolingConfig
-from model.policy import FocusPoolPolicy
 from service.runtime import PolicyRuntime
 from training.checkpoint import save_checkpoint
 from training.export import export_bundle
@@ -75,24 +73,66 @@ def test_runtime_matches_torch_predict_action(exported, pooling, stage, head):
     assert got.action_sim7.shape == (16, 7)
 
 
-def test_export_cli_from_checkpoint(tmp_path):
+def test_the_export_command_writes_sampler_provenance_and_closed_loop_then_annotates(tmp_path):
+    """focuspool-export --steps/--ddim-start/--data/--training-commit/--evaluation, run as a
+    command (one export: each costs 15-20 s), then --annotate, and the refusals that come
+    before any graph is written (a sampler the head does not have, another demo file)."""
+    import h5py
+
+    from service.bundle import load_bundle
+    from training.checkpoint import sha256_file
+    from training.export import main
+
+    data = tmp_path / "demos.hdf5"
+    with h5py.File(data, "w") as f:
+        for k in range(3):
+            f.create_group(f"data/demo_{k}")
     policy = make_policy("avgpool", "l1", "diffusion")  # the cheapest graphs to export
-    ckpt = save_checkpoint(tmp_path / "ckpt", policy, {"step": 12, "dataset_sha256": "ab" * 32, "image_hw": [84, 84]})
+    ckpt = save_checkpoint(tmp_path / "ckpt", policy, {
+        "step": 12, "dataset_sha256": sha256_file(data), "image_hw": [84, 84],
+        "embodiment": {"robot": "XArm7", "frame": "base", "rate_hz": 10.0},
+        "init_from": {"checkpoint": "runs/first/best", "step": 3500}})
+    summary = {"task": "lift", "robot": "Panda", "transport": "zenoh_query", "episodes": 20, "successes": 17,
+               "success_rate": 0.85, "ci95": [0.64, 0.95], "per_seed": [{"seed": 7}, {"seed": 26}]}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
     out = tmp_path / "bundle"
-    export = [sys.executable, "-m", "training.export", "--ckpt", str(ckpt)]
-    proc = subprocess.run([*export, "--out", str(out), "--sampler", "ddim", "--steps", "2", "--ddim-start", "80"],
+    proc = subprocess.run([sys.executable, "-m", "training.export", "--ckpt", str(ckpt), "--out", str(out),
+                           "--sampler", "ddim", "--steps", "2", "--ddim-start", "80", "--data", str(data),
+                           "--training-commit", "abc123", "--evaluation", str(tmp_path / "summary.json")],
                           cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["trained"] is True and manifest["provenance"]["step"] == 12
-    assert manifest["provenance"]["dataset_sha256"] == "ab" * 32
+    assert manifest["trained"] is True
     assert manifest["sampler"] == {"kind": "ddim", "steps": 2, "start": 80, "prefix": "ddim_inpaint"}
     assert manifest["model"]["policy_config"]["head"]["ddim_start"] == 80
     # the export's own check: the graphs against torch sampling at 80, 40
     assert manifest["provenance"]["export_parity_max_abs"] < 1e-4
-    bad = subprocess.run([*export, "--out", str(tmp_path / "b2"), "--sampler", "flow"],
-                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    # the demos' robot, frame and control rate, from the checkpoint, for the robot client's checks
+    assert {k: manifest["action"][k] for k in ("robot", "frame", "rate_hz")} == {
+        "robot": "XArm7", "frame": "base", "rate_hz": 10.0}
+    prov = manifest["provenance"]
+    assert prov["dataset"] == {"file": "demos.hdf5", "sha256": sha256_file(data), "demos": 3}
+    assert prov["dataset_sha256"] == sha256_file(data)
+    assert prov["training_commit"] == "abc123" and prov["step"] == 12
+    assert prov["fine_tuned_from"] == {"checkpoint": "runs/first/best", "step": 3500}
+    assert prov["closed_loop"]["successes"] == 17 and prov["closed_loop"]["seeds"] == [7, 26]
+
+    files_before = {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"}
+    summary["successes"] = 18
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    assert main(["--annotate", str(out), "--evaluation", str(tmp_path / "summary.json")]) == 0
+    assert json.loads((out / "manifest.json").read_text())["provenance"]["closed_loop"]["successes"] == 18
+    assert {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"} == files_before
+    load_bundle(out)  # still a whole, verifiable bundle
+
+    bad = subprocess.run([sys.executable, "-m", "training.export", "--ckpt", str(ckpt), "--out",
+                          str(tmp_path / "b2"), "--sampler", "flow"], cwd=REPO, capture_output=True, text=True,
+                         timeout=600)
     assert bad.returncode == 2 and "does not fit" in bad.stderr
+    other = tmp_path / "other.hdf5"
+    with h5py.File(other, "w") as f:
+        f.create_group("data/demo_0")
+    assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 2  # wrong data
     assert not (tmp_path / "b2").exists()
 
 
@@ -120,54 +160,6 @@ def test_the_manifest_is_validated_by_the_loaders_models_before_it_is_written(tm
         export_bundle(policy, tmp_path / "b", name="b", trained=False)
     assert not (tmp_path / "b").exists() and not list(tmp_path.iterdir())
     assert "torchvision is not installed" not in caplog.text
-
-
-def test_export_records_dataset_commit_and_closed_loop_results(tmp_path):
-    """focuspool-export --data/--training-commit/--evaluation, and --annotate afterwards."""
-    import json
-
-    import h5py
-
-    from service.bundle import load_bundle
-    from training.checkpoint import sha256_file
-    from training.export import main
-
-    data = tmp_path / "demos.hdf5"
-    with h5py.File(data, "w") as f:
-        for k in range(3):
-            f.create_group(f"data/demo_{k}")
-    policy = FocusPoolPolicy(PolicyConfig(encoder=EncoderConfig(stage="l1", pooling=PoolingConfig(method="avgpool")),
-                                          head=HeadConfig(down_dims=(16, 32, 64), inference_steps=2, sampler="ddim")))
-    ckpt = save_checkpoint(tmp_path / "best", policy, {
-        "step": 5, "dataset_sha256": sha256_file(data),
-        "embodiment": {"robot": "XArm7", "frame": "base", "rate_hz": 10.0},
-        "init_from": {"checkpoint": "runs/first/best", "step": 3500}})
-    summary = {"task": "lift", "robot": "Panda", "transport": "zenoh_query", "episodes": 20, "successes": 17,
-               "success_rate": 0.85, "ci95": [0.64, 0.95], "per_seed": [{"seed": 7}, {"seed": 26}]}
-    (tmp_path / "summary.json").write_text(json.dumps(summary))
-    out = tmp_path / "bundle"
-    assert main(["--ckpt", str(ckpt), "--out", str(out), "--data", str(data), "--training-commit", "abc123",
-                 "--evaluation", str(tmp_path / "summary.json")]) == 0
-    manifest = json.loads((out / "manifest.json").read_text())
-    # the demos' robot, frame and control rate, from the checkpoint, for the robot client's checks
-    assert {k: manifest["action"][k] for k in ("robot", "frame", "rate_hz")} == {
-        "robot": "XArm7", "frame": "base", "rate_hz": 10.0}
-    prov = manifest["provenance"]
-    assert prov["dataset"] == {"file": "demos.hdf5", "sha256": sha256_file(data), "demos": 3}
-    assert prov["training_commit"] == "abc123" and prov["step"] == 5
-    assert prov["fine_tuned_from"] == {"checkpoint": "runs/first/best", "step": 3500}
-    assert prov["closed_loop"]["successes"] == 17 and prov["closed_loop"]["seeds"] == [7, 26]
-    files_before = {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"}
-    summary["successes"] = 18
-    (tmp_path / "summary.json").write_text(json.dumps(summary))
-    assert main(["--annotate", str(out), "--evaluation", str(tmp_path / "summary.json")]) == 0
-    assert json.loads((out / "manifest.json").read_text())["provenance"]["closed_loop"]["successes"] == 18
-    assert {p.name: sha256_file(p) for p in out.iterdir() if p.name != "manifest.json"} == files_before
-    load_bundle(out)  # still a whole, verifiable bundle
-    other = tmp_path / "other.hdf5"
-    with h5py.File(other, "w") as f:
-        f.create_group("data/demo_0")
-    assert main(["--ckpt", str(ckpt), "--out", str(tmp_path / "b2"), "--data", str(other)]) == 2  # wrong data
 
 
 def test_an_xarm_run_recorded_in_a_bundle_keeps_the_time_each_episode_had(tmp_path):
