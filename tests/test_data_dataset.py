@@ -136,6 +136,7 @@ def test_valid_split_uses_training_stats(coords_file):
             np.testing.assert_array_equal(valid.stats[key][field], expected[key][field])
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_robomimic_delta_file_has_no_targets(tmp_path):
     ours, mimic = str(tmp_path / "ours.hdf5"), str(tmp_path / "mimic.hdf5")
     write_synthetic_file(ours, n_demos=2, length=24, n_valid=0, seed=2)

@@ -143,6 +143,7 @@ def test_crop_baseline_zooms_where_its_heatmap_points():
                                atol=1e-2)
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_crop_baseline_trains_on_crops_at_the_target_and_infers_at_its_pick():
     """As RVT-2 trains its second stage: in training the crop sits at the attention target
     (moved by uniform noise) where there is one; at inference always at the heatmap's pick."""

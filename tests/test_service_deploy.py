@@ -122,6 +122,7 @@ def taken_port():
         yield taken.getsockname()[1]
 
 
+@pytest.mark.slow  # a subprocess start of about 2 s: out of the fast subset
 def test_cli_reports_a_taken_port(tmp_path):
     tb = write_test_bundle(tmp_path / "b")
     with taken_port() as port:
@@ -170,6 +171,7 @@ def test_cli_without_bundle_explains_the_default(tmp_path):
     assert "--bundle" in out.stderr
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_the_shipped_default_bundle_loads():
     assert DEFAULT_BUNDLE_DIR.is_dir(), "the trained default bundle ships in service/default_bundle/"
     out = subprocess.run([*cli_command(), "--check"], capture_output=True, text=True, timeout=300, env=clean_env())
@@ -197,6 +199,7 @@ def test_the_shipped_xarm7_bundles_load_name_their_arm_and_carry_their_closed_lo
     assert record["successes"] == round(record["success_rate"] * 50) and record["duration_s"] == 30.0
 
 
+@pytest.mark.slow  # a subprocess start of about 2 s: out of the fast subset
 def test_cli_check_refuses_a_tampered_bundle(tmp_path):
     tb = write_test_bundle(tmp_path / "b")
     out = subprocess.run([*cli_command(), "--bundle", str(tb.path), "--check"], capture_output=True, text=True,
@@ -314,6 +317,7 @@ def test_dockerfile():
     assert "!clients/" in ignore and "!docker/wheelhouse/" in ignore  # the server imports the wire codec from clients/
 
 
+@pytest.mark.slow  # a subprocess start of about 2 s: out of the fast subset
 def test_entry_command_serves_reloads_and_stops(tmp_path):
     """Run what the container runs (env from compose + Dockerfile), talk to it, SIGHUP, SIGTERM."""
     tb = write_test_bundle(tmp_path / "bundle")

@@ -214,6 +214,7 @@ def test_the_zenoh_client_reports_its_own_timeout_as_timeout():
         server.close()
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_pool_workers_die_with_their_parent():
     """What focuspool-collect's and the simulator's workers call first: after kill -9
     of the parent, the worker goes too."""
@@ -319,6 +320,7 @@ def test_a_symlinked_directory_in_a_bundle_is_refused(tmp_path):
         load_bundle(b.path)
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_stream_observations_on_an_invalid_robot_id_are_counted(tb):
 
     from service.testing import zenoh_peer

@@ -115,6 +115,7 @@ def test_a_step_stops_on_the_suites_signal_passed_on_once_and_is_waited_for(tmp_
         signal.signal(signal.SIGINT, before)
 
 
+@pytest.mark.slow  # a subprocess start of about 2 s: out of the fast subset
 def test_a_step_whose_suite_is_killed_outright_gets_a_sigterm(tmp_path):
     import signal
     import subprocess

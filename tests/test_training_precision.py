@@ -27,6 +27,7 @@ def _loss_and_grads(policy: FocusPoolPolicy, batch: dict) -> tuple[torch.Tensor,
     return loss.detach(), {n: p.grad for n, p in policy.named_parameters() if p.grad is not None}
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_the_encoder_runs_in_bfloat16_and_the_head_and_loss_in_float32():
     policy, batch = small_policy_and_batch()
     loss32, grads32 = _loss_and_grads(policy, batch)

@@ -166,6 +166,7 @@ class RecordingArm:
             return [c for c in self.calls if c[1] == kind]
 
 
+@pytest.mark.slow  # over a second: out of the fast subset
 def test_streamer_interpolates_targets_at_the_servo_rate_within_the_limits():
     arm = RecordingArm(100.0)
     lim = SafetyLimits(max_speed=0.2, max_accel=2.0, chunk_deadline_s=5, target_deadline_s=5)
