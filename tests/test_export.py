@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 import torch
 from helpers.exports import make_policy
@@ -57,6 +58,10 @@ def test_runtime_matches_torch_predict_action(exported, pooling, stage, head):
     assert manifest["sampler"] == {"kind": "flow" if head == "flow" else "ddim", "steps": 2,
                                    "prefix": "flow_guidance" if head == "flow" else "ddim_inpaint"}
     assert set(manifest["files"]) >= {"encoder.onnx", "sampler.onnx"}
+    for graph in ("encoder.onnx", "sampler.onnx"):  # the exact rewrite ran: it computes the same, only faster
+        nodes = onnx.load(str(bundle / graph), load_external_data=False).graph.node
+        shapes = {n.output[0] for n in nodes if n.op_type == "Shape"}
+        assert not [n.name for n in nodes if n.op_type == "Reshape" and n.input[1] in shapes], graph
 
     runtime = PolicyRuntime(bundle)
     seq = frames(2)
