@@ -81,3 +81,20 @@ def test_frame_history_benchmark_runs():
     encoded = {k: float(v) for k, v in rows.items()}
     assert encoded["server"] == 1.0 and encoded["tick"] == 2.0 and 1.0 <= encoded["request"] < 1.2, rows
     assert "tick / server" in proc.stdout and "load average" in proc.stdout
+
+
+def test_the_lerobot_benchmark_without_lerobot_explains_the_setup_and_reports_nothing():
+    try:
+        import lerobot  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("lerobot imports in this interpreter: the benchmark would run it here")
+    cmd = [sys.executable, "benchmarks/lerobot_peer.py", "--calls", "1"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--lerobot-python" in proc.stderr and "ratio:" not in proc.stdout, proc.stderr
+    # an interpreter without lerobot given as the peer's: its failure is shown with the set-up, no figure
+    proc = subprocess.run(cmd + ["--lerobot-python", sys.executable], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode != 0 and "the LeRobot side failed" in proc.stderr and "No module named" in proc.stderr
+    assert "peer:" not in proc.stdout and "ours:" not in proc.stdout
