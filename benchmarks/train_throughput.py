@@ -44,7 +44,8 @@ from model.reference import reference_pooling
 from training.config import build_config
 from training.data.synthetic import write_synthetic_file
 from training.determinism import SeededWindows
-from training.provenance import bf16_units, cpu_description
+from training.files import write_json_atomic
+from training.provenance import bf16_units, code_version, cpu_description
 from training.train import Trainer, _to_device
 
 SPEEDUP_METHODS = ("focuspool", "afa", "avgpool", "spatial_softmax", "rcp")
@@ -122,6 +123,8 @@ def speedup(args: argparse.Namespace) -> int:
     print(f"CPU: {cpu_description()}; bf16 units: {units}; {torch.get_num_threads()} threads; cpu preset; "
           f"optimised step in {precision}, reference in float32; {steps} steps a round (the first left out), "
           f"two rounds; load average {load0[0]:.2f}", flush=True)
+    rows = []
+    start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="focuspool-speedup-") as tmp:
         data = args.data or str(Path(tmp) / "synthetic.hdf5")
         if args.data is None:
@@ -129,12 +132,22 @@ def speedup(args: argparse.Namespace) -> int:
         for method in methods:
             for stage in args.stages:
                 row = speedup_row(method, stage, data, Path(tmp) / f"{method}_{stage}", steps, precision)
+                rows.append(row)
                 fp32 = (f"; float32 {row['float32_s']:.2f} s, x{row['x_float32']:.2f}"
                         if precision != "float32" else "")
                 print(f"train speed-up: method={method} stage={stage} x={row['x']:.2f} ({precision} "
                       f"{row['optimised_s']:.2f} s{fp32}; reference {row['reference_s']:.2f} s; rounds "
                       f"{', '.join(f'{r:.2f}' for r in row['rounds'])})", flush=True)
-    print(f"load average {load0[0]:.2f} before, {os.getloadavg()[0]:.2f} after")
+    load1 = os.getloadavg()
+    print(f"load average {load0[0]:.2f} before, {load1[0]:.2f} after")
+    if args.json:
+        record = {"command": " ".join(["python", "benchmarks/train_throughput.py", *sys.argv[1:]]),
+                  "cpu": cpu_description(), "bf16_units": list(bf16_units()), "threads": torch.get_num_threads(),
+                  "code": code_version(), "precision": precision, "steps_a_round": steps,
+                  "load_before": round(load0[0], 2), "load_after": round(load1[0], 2),
+                  "wall_s": round(time.perf_counter() - start), "rows": rows}
+        write_json_atomic(Path(args.json), record)
+        print(f"record: {args.json}")
     return 0
 
 
@@ -149,6 +162,8 @@ def main() -> int:
     ap.add_argument("--precision", choices=("auto", "float32", "bfloat16_encoder"), default="auto",
                     help="with --speedup: the optimised step's arithmetic (auto: bfloat16_encoder where the CPU has "
                          "bf16 units, else float32)")
+    ap.add_argument("--json", metavar="PATH", help="with --speedup: also write the rows, the CPU, the code version "
+                                                   "and the load average to this JSON file")
     ap.add_argument("--presets", nargs="+", default=["cpu", "paper"])
     ap.add_argument("--steps", type=int, help="optimiser steps per preset (default 12); with --speedup, per round "
                                                  "(default 5, 3 with --quick)")

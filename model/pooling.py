@@ -121,17 +121,26 @@ class FocusPool(nn.Module):
         b, c, h, w = features.shape
         flat = features.flatten(2).transpose(1, 2)  # (B, N, C), a view
         pos = self.fourier(grid_coordinates(h, w, features.device)).to(features.dtype)  # (N, P)
-        # The key projection of [feature, position] split in two: the position half is
-        # the same for every image, so it is computed once per call, not once per image.
+        # Keys are never materialised. A token's key is LayerNorm(W [f, p] + b), and a
+        # head's logit is that key dotted with the head's query. Written out, the logit is
+        # rstd * (f . U_h + r . (g q)_h) + beta_h . q_h, where r = W_p p + b centred (the same
+        # for every image), U_h projects the head's query back to feature space, and rstd
+        # is the token's inverse LayerNorm deviation, a quadratic form in f. Every
+        # refinement step then reads the (B, N, C) features instead of (B, N, heads *
+        # head_dim) keys, 8x less memory at L1, which is what the logits' matmuls wait on.
         key_linear, key_norm = self.key[0], self.key[1]
-        keys = key_norm(F.linear(flat, key_linear.weight[:, :c]) + F.linear(pos, key_linear.weight[:, c:],
-                                                                            key_linear.bias))
-        # Every head's logits in one matmul against the keys as they lie (B, N, heads *
-        # head_dim): each head's query sits in its own rows of a block-diagonal (heads *
-        # head_dim, heads) matrix, zeros elsewhere. Splitting the keys by head instead
-        # would copy them in every refinement step, forward and backward.
-        head_of_row = torch.arange(self.heads * self.head_dim, device=features.device) // self.head_dim
-        head_mask = (head_of_row[:, None] == torch.arange(self.heads, device=features.device)).to(features.dtype)
+        model_dim = self.heads * self.head_dim
+        centred = key_linear.weight - key_linear.weight.mean(dim=0)  # (D, C+P): LayerNorm's centring
+        w_feat = centred[:, :c]  # (D, C)
+        r = F.linear(pos, centred[:, c:], key_linear.bias - key_linear.bias.mean())  # (N, D)
+        gram = w_feat.T @ w_feat / model_dim  # (C, C)
+        cross = 2.0 * (r @ w_feat) / model_dim  # (N, C)
+        variance = (((flat @ gram) + cross) * flat).sum(-1) + r.square().mean(-1)  # (B, N), biased
+        rstd = torch.rsqrt(variance + key_norm.eps)[..., None]  # (B, N, 1)
+        w_heads = w_feat.view(self.heads, self.head_dim, c)
+        r_heads = r.view(-1, self.heads, self.head_dim)  # (N, heads, head_dim)
+        gain = key_norm.weight.view(self.heads, self.head_dim)
+        shift = key_norm.bias.view(self.heads, self.head_dim)
         # Values are never computed per token: they are linear in the token and each
         # head's attention sums to one, so projecting the attention-weighted token gives
         # the same context for a fraction of the work.
@@ -148,8 +157,13 @@ class FocusPool(nn.Module):
 
         scale = 1.0 / math.sqrt(self.head_dim)
         for step in range(self.refine_steps):
-            q = self.query_proj(self.query_norm(query))  # (B, heads * head_dim)
-            weights = torch.softmax(torch.bmm(keys, q[:, :, None] * head_mask) * scale, dim=1)  # (B, N, heads)
+            q = self.query_proj(self.query_norm(query)).view(b, self.heads, self.head_dim)
+            gq = gain * q  # the LayerNorm gain folded into the query
+            feat_query = torch.einsum("hkc,bhk->bch", w_heads, gq)  # (B, C, heads)
+            pos_logits = torch.einsum("nhk,bhk->bnh", r_heads, gq)  # (B, N, heads)
+            shift_logits = (shift * q).sum(-1)[:, None, :]  # (B, 1, heads)
+            logits = rstd * (torch.bmm(flat, feat_query) + pos_logits) + shift_logits
+            weights = torch.softmax(logits * scale, dim=1)  # (B, N, heads)
             weights = weights.transpose(1, 2)  # (B, heads, N)
             pooled = torch.cat((weights @ flat, weights @ pos), dim=-1)  # (B, heads, C+P)
             # one matrix per head, the batch as its rows (a broadcast matmul would copy the

@@ -6,7 +6,6 @@ policy behind the same policy interface a server's clients have."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from functools import partial
 from pathlib import Path
@@ -15,6 +14,7 @@ from clients.cli_support import add_debug_flag, run_cli
 from clients.sim.episodes import EpisodesResult, run_episodes, sim_executor_config
 from model.policy import FocusPoolPolicy
 
+from .files import write_json_atomic
 from .torch_policy import TorchPolicy, torch_policy_from_state
 
 
@@ -132,9 +132,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "noise_stream": args.noise_stream,
         **result.summary(),
     }
-    tmp = out / "summary.json.partial"
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(out / "summary.json")
+    write_json_atomic(out / "summary.json", summary, indent=2)
     lo, hi = summary["ci95"]
     print(
         f"{task}/{robot}: success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.1%} "

@@ -49,6 +49,7 @@ from .config import (
     normalised_train_config,
     parse_override,
 )
+from .files import write_json_atomic
 from .suite_results import Cell, checkpoint_meta, config_leaf, progress_note, write_results
 
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)
@@ -269,9 +270,7 @@ class Suite:
                           run.parent / f"{cell.name}.train.log"):
             return False
         meta = read_meta(run / "latest")
-        tmp = done.with_suffix(".partial")
-        tmp.write_text(json.dumps({"step": meta.get("step"), "finished": time.time()}))
-        tmp.replace(done)
+        write_json_atomic(done, {"step": meta.get("step"), "finished": time.time()})
         return True
 
     def check_recipe(self, cell: Cell) -> None:

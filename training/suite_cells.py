@@ -18,13 +18,13 @@ never paired episode by episode with another cell.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
 from .config import arithmetic
+from .files import write_json_atomic, write_text_atomic
 from .provenance import code_version, cpu_model, short
 from .suite_results import NOT_RECORDED, Cell, checkpoint_meta, render_markdown, summarise, trained_by
 
@@ -111,10 +111,7 @@ def write_record(directory: Path, record: dict) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     cell = Cell(record["task"], record["robot"], record["method"], record["stage"], record["seed"])
     path = directory / record_name(cell)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(path, record, indent=1)
 
 
 _REQUIRED: dict[str, type | tuple[type, ...]] = {
@@ -231,9 +228,7 @@ def write_table(path: Path, records: list[dict]) -> None:
         text = text[:start] + block + text[end + len(TABLE_END):]
     else:
         text = text.rstrip("\n") + "\n\n" + block + "\n"
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def git_commit_record(path: Path, message: str) -> str | None:

@@ -16,6 +16,7 @@ from clients.stats import mcnemar_exact, wilson_interval
 
 from .checkpoint import CheckpointError, read_meta
 from .config import arithmetic, dotted_differences, normalised_train_config
+from .files import write_text_atomic
 from .plots import read_metrics
 from .provenance import short as short_code_version
 
@@ -346,9 +347,7 @@ def write_results(out: Path, cells: list[Cell], eval_dir, plot: bool = False,
     summary = summarise(rows)
     for name, text in (("results.json", json.dumps({"rows": rows, **summary}, indent=1)),
                        ("results.md", render_markdown(summary, rows))):
-        tmp = out / (name + ".partial")
-        tmp.write_text(text)
-        tmp.replace(out / name)
+        write_text_atomic(out / name, text)
     if plot and summary["cells"]:
         plot_results(summary, out / "results.png")
     return summary

@@ -40,6 +40,7 @@ from .data.stats import stats_to_lists
 from .data.targets import stage_grid
 from .determinism import EpochOrder, SeededWindows, rng_state, seed_all, set_rng_state
 from .ema import EMA
+from .files import write_json_atomic
 from .pretrained import load_resnet18_file
 from .provenance import bf16_units, code_version
 
@@ -110,12 +111,6 @@ def _described(arith: str) -> str:
 LOCK_FILE = ".train.lock"
 PENDING_EVAL_FILE = ".pending_eval.json"
 _RUN_ARTIFACTS = ("latest", "best", "metrics.jsonl", "config.json", "plots", "evals", PENDING_EVAL_FILE)
-
-
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(data))
-    tmp.replace(path)
 
 
 class NonFiniteLoss(ValueError):
@@ -736,7 +731,7 @@ class Trainer:
         if self.rank == 0:
             # A process killed during the evaluation (no graceful stop, so `latest` cannot say
             # so) finds this marker on resume and evaluates then, instead of never.
-            _write_json_atomic(self.out / PENDING_EVAL_FILE, {"step": self.step, "epoch": epochs_done})
+            write_json_atomic(self.out / PENDING_EVAL_FILE, {"step": self.step, "epoch": epochs_done})
             self._evaluate(epochs_done)
             (self.out / PENDING_EVAL_FILE).unlink(missing_ok=True)
         if self.world > 1:
