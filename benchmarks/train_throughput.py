@@ -146,7 +146,7 @@ def speedup(args: argparse.Namespace) -> int:
                   "code": code_version(), "precision": precision, "steps_a_round": steps,
                   "load_before": round(load0[0], 2), "load_after": round(load1[0], 2),
                   "wall_s": round(time.perf_counter() - start), "rows": rows}
-        write_json_atomic(Path(args.json), record)
+        write_json_atomic(Path(args.json), record, indent=1)
         print(f"record: {args.json}")
     return 0
 
