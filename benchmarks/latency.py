@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from percentiles import percentile  # benchmarks/percentiles.py, beside this script
 
 from model.config import PolicyConfig  # noqa: E402
 from model.policy import FocusPoolPolicy  # noqa: E402
@@ -45,8 +46,8 @@ from training.export import export_bundle  # noqa: E402
 CAMS = ("agentview", "robot0_eye_in_hand")
 
 
-def percentiles(ms: list[float]) -> tuple[float, float]:
-    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+def p50_p99(ms: list[float]) -> tuple[float, float]:
+    return percentile(ms, 50), percentile(ms, 99)
 
 
 def make_policy(preset: str, steps: int) -> FocusPoolPolicy:
@@ -261,17 +262,17 @@ def main() -> int:
             result = {
                 "preset": preset,
                 "calls": calls,
-                "ort": percentiles(t_ort),
-                "torch": percentiles(t_torch),
+                "ort": p50_p99(t_ort),
+                "torch": p50_p99(t_torch),
                 "macs": chunk_macs,
                 "torch_macs": 2 * enc_macs + smp_macs,
                 "torch_threads": best,
-                "parts": {k: percentiles(v) for k, v in parts.items()},
-                "torch_all": {n: percentiles(v) for n, v in torch_by_threads.items()},
+                "parts": {k: p50_p99(v) for k, v in parts.items()},
+                "torch_all": {n: p50_p99(v) for n, v in torch_by_threads.items()},
             }
             if not args.no_alternatives:
-                result["ort_reencode"] = percentiles(bench_runtime(runtime, max(30, calls // 5), 3, reencode=True))
-                result["step_loop"] = percentiles(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
+                result["ort_reencode"] = p50_p99(bench_runtime(runtime, max(30, calls // 5), 3, reencode=True))
+                result["step_loop"] = p50_p99(bench_step_loop(policy, Path(tmp), max(30, calls // 5), args.threads))
             runtime.close()
             rows.append(result)
             if preset == "cpu":
@@ -290,11 +291,11 @@ def main() -> int:
                     bundle_rows.append(
                         {
                             "label": label,
-                            "ort": percentiles(t_b),
+                            "ort": p50_p99(t_b),
                             "macs": macs,
-                            "torch": percentiles(twins[key][1]),
+                            "torch": p50_p99(twins[key][1]),
                             "torch_threads": twins[key][0],
-                            "parts": {k: percentiles(v) for k, v in bparts.items()},
+                            "parts": {k: p50_p99(v) for k, v in bparts.items()},
                         }
                     )
 

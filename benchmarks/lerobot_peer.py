@@ -32,11 +32,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from percentiles import percentiles  # beside this script; stdlib only, so LeRobot's interpreter imports it too
 
 REPO = Path(__file__).resolve().parents[1]
 CAMS = ("agentview", "robot0_eye_in_hand")
@@ -48,12 +49,6 @@ SETUP = """LeRobot is not importable here. Give it its own virtualenv, then pass
         safetensors 'packaging<26' termcolor 'datasets>=4,<5' accelerate imageio 'pyserial<4' deepdiff av
     .venv/bin/python benchmarks/lerobot_peer.py --lerobot-python ../lerobot-venv/bin/python
 (--no-deps: lerobot pins torch<2.11, which pip would fetch as a CUDA build of several GB)"""
-
-
-def percentiles(ms: list[float]) -> dict[str, float]:
-    ordered = sorted(ms)
-    pick = lambda q: ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]  # noqa: E731
-    return {"p50": round(pick(0.5), 2), "p99": round(pick(0.99), 2)}
 
 
 # --- the LeRobot side: runs under the LeRobot interpreter, imports nothing of this project ---
@@ -109,7 +104,7 @@ def lerobot_worker(spec: dict) -> dict:
                         ms.append((time.perf_counter() - t0) * 1e3)
             assert tuple(chunk.shape) == (1, sizes["n_action_steps"], sizes["action_dim"]), chunk.shape
             out["runs"].append({"sampler": sampler, "steps": model.num_inference_steps, "threads": threads,
-                                "calls": calls, **percentiles(ms)})
+                                "calls": calls, **percentiles(ms, digits=2)})
     return out
 
 
@@ -155,19 +150,7 @@ def time_bundle(bundle: Path, calls: int, warmup: int) -> dict:
             ms.append((time.perf_counter() - t0) * 1e3)
     m = runtime.manifest
     return {"bundle": str(bundle), "name": m.name, "sampler": f"{m.sampler.kind}-{m.sampler.steps}",
-            **percentiles(ms)}
-
-
-def cpu_name() -> str:
-    """The CPU's model name and its widest vector unit, as /proc/cpuinfo gives them."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.machine()
-    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "?")
-    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
-    units = [u for u in ("avx512_bf16", "avx512f", "avx2") if u in flags] or ["no AVX2"]
-    return f"{name} ({', '.join(units)})"
+            **percentiles(ms, digits=2)}
 
 
 def best_of(rounds: list[dict]) -> tuple[dict, list[dict]]:
@@ -229,12 +212,14 @@ def main(argv: list[str] | None = None) -> int:
         print(SETUP, file=sys.stderr)
         return 2
 
+    from training.provenance import cpu_description  # torch-free; our side only
+
     sizes = matched_sizes(args.bundles[0])
     steps = sorted({json.loads((b / "manifest.json").read_text())["sampler"]["steps"] for b in args.bundles})
     spec = {"sizes": sizes, "threads": args.threads, "warmup": args.warmup,
             "samplers": [["ddim", s, args.calls] for s in steps] + [["ddpm", None, args.ddpm_calls]]}
     load_before = os.getloadavg()[0]
-    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; load average "
+    print(f"CPU: {cpu_description()}, {os.cpu_count()} cores; load average "
           f"{load_before:.2f}; sizes: {json.dumps(sizes)}", flush=True)
     rounds = []  # alternating, so that a noisy minute on this shared machine hits both sides
     for r in range(args.rounds):
@@ -258,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"x={p50 / o['p50']:.1f}")
     print(f"load average {load_before:.2f} before, {load_after:.2f} after")
     if args.json:
-        args.json.write_text(json.dumps({"cpu": cpu_name(), "sizes": sizes, "peer": peer, "ours": ours,
+        args.json.write_text(json.dumps({"cpu": cpu_description(), "sizes": sizes, "peer": peer, "ours": ours,
                                          "rounds": rounds, "load_before": load_before,
                                          "load_after": load_after}, indent=1))
     return 0

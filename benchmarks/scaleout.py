@@ -40,6 +40,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
+from percentiles import percentiles  # noqa: E402  (benchmarks/percentiles.py)
 
 SUBNET = "198.18.0"
 BRIDGE = "fpbr0"
@@ -212,18 +213,12 @@ def run_robots(h: Hosts, router: str, n: int, args, during=None) -> list[dict]:
     return rows
 
 
-def percentile(values: list[float], q: float) -> float | None:
-    import numpy as np
-
-    return round(float(np.percentile(values, q)), 1) if values else None
-
-
 def summarise(rows: list[dict], n: int, replicas: int) -> dict:
     rtt = [x for r in rows for x in r["rtt"]]
     seconds = max(r["seconds"] for r in rows)
     res = {"replicas": replicas, "robots": n, "underruns": sum(r["underruns"] for r in rows),
            "stops": sum(r["stops"] for r in rows), "failures": sum(r["failures"] for r in rows),
-           "rtt_p50_ms": percentile(rtt, 50), "rtt_p99_ms": percentile(rtt, 99),
+           **{f"rtt_{k}_ms": v for k, v in percentiles(rtt, (50, 99), digits=1).items()},
            # the robots' CPU, as a share of the machine's cores over the window
            "robot_cpu_share": round(sum(r["cpu_s"] for r in rows) / seconds / (os.cpu_count() or 1), 3)}
     res["holds"] = not (res["underruns"] or res["stops"] or res["failures"]) and bool(rtt) and \

@@ -41,6 +41,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 import numpy as np  # noqa: E402
+from percentiles import percentiles  # noqa: E402  (benchmarks/percentiles.py)
 
 from service.testing import free_port  # noqa: E402
 
@@ -114,13 +115,6 @@ class ServerProcess:
                 self.proc.wait(15)
             except subprocess.TimeoutExpired:
                 self.kill()
-
-
-def percentiles(values, ps=(50, 90, 99)) -> dict:
-    if len(values) == 0:
-        return {f"p{p}": None for p in ps}
-    a = np.asarray(values, float)
-    return {f"p{p}": round(float(np.percentile(a, p)), 3) for p in ps}
 
 
 # ---------------------------------------------------------------------------------------
@@ -276,7 +270,7 @@ def analyse(rows, events, args) -> tuple[dict, bool]:
         report[name] = {
             "robots": len(robots), "requests": len(rs), "outside_restart": len(outside),
             "not_ok_outside_restart": len(bad), "not_ok_examples": bad[:5],
-            "latency_ms": percentiles(lat, (50, 90, 99)), "max_ms": round(max(lat), 2) if lat else None,
+            "latency_ms": percentiles(lat, (50, 90, 99), digits=3), "max_ms": round(max(lat), 2) if lat else None,
             "during_restart": {o: sum(1 for r in inside if r["outcome"] == o) for o in {r["outcome"] for r in inside}},
             "recovery_after_kill_s": recovery, "all_resumed": resumed,
             "mean_batch": round(float(np.mean([r.get("batch") or 1 for r in outside if r["outcome"] == "ok"])), 2)

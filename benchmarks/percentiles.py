@@ -1,0 +1,34 @@
+"""Latency percentiles, the one definition every benchmark reports.
+
+Standard library only, so that it imports under any interpreter that runs a benchmark
+script, LeRobot's own virtualenv included (``benchmarks/lerobot_peer.py``). Linear
+interpolation between the two nearest ranks, as numpy's default ``percentile``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """The ``q``-th percentile (0-100) of a non-empty sequence."""
+    if not values:
+        raise ValueError("percentile of no values")
+    if not 0 <= q <= 100:
+        raise ValueError(f"q must be within 0..100, got {q}")
+    ordered = sorted(values)
+    rank = (len(ordered) - 1) * q / 100
+    low, high = math.floor(rank), math.ceil(rank)
+    return ordered[low] + (ordered[high] - ordered[low]) * (rank - low)
+
+
+def percentiles(values: Sequence[float], ps: Iterable[float] = (50, 99), digits: int | None = None
+                ) -> dict[str, float | None]:
+    """``{"p50": ..., "p99": ...}`` for ``ps``, rounded to ``digits`` if given; None for
+    each when there are no values (a run that measured nothing says so, not 0)."""
+    out: dict[str, float | None] = {}
+    for p in ps:
+        value = percentile(values, p) if len(values) else None
+        out[f"p{p:g}"] = value if value is None or digits is None else round(value, digits)
+    return out
