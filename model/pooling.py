@@ -138,7 +138,7 @@ class FocusPool(nn.Module):
         variance = (((flat @ gram) + cross) * flat).sum(-1) + r.square().mean(-1)  # (B, N), biased
         rstd = torch.rsqrt(variance + key_norm.eps)[..., None]  # (B, N, 1)
         w_heads = w_feat.view(self.heads, self.head_dim, c)
-        r_heads = r.view(-1, self.heads, self.head_dim)  # (N, heads, head_dim)
+        r_heads = r.view(-1, self.heads, self.head_dim).permute(1, 2, 0)  # (heads, head_dim, N)
         gain = key_norm.weight.view(self.heads, self.head_dim)
         shift = key_norm.bias.view(self.heads, self.head_dim)
         # Values are never computed per token: they are linear in the token and each
@@ -158,9 +158,10 @@ class FocusPool(nn.Module):
         scale = 1.0 / math.sqrt(self.head_dim)
         for step in range(self.refine_steps):
             q = self.query_proj(self.query_norm(query)).view(b, self.heads, self.head_dim)
-            gq = gain * q  # the LayerNorm gain folded into the query
-            feat_query = torch.einsum("hkc,bhk->bch", w_heads, gq)  # (B, C, heads)
-            pos_logits = torch.einsum("nhk,bhk->bnh", r_heads, gq)  # (B, N, heads)
+            gq = (gain * q).transpose(0, 1)  # (heads, B, head_dim), the LayerNorm gain folded in
+            # per head, the batch as the rows (a broadcast matmul would copy the weights per image)
+            feat_query = torch.bmm(gq, w_heads).permute(1, 2, 0)  # (B, C, heads)
+            pos_logits = torch.bmm(gq, r_heads).permute(1, 2, 0)  # (B, N, heads)
             shift_logits = (shift * q).sum(-1)[:, None, :]  # (B, 1, heads)
             logits = rstd * (torch.bmm(flat, feat_query) + pos_logits) + shift_logits
             weights = torch.softmax(logits * scale, dim=1)  # (B, N, heads)
