@@ -13,19 +13,19 @@ from collections.abc import Iterable, Sequence
 
 def percentile(values: Sequence[float], q: float) -> float:
     """The ``q``-th percentile (0-100) of a non-empty sequence."""
-    if not values:
+    if len(values) == 0:  # len, not truth: numpy arrays are welcome
         raise ValueError("percentile of no values")
     if not 0 <= q <= 100:
         raise ValueError(f"q must be within 0..100, got {q}")
-    ordered = sorted(values)
+    ordered = sorted(float(v) for v in values)
     rank = (len(ordered) - 1) * q / 100
     low, high = math.floor(rank), math.ceil(rank)
     return ordered[low] + (ordered[high] - ordered[low]) * (rank - low)
 
 
-def percentiles(values: Sequence[float], ps: Iterable[float] = (50, 99), digits: int | None = None
+def percentiles(values: Sequence[float], ps: Iterable[float] = (50, 90, 99), digits: int | None = None
                 ) -> dict[str, float | None]:
-    """``{"p50": ..., "p99": ...}`` for ``ps``, rounded to ``digits`` if given; None for
+    """``{"p50": ..., "p90": ..., "p99": ...}`` for ``ps``, rounded to ``digits`` if given; None for
     each when there are no values (a run that measured nothing says so, not 0)."""
     out: dict[str, float | None] = {}
     for p in ps:

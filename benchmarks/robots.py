@@ -29,7 +29,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 import numpy as np  # noqa: E402
-from serve_load import ServerProcess, percentiles  # noqa: E402
+from percentiles import percentiles  # noqa: E402
+from serve_load import ServerProcess  # noqa: E402
 
 DEFAULT_BUNDLE = HERE.parent / "service" / "default_bundle"
 TOKEN = "robots-bench-token"
@@ -141,7 +142,7 @@ def run_count(address: str, n: int, mode: str, args) -> dict:
     seconds = float(np.mean([r["seconds"] for r in rows]))
     res = {"robots": n, "mode": mode, "underruns": sum(r["underruns"] for r in rows),
            "stops": sum(r.get("stops", 0) for r in rows),
-           "failures": sum(r["failures"] for r in rows), "chunks": len(rtt), "rtt_ms": percentiles(rtt),
+           "failures": sum(r["failures"] for r in rows), "chunks": len(rtt), "rtt_ms": percentiles(rtt, digits=3),
            "tick_hz_per_robot": ticks / n / seconds}
     res["holds"] = res["underruns"] == 0 and res["stops"] == 0 and res["failures"] == 0 and bool(rtt) and \
         res["rtt_ms"]["p99"] <= P99_LIMIT_MS

@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 
 import numpy as np  # noqa: E402
-from serve_load import ServerProcess, make_bundle, percentiles  # noqa: E402
+from percentiles import percentiles  # noqa: E402
+from serve_load import ServerProcess, make_bundle  # noqa: E402
 
 from clients import protocol as P  # noqa: E402
 from clients.http_client import HttpPolicyClient  # noqa: E402
@@ -49,12 +50,12 @@ def measure(client, n: int, warmup: int, rng) -> dict:
     a = np.asarray(rows)
     return {
         "n": n,
-        "rtt_ms": percentiles(a[:, 0]),
-        "inference_ms": percentiles(a[:, 1]),
-        "server_ms": percentiles(a[:, 2]),
-        "queue_ms": percentiles(a[:, 3]),
-        "overhead_ms": percentiles(a[:, 0] - a[:, 1]),
-        "wire_ms": percentiles(a[:, 0] - a[:, 2]),
+        "rtt_ms": percentiles(a[:, 0], digits=3),
+        "inference_ms": percentiles(a[:, 1], digits=3),
+        "server_ms": percentiles(a[:, 2], digits=3),
+        "queue_ms": percentiles(a[:, 3], digits=3),
+        "overhead_ms": percentiles(a[:, 0] - a[:, 1], digits=3),
+        "wire_ms": percentiles(a[:, 0] - a[:, 2], digits=3),
     }
 
 

@@ -20,6 +20,7 @@ def test_percentile_is_numpys_linear_interpolation(n):
 
 def test_percentiles_names_rounds_and_reports_nothing_measured_as_none():
     assert percentiles([4.0, 1.0, 3.0, 2.0], (50, 99), digits=2) == {"p50": 2.5, "p99": 3.97}
+    assert percentiles(np.array([4.0, 1.0, 3.0, 2.0]), digits=1) == {"p50": 2.5, "p90": 3.7, "p99": 4.0}
     assert percentiles([], (50, 90)) == {"p50": None, "p90": None}
     with pytest.raises(ValueError, match="q must be within"):
         percentile([1.0], 101)
