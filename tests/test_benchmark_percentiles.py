@@ -1,5 +1,5 @@
 """benchmarks/percentiles.py, the one percentile definition the benchmarks report: numpy's
-linear interpolation, without numpy (LeRobot's interpreter imports it too)."""
+linear interpolation, its names, its rounding and its answer to no values."""
 
 import sys
 from pathlib import Path
