@@ -18,7 +18,13 @@ elsewhere; the float32 optimised step is timed beside it, so the line shows what
 same-numerics reordering gives alone. Methods without an optimised pooling path have
 their float32 step as the reference. One line per row:
 
-    train speed-up: method=focuspool stage=l2 x=1.95 (bfloat16_encoder 0.61 s; float32 0.94 s, x1.27; reference 1.19 s)
+    train speed-up: method=focuspool stage=l2 x=1.95 (bfloat16_encoder 0.61 s; float32 0.94 s, x1.27; reference 1.19 s;
+        rounds 1.95, 1.93; convolutions 67% of the step, ceiling x2.90)
+
+The ceiling is the reference step's time over the optimised step's convolution seconds
+(its best time times the convolutions' share of two profiled steps): what the row could
+reach if everything but the convolutions took no time. A target above it needs faster convolutions (bf16 units, or
+another convolution library), not a faster pooling.
 
     .venv/bin/python benchmarks/train_throughput.py --speedup --quick     # under 10 min on 2 cores
     .venv/bin/python benchmarks/train_throughput.py --speedup --methods focuspool afa avgpool --steps 5
@@ -85,6 +91,32 @@ def step_seconds(trainer: Trainer, batch: dict, steps: int) -> float:
     return statistics.median(times[1:])
 
 
+def convolution_share(trainer: Trainer, batch: dict, steps: int = 2) -> float:
+    """The share of an optimiser step on ``batch`` spent in convolutions (forward and
+    backward), from torch.profiler's self time of the aten convolution ops over ``steps``
+    profiled steps against their wall time.
+
+    A share, not seconds: on a shared machine one profiled step can take twice another,
+    and the share moves much less. Times the best step's seconds, it estimates the
+    convolutions' part of that step; the reference step over that is the most any change
+    that leaves the convolutions as they are could give, the ceiling printed beside each row."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        for _ in range(steps):
+            losses = trainer.model(batch, prior_weight=0.0)
+            trainer.optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            trainer.optimizer.step()
+        wall = time.perf_counter() - start
+    # Self time, so the wrappers (aten::convolution -> aten::_convolution -> the kernel)
+    # are not counted twice; the names cover oneDNN's, the slow path's and conv1d's.
+    conv = sum(e.self_cpu_time_total for e in prof.key_averages()
+               if e.key.startswith("aten::") and "conv" in e.key) / 1e6
+    return conv / wall
+
+
 def speedup_row(method: str, stage: str, data: str, out: Path, steps: int, precision: str) -> dict:
     """The optimised step (in ``precision``, and in float32) against the float32 reference
     step for a method and stage, alternating over two rounds."""
@@ -105,9 +137,14 @@ def speedup_row(method: str, stage: str, data: str, out: Path, steps: int, preci
         with reference_pooling(trainer.model) if method in ("focuspool", "afa") else contextlib.nullcontext():
             ref.append(step_seconds(trainer, batch, steps))
     fast = fast or fp32
+    if precision == "bfloat16_encoder":
+        trainer.policy.encoder_autocast = torch.bfloat16
+    share = convolution_share(trainer, batch)
+    trainer.policy.encoder_autocast = None
     return {"method": method, "stage": stage, "precision": precision, "optimised_s": min(fast),
             "float32_s": min(fp32), "reference_s": min(ref), "rounds": [r / f for f, r in zip(fast, ref)],
-            "x": min(ref) / min(fast), "x_float32": min(ref) / min(fp32)}
+            "x": min(ref) / min(fast), "x_float32": min(ref) / min(fp32),
+            "convolution_share": share, "ceiling_x": min(ref) / (share * min(fast))}
 
 
 def speedup(args: argparse.Namespace) -> int:
@@ -137,7 +174,8 @@ def speedup(args: argparse.Namespace) -> int:
                         if precision != "float32" else "")
                 print(f"train speed-up: method={method} stage={stage} x={row['x']:.2f} ({precision} "
                       f"{row['optimised_s']:.2f} s{fp32}; reference {row['reference_s']:.2f} s; rounds "
-                      f"{', '.join(f'{r:.2f}' for r in row['rounds'])})", flush=True)
+                      f"{', '.join(f'{r:.2f}' for r in row['rounds'])}; convolutions {100 * row['convolution_share']:.0f}% "
+                      f"of the step, ceiling x{row['ceiling_x']:.2f})", flush=True)
     load1 = os.getloadavg()
     print(f"load average {load0[0]:.2f} before, {load1[0]:.2f} after")
     if args.json:

@@ -22,7 +22,8 @@ def test_the_speedup_benchmark_prints_each_row_and_writes_its_record(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert re.search(r"^CPU: .+; bf16 units: .+; \d+ threads", proc.stdout, re.M), proc.stdout
     line = re.search(r"^train speed-up: method=focuspool stage=l2 x=(\d+\.\d\d) \(float32 (\d+\.\d\d) s; "
-                     r"reference (\d+\.\d\d) s; rounds (\d+\.\d\d), (\d+\.\d\d)\)$", proc.stdout, re.M)
+                     r"reference (\d+\.\d\d) s; rounds (\d+\.\d\d), (\d+\.\d\d); "
+                     r"convolutions (\d+)% of the step, ceiling x(\d+\.\d\d)\)$", proc.stdout, re.M)
     assert line, proc.stdout
     record = json.loads(out.read_text())
     assert record["precision"] == "float32" and record["steps_a_round"] == 2
@@ -34,3 +35,10 @@ def test_the_speedup_benchmark_prints_each_row_and_writes_its_record(tmp_path):
     assert row["x"] == pytest.approx(row["reference_s"] / row["optimised_s"])
     assert float(line.group(1)) == pytest.approx(row["x"], abs=0.006)
     assert len(row["rounds"]) == 2 and all(r > 0 for r in row["rounds"])
+    # the ceiling: the reference step over the optimised step's convolution seconds; a
+    # cpu-preset step has some (the ResNet trunk is convolutions), and not all of it is
+    assert 0 < row["convolution_share"] < 1
+    assert row["ceiling_x"] == pytest.approx(row["reference_s"] / (row["convolution_share"] * row["optimised_s"]))
+    assert row["ceiling_x"] > row["x"]
+    assert int(line.group(6)) == round(100 * row["convolution_share"])
+    assert float(line.group(7)) == pytest.approx(row["ceiling_x"], abs=0.006)
