@@ -174,8 +174,9 @@ def speedup(args: argparse.Namespace) -> int:
                         if precision != "float32" else "")
                 print(f"train speed-up: method={method} stage={stage} x={row['x']:.2f} ({precision} "
                       f"{row['optimised_s']:.2f} s{fp32}; reference {row['reference_s']:.2f} s; rounds "
-                      f"{', '.join(f'{r:.2f}' for r in row['rounds'])}; convolutions {100 * row['convolution_share']:.0f}% "
-                      f"of the step, ceiling x{row['ceiling_x']:.2f})", flush=True)
+                      f"{', '.join(f'{r:.2f}' for r in row['rounds'])}; convolutions "
+                      f"{100 * row['convolution_share']:.0f}% of the step, ceiling x{row['ceiling_x']:.2f})",
+                      flush=True)
     load1 = os.getloadavg()
     print(f"load average {load0[0]:.2f} before, {load1[0]:.2f} after")
     if args.json:
