@@ -1,5 +1,6 @@
 """Small statistics for reports: the Wilson interval of a success rate, the exact McNemar
-test of two methods paired on the same episodes, percentiles."""
+test of two methods paired on the same episodes, intervals of the ratio of two success
+rates (independent or paired), percentiles."""
 
 from __future__ import annotations
 
@@ -29,6 +30,32 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
         return 1.0
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
     return min(1.0, 2 * tail)
+
+
+def rate_ratio_interval(k_a: int, n_a: int, k_b: int, n_b: int, z: float = 1.96) -> tuple[float, float] | None:
+    """95% interval of (k_a/n_a) / (k_b/n_b) for two independent samples (Katz's log method:
+    the log ratio's variance is 1/k_a - 1/n_a + 1/k_b - 1/n_b). None where either side has
+    no success, as the log ratio is then unbounded."""
+    if min(k_a, k_b) <= 0 or k_a > n_a or k_b > n_b:
+        return None
+    log_ratio = math.log((k_a / n_a) / (k_b / n_b))
+    half = z * math.sqrt(1 / k_a - 1 / n_a + 1 / k_b - 1 / n_b)
+    return math.exp(log_ratio - half), math.exp(log_ratio + half)
+
+
+def paired_rate_ratio_interval(both: int, only_a: int, only_b: int, z: float = 1.96
+                               ) -> tuple[float, float] | None:
+    """95% interval of A's success rate over B's when both ran the same episodes: ``both``
+    solved by each, ``only_a`` by A alone, ``only_b`` by B alone (the episodes neither solved
+    cancel). The delta method on the multinomial counts gives the log ratio's variance as
+    (only_a + only_b) / ((both + only_a)(both + only_b)): agreement between the two narrows
+    the interval, which is what pairing buys. None where either side has no success."""
+    a, b = both + only_a, both + only_b
+    if min(a, b) <= 0:
+        return None
+    log_ratio = math.log(a / b)
+    half = z * math.sqrt((only_a + only_b) / (a * b))
+    return math.exp(log_ratio - half), math.exp(log_ratio + half)
 
 
 def percentiles(values: Iterable[float], qs: Iterable[float] = (50, 99)) -> dict[str, float | None]:

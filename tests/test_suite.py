@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from clients.stats import wilson_interval
+from clients.stats import paired_rate_ratio_interval, rate_ratio_interval, wilson_interval
 from training import suite, suite_cells, suite_results
 
 
@@ -50,7 +50,11 @@ def test_summary_pools_seeds_and_takes_the_gain_over_the_best_baseline():
     assert t["relative_gain"] == pytest.approx(0.54 / 0.60 - 1)
     assert t["seeds_differ"]  # FocusPool-L2 pooled two training seeds, the baseline one
     text = suite_results.render_markdown(s, rows)
-    assert "| stack/Panda | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% (training seeds differ) |" in text
+    # the gain's interval from the two counts (the seeds differ, so nothing is paired)
+    lo, hi = rate_ratio_interval(54, 100, 30, 50)
+    assert t["relative_gain_ci95"] == pytest.approx([lo - 1, hi - 1]) and t["relative_gain_ci95_from"] == "unpaired"
+    assert ("| stack/Panda | 54.0% (l2) | 60.0% (spatial_softmax l4) | -10% (-33% to +20%, unpaired) "
+            "(training seeds differ) |") in text
     assert "| stack | XArm7 | focuspool | l2 | 1 | 5/50 = 10.0% |" in text
     assert "best stage" not in text  # one stage per method: nothing was picked
     assert "Not evaluated yet: stack/afa_l4_s0." in text and "arithmetic" not in text
@@ -75,7 +79,7 @@ def test_the_headline_is_focuspool_l2_against_the_l4_baselines_and_best_stages_a
     assert t["focuspool_best_stage"]["stage"] == "l1" and t["baseline_best_stage"]["stage"] == "l2"
     assert t["relative_gain_best_stages"] == pytest.approx(45 / 35 - 1)
     text = suite_results.render_markdown(suite_results.summarise(rows), rows)
-    assert "| lift/Panda | 80.0% (l2) | 50.0% (rvt2_crop l2) | +60% |" in text
+    assert "| lift/Panda | 80.0% (l2) | 50.0% (rvt2_crop l2) | +60% (+17% to +118%, unpaired) |" in text
     assert "| lift/Panda | 90.0% (l1) | 70.0% (avgpool l2) | +29% |" in text
 
 
@@ -185,8 +189,11 @@ def test_the_headline_pairs_the_two_methods_episode_by_episode():
     assert t["paired"] == {"episodes": 10, "both": 2, "focuspool_only": 5, "baseline_only": 1, "neither": 2,
                            "mcnemar_p": pytest.approx(mcnemar_exact(5, 1))}
     text = suite_results.render_markdown(suite_results.summarise(rows), rows)
-    assert f"| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% | 5 / 1 of 10 (p = {mcnemar_exact(5, 1):.2f}) |" \
-        in text
+    # every episode paired: the gain's interval is the paired one (2 both, 5 and 1 alone)
+    lo, hi = paired_rate_ratio_interval(2, 5, 1)
+    assert t["relative_gain_ci95"] == pytest.approx([lo - 1, hi - 1]) and t["relative_gain_ci95_from"] == "paired"
+    assert (f"| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% (-18% to +565%, paired) | "
+            f"5 / 1 of 10 (p = {mcnemar_exact(5, 1):.2f}) |") in text
     # an episode that errored is in neither side's count: the pairing says how many it covers
     rows[0]["outcomes"].pop(200009)
     text = suite_results.render_markdown(suite_results.summarise(rows), rows)
@@ -195,8 +202,8 @@ def test_the_headline_pairs_the_two_methods_episode_by_episode():
     for r in rows:
         r.pop("outcomes")
     assert "paired" not in suite_results.summarise(rows)["tasks"]["stack/Panda"]
-    assert "| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% | - |" in suite_results.render_markdown(
-        suite_results.summarise(rows), rows)
+    text = suite_results.render_markdown(suite_results.summarise(rows), rows)
+    assert "| stack/Panda | 70.0% (l2) | 30.0% (avgpool l4) | +133% (-17% to +554%, unpaired) | - |" in text
 
 
 def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_differ(tmp_path):
@@ -212,7 +219,8 @@ def test_results_hold_every_run_evaluated_alike_under_out_and_say_where_recipes_
     summary = suite_results.write_results(out, reported, st.eval_dir)
     assert summary["tasks"]["lift/Panda"]["best_baseline"]["method"] == "avgpool"  # the stale one is left out
     text = (out / "results.md").read_text()
-    assert "| lift/Panda | 80.0% (l2) | 40.0% (avgpool l4) | +100% | 20 / 0 of 50 (p < 0.001) |" in text
+    assert ("| lift/Panda | 80.0% (l2) | 40.0% (avgpool l4) | +100% (+47% to +173%, paired) | "
+            "20 / 0 of 50 (p < 0.001) |") in text
     assert summary["tasks"]["lift/Panda"]["paired"]["both"] == 20
     # an episode that errored counts for neither side, in the pairing as in the success count
     avg_summary = next(out.glob("lift_panda/avgpool_l4_s0/eval_200000x50_noise0/summary.json"))
@@ -434,7 +442,8 @@ def test_a_lost_result_is_reported_with_its_counts_and_never_paired(tmp_path):
         suite_cells.write_record(cells, record)
     records = suite_cells.read_records(cells)
     table = suite_cells.render_table(records)
-    assert "| stack/Panda | 74.0% (l2) | 76.0% (avgpool l4) | -3% | - |" in table  # counts, no pairing
+    # counts, no pairing: the gain's interval from the counts alone
+    assert "| stack/Panda | 74.0% (l2) | 76.0% (avgpool l4) | -3% (-22% to +22%, unpaired) | - |" in table
     assert "Per-seed outcomes lost with their runs (counts only, never paired): stack/avgpool_l4, " in table
     doc = tmp_path / "results.md"
     doc.write_text("# Results\n\nby hand\n")

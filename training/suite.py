@@ -4,8 +4,9 @@ A grid of tasks x methods x stages x seeds. For every cell it collects the task'
 demonstrations once (``focuspool-collect``), trains (``focuspool-train``), and evaluates
 the run's ``best`` checkpoint on the same held-out seeds, with the same sampler noise
 stream, for every cell (``focuspool-eval``); then it writes a results table (success with
-95% Wilson intervals, FocusPool's relative gain over the best baseline per task, and the
-two paired episode by episode with an exact McNemar p-value) and a plot.
+95% Wilson intervals, FocusPool's relative gain over the best baseline per task with its
+95% interval, and the two paired episode by episode with an exact McNemar p-value) and a
+plot.
 
 Each step runs as its own process and leaves a marker only when it finished, so the
 suite can be stopped at any point (Ctrl-C, a reboot) and started again with the same

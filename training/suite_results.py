@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from clients.stats import mcnemar_exact, wilson_interval
+from clients.stats import mcnemar_exact, paired_rate_ratio_interval, rate_ratio_interval, wilson_interval
 
 from .checkpoint import CheckpointError, read_meta
 from .config import arithmetic, dotted_differences, normalised_train_config
@@ -173,6 +173,21 @@ def _gain(mine: dict | None, base: dict | None) -> float | None:
     return mine["rate"] / base["rate"] - 1 if mine and base and base["rate"] > 0 else None
 
 
+def _gain_interval(mine: dict, base: dict, paired: dict | None) -> dict:
+    """The relative gain's 95% interval: from the paired split where every episode of both
+    is paired, else from the two counts as independent samples. Empty where a side has no
+    success (no finite interval)."""
+    if paired is not None and "of_episodes" not in paired:
+        ratio = paired_rate_ratio_interval(paired["both"], paired["focuspool_only"], paired["baseline_only"])
+        how = "paired"
+    else:
+        ratio = rate_ratio_interval(mine["successes"], mine["episodes"], base["successes"], base["episodes"])
+        how = "unpaired"
+    if ratio is None:
+        return {}
+    return {"relative_gain_ci95": [ratio[0] - 1, ratio[1] - 1], "relative_gain_ci95_from": how}
+
+
 def summarise(rows: list[dict]) -> dict:
     """Per (task, method, stage): successes pooled over seeds with a Wilson interval. Per
     task, the paper's headline (FocusPool-L2 against the best baseline at its own readout:
@@ -215,6 +230,8 @@ def summarise(rows: list[dict]) -> dict:
             entry["paired"] = paired
             if paired["episodes"] < max(fp["episodes"], bb["episodes"]):  # other seeds, or no per-seed results
                 paired["of_episodes"] = max(fp["episodes"], bb["episodes"])
+        if "relative_gain" in entry:
+            entry.update(_gain_interval(fp, bb, entry.get("paired")))
         if mine:
             entry["focuspool_best_stage"] = max(mine, key=lambda v: v["rate"])
         if base:
@@ -254,7 +271,11 @@ def _cell_s(c: dict | None, with_method: bool = False) -> str:
 
 
 def _gain_s(e: dict, key: str) -> str:
-    return f"{100 * e[key]:+.0f}%" if key in e else "-"
+    if key not in e:
+        return "-"
+    ci = e.get(f"{key}_ci95")
+    interval = f" ({100 * ci[0]:+.0f}% to {100 * ci[1]:+.0f}%, {e[f'{key}_ci95_from']})" if ci else ""
+    return f"{100 * e[key]:+.0f}%{interval}"
 
 
 def render_markdown(summary: dict, rows: list[dict]) -> str:
@@ -269,8 +290,12 @@ def render_markdown(summary: dict, rows: list[dict]) -> str:
               "RVT-2-style crop at any stage). The paper reports +36% (52.7% against 38.7%, the mean of six tasks).",
               "", "Paired: on the episodes both ran (the same scenes; with a noise stream, the same initial "
               "sampler noise), how many FocusPool-L2 solved and the baseline did not, the reverse, and the exact "
-              "McNemar p-value of that split, for these checkpoints (the baseline was picked on these episodes).",
-              "", "| task | FocusPool-L2 | best baseline | relative gain | paired: FocusPool only / baseline only |",
+              "McNemar p-value of that split, for these checkpoints (the baseline was picked on these episodes). "
+              "The relative gain's 95% interval is that of the ratio of the two success rates: from the paired "
+              "split where every episode is paired, else from the two counts as independent samples (Katz's log "
+              "method).",
+              "", "| task | FocusPool-L2 | best baseline | relative gain (95% CI) | paired: FocusPool only / "
+              "baseline only |",
               "|---|---|---|---|---|"]
     for task, e in summary["tasks"].items():
         note = " (training seeds differ)" if e.get("seeds_differ") else ""
