@@ -23,8 +23,8 @@ their float32 step as the reference. One line per row:
 
 The ceiling is the reference step's time over the optimised step's convolution seconds
 (its best time times the convolutions' share of two profiled steps): what the row could
-reach if everything but the convolutions took no time. A target above it needs faster convolutions (bf16 units, or
-another convolution library), not a faster pooling.
+reach if everything but the convolutions took no time. A target above it needs faster
+convolutions (bf16 units, or another convolution library), not a faster pooling.
 
     .venv/bin/python benchmarks/train_throughput.py --speedup --quick     # under 10 min on 2 cores
     .venv/bin/python benchmarks/train_throughput.py --speedup --methods focuspool afa avgpool --steps 5
