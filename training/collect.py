@@ -206,6 +206,103 @@ def _seeds_from(start: int) -> Iterator[int]:
         s += 1
 
 
+def _start_seed(writer: DemoWriter, seed_start: int, resuming: bool) -> int:
+    """The first seed to try: ``seed_start``, or, resuming or extending a file, the seed
+    after every one the file has tried (written, failed, or noted as passed)."""
+    if not resuming:
+        return seed_start
+    tried = [s + 1 for s in writer.seeds()] + ([writer.next_seed] if writer.next_seed is not None else [])
+    return max([seed_start, *tried])
+
+
+def _episode_pool(workers: int, env_kwargs: dict):
+    """What runs the episodes: ``workers`` spawned processes, each with its own
+    environment, or this process for ``--workers 0``."""
+    # one core per worker: no BLAS / OpenMP thread pools, and with several
+    # workers a single-threaded software rasteriser each (spawned workers inherit
+    # these; set them yourself to override)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    if workers >= 2:
+        os.environ.setdefault("LP_NUM_THREADS", "1")
+    if workers == 0:
+        return _InlineExecutor(env_kwargs)
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(env_kwargs,)
+    )
+
+
+class _SeedOrderCollection:
+    """Runs seeds on a pool until ``target`` demos are written or ``max_attempts``
+    episodes have run, and writes the successful ones in seed order.
+
+    A finished seed waits for the smaller ones still running, so a run gives the same
+    file whatever the worker timing, and a resumed run the same file as an
+    uninterrupted one."""
+
+    def __init__(self, writer: DemoWriter, pool, *, target: int, max_attempts: int, workers: int,
+                 bar, verbose: bool) -> None:
+        self.writer, self.pool, self.bar, self.verbose = writer, pool, bar, verbose
+        self.target, self.max_attempts, self.workers = target, max_attempts, workers
+        self.attempts = self.failures = 0
+        self._inflight: dict[Future, int] = {}
+        self._unresolved: list[int] = []  # dispatched seeds, ascending, not yet written or dropped
+        self._results: dict[int, dict | None] = {}
+
+    def run(self, seeds: Iterator[int]) -> None:
+        while self.writer.count < self.target:
+            self._dispatch(seeds)
+            if not self._inflight:
+                return  # the cap on attempts is reached
+            self._gather()
+            self._write_in_order()
+            self.writer.f.flush()
+            self.bar.set_postfix(attempts=self.attempts, failed=self.failures)
+
+    def _dispatch(self, seeds: Iterator[int]) -> None:
+        # keep every worker busy (and one queued each) while attempts remain
+        while (
+            len(self._inflight) < max(1, 2 * self.workers)
+            and self.attempts + len(self._inflight) < self.max_attempts
+            and self.writer.count + len(self._unresolved) < self.target + 2 * max(self.workers, 1)
+        ):
+            s = next(seeds)
+            self._inflight[self.pool.submit(_run_seed, s)] = s
+            self._unresolved.append(s)
+
+    def _gather(self) -> None:
+        from tqdm import tqdm
+
+        done, _ = wait(list(self._inflight), return_when=FIRST_COMPLETED)
+        for fut in done:
+            self._inflight.pop(fut)
+            seed, episode, error = fut.result()
+            self.attempts += 1
+            self._results[seed] = episode
+            if episode is None:
+                self.failures += 1
+                if error:
+                    tqdm.write(f"seed {seed}: worker error\n{error}", file=sys.stderr)
+                elif self.verbose:
+                    tqdm.write(f"seed {seed}: expert failed", file=sys.stderr)
+
+    def _write_in_order(self) -> None:
+        from tqdm import tqdm
+
+        while self._unresolved and self._unresolved[0] in self._results and self.writer.count < self.target:
+            seed = self._unresolved.pop(0)
+            episode = self._results.pop(seed)
+            if episode is not None:
+                name = self.writer.append(episode)
+                self.bar.update(1)
+                if self.verbose:
+                    tqdm.write(f"wrote {name} (seed {seed}, {len(episode['actions'])} steps)", file=sys.stderr)
+            # every seed below this one is written or failed
+            self.writer.note_seed(seed + 1)
+
+
 def collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -228,87 +325,28 @@ def collect(args: argparse.Namespace) -> int:
     )
     writer = DemoWriter(out, env_args, resume=args.resume, extend=args.extend)
     have = writer.count
-    start_seed = args.seed_start
-    if args.resume or args.extend:
-        tried = [s + 1 for s in writer.seeds()] + ([writer.next_seed] if writer.next_seed is not None else [])
-        start_seed = max([start_seed, *tried])
-        if have:
-            print(f"resuming {partial}: {have} complete demos, continuing from seed {start_seed}", file=sys.stderr)
+    start_seed = _start_seed(writer, args.seed_start, resuming=args.resume or args.extend)
+    if have and (args.resume or args.extend):
+        print(f"resuming {partial}: {have} complete demos, continuing from seed {start_seed}", file=sys.stderr)
     max_attempts = args.max_attempts or max(2 * args.episodes, args.episodes + 20)
-    need = args.episodes - have
-    if need <= 0:
+    if args.episodes - have <= 0:
         writer.finish(split_seed=args.seed_start)
         print(f"{out}: {writer.count} demos (nothing left to collect)", file=sys.stderr)
         return 0
 
     workers = max(0, int(args.workers))
-    # one core per worker: no BLAS / OpenMP thread pools, and with several
-    # workers a single-threaded software rasteriser each (spawned workers inherit
-    # these; set them yourself to override)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    if workers >= 2:
-        os.environ.setdefault("LP_NUM_THREADS", "1")
-    if workers == 0:
-        pool = _InlineExecutor(env_kwargs)
-    else:
-        import multiprocessing as mp
-
-        pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=(env_kwargs,)
-        )
-    seeds = _seeds_from(start_seed)
-    inflight: dict[Future, int] = {}
-    # Results are written in seed order (a finished seed waits for the smaller
-    # ones still running), so a run gives the same file whatever the worker
-    # timing, and a resumed run the same file as an uninterrupted one.
-    unresolved: list[int] = []  # dispatched seeds, ascending, not yet written or dropped
-    results: dict[int, dict | None] = {}
-    attempts = failures = 0
+    pool = _episode_pool(workers, env_kwargs)
     bar = tqdm(total=args.episodes, initial=have, desc=f"{task}/{robot}", unit="demo", dynamic_ncols=True)
+    run = _SeedOrderCollection(writer, pool, target=args.episodes, max_attempts=max_attempts, workers=workers,
+                               bar=bar, verbose=args.verbose)
     t0 = time.perf_counter()
     try:
-        while writer.count < args.episodes:
-            # keep every worker busy (and one queued each) while attempts remain
-            while (
-                len(inflight) < max(1, 2 * workers)
-                and attempts + len(inflight) < max_attempts
-                and writer.count + len(unresolved) < args.episodes + 2 * max(workers, 1)
-            ):
-                s = next(seeds)
-                inflight[pool.submit(_run_seed, s)] = s
-                unresolved.append(s)
-            if not inflight:
-                break
-            done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
-            for fut in done:
-                inflight.pop(fut)
-                seed, episode, error = fut.result()
-                attempts += 1
-                results[seed] = episode
-                if episode is None:
-                    failures += 1
-                    if error:
-                        tqdm.write(f"seed {seed}: worker error\n{error}", file=sys.stderr)
-                    elif args.verbose:
-                        tqdm.write(f"seed {seed}: expert failed", file=sys.stderr)
-            while unresolved and unresolved[0] in results and writer.count < args.episodes:
-                seed = unresolved.pop(0)
-                episode = results.pop(seed)
-                if episode is not None:
-                    name = writer.append(episode)
-                    bar.update(1)
-                    if args.verbose:
-                        tqdm.write(f"wrote {name} (seed {seed}, {len(episode['actions'])} steps)", file=sys.stderr)
-                # every seed below this one is written or failed
-                writer.note_seed(seed + 1)
-            writer.f.flush()
-            bar.set_postfix(attempts=attempts, failed=failures)
+        run.run(_seeds_from(start_seed))
         if writer.count < args.episodes:
             print(
                 f"focuspool-collect: only {writer.count} of {args.episodes} {task}/{robot} episodes succeeded "
-                f"after {attempts} attempts this run (cap --max-attempts {max_attempts}). The complete demos stay "
-                f"in {partial}; rerun with --resume (and a larger --max-attempts) to continue.",
+                f"after {run.attempts} attempts this run (cap --max-attempts {max_attempts}). The complete demos "
+                f"stay in {partial}; rerun with --resume (and a larger --max-attempts) to continue.",
                 file=sys.stderr,
             )
             writer.close()
@@ -324,7 +362,8 @@ def collect(args: argparse.Namespace) -> int:
         pool.shutdown(wait=False, cancel_futures=True)
     elapsed = time.perf_counter() - t0
     print(
-        f"wrote {out}: {args.episodes} demos ({attempts} attempts this run, {failures} failed) in {elapsed:.0f} s",
+        f"wrote {out}: {args.episodes} demos ({run.attempts} attempts this run, {run.failures} failed) in "
+        f"{elapsed:.0f} s",
         file=sys.stderr,
     )
     return 0
