@@ -46,11 +46,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from clients.files import write_json_atomic
 from model.reference import reference_pooling
 from training.config import build_config
 from training.data.synthetic import write_synthetic_file
 from training.determinism import SeededWindows
-from training.files import write_json_atomic
 from training.provenance import bf16_units, code_version, cpu_description
 from training.train import Trainer, _to_device
 

@@ -1,11 +1,11 @@
-"""training/files.py: a write cut off half-way leaves the old file whole."""
+"""clients/files.py: a write cut off half-way leaves the old file whole."""
 
 import json
 from pathlib import Path
 
 import pytest
 
-from training.files import write_json_atomic, write_text_atomic
+from clients.files import write_json_atomic, write_text_atomic
 
 
 def test_a_write_cut_off_half_way_leaves_the_old_file(tmp_path, monkeypatch):

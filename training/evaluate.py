@@ -11,10 +11,10 @@ from functools import partial
 from pathlib import Path
 
 from clients.cli_support import add_debug_flag, run_cli
+from clients.files import write_json_atomic
 from clients.sim.episodes import EpisodesResult, run_episodes, sim_executor_config
 from model.policy import FocusPoolPolicy
 
-from .files import write_json_atomic
 from .torch_policy import TorchPolicy, torch_policy_from_state
 
 

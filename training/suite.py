@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.cli_support import EXIT_INTERRUPTED, add_debug_flag, run_cli
+from clients.files import write_json_atomic
 from clients.hashing import sha256_file
 from clients.lifetime import die_with_parent
 from model.config import PoolingMethod
@@ -50,7 +51,6 @@ from .config import (
     normalised_train_config,
     parse_override,
 )
-from .files import write_json_atomic
 from .suite_results import Cell, checkpoint_meta, config_leaf, progress_note, write_results
 
 METHODS: tuple[str, ...] = typing.get_args(PoolingMethod)

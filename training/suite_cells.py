@@ -23,8 +23,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from clients.files import write_json_atomic, write_text_atomic
+
 from .config import arithmetic
-from .files import write_json_atomic, write_text_atomic
 from .provenance import code_version, cpu_model, short
 from .suite_results import NOT_RECORDED, Cell, checkpoint_meta, render_markdown, summarise, trained_by
 

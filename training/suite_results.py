@@ -12,11 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from clients.files import write_text_atomic
 from clients.stats import mcnemar_exact, paired_rate_ratio_interval, rate_ratio_interval, wilson_interval
 
 from .checkpoint import CheckpointError, read_meta
 from .config import arithmetic, dotted_differences, normalised_train_config
-from .files import write_text_atomic
 from .plots import read_metrics
 from .provenance import short as short_code_version
 

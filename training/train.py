@@ -21,6 +21,7 @@ import h5py
 import torch
 from torch.utils.data import DataLoader
 
+from clients.files import write_json_atomic
 from model.config import PolicyConfig
 from model.policy import FocusPoolPolicy
 from model.resnet import ResNet18Trunk
@@ -40,7 +41,6 @@ from .data.stats import stats_to_lists
 from .data.targets import stage_grid
 from .determinism import EpochOrder, SeededWindows, rng_state, seed_all, set_rng_state
 from .ema import EMA
-from .files import write_json_atomic
 from .pretrained import load_resnet18_file
 from .provenance import bf16_units, code_version
 

@@ -11,7 +11,6 @@ round trip (p50/p99), underruns and the measured delay, and writes the same as J
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import socket
@@ -20,6 +19,7 @@ from functools import partial
 from pathlib import Path
 
 from ..cli_support import add_debug_flag, run_cli
+from ..files import write_json_atomic
 from ..remote import check_address, connect_policy, is_http_address
 
 DEFAULT_SEED_START = 300_000  # apart from training's 100000+ and focuspool-eval's 200000+
@@ -168,9 +168,7 @@ def _main(args: argparse.Namespace) -> int:
         "underrun": config.underrun, "seed_start": args.seed_start, "noise_stream": args.noise_stream,
         **result.summary(),
     }
-    tmp = out / "summary.json.partial"
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(out / "summary.json")
+    write_json_atomic(out / "summary.json", summary, indent=2)
     print(report(summary))
     print(f"per-seed results in {out / 'summary.json'}")
     if result.aborted:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from ..cli_support import add_debug_flag, run_cli
 from ..executor import ExecutorConfig
+from ..files import write_json_atomic
 from .arm_settings import GRIPPER_TYPES, ArmSettings
 from .backend import ArmError
 from .guards import check_model_fits, control_rate
@@ -361,16 +362,15 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
               f"{totals['rate_limited'] or 'none'}, largest tracking error {totals['max_tracking_error_m']} m")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(args.out + ".partial")
-        tmp.write_text(json.dumps({"kind": "focuspool-xarm run", "task": args.task if args.backend == "sim" else None,
-                                   "server": args.server, "backend": args.backend, "dry_run": args.dry_run,
-                                   "model": spec.name, "rate_hz": config.rate_hz,
-                                   # a success rate means little without the time each episode had
-                                   "duration_s": args.duration,
-                                   "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
-                                   "controller": dict(getattr(backend, "controller", {})),
-                                   "totals": totals, "episodes": summaries}, indent=2, default=str))
-        tmp.replace(args.out)
+        record = {"kind": "focuspool-xarm run", "task": args.task if args.backend == "sim" else None,
+                  "server": args.server, "backend": args.backend, "dry_run": args.dry_run,
+                  "model": spec.name, "rate_hz": config.rate_hz,
+                  # a success rate means little without the time each episode had
+                  "duration_s": args.duration,
+                  "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
+                  "controller": dict(getattr(backend, "controller", {})),
+                  "totals": totals, "episodes": summaries}
+        write_json_atomic(Path(args.out), record, indent=2, default=str)
     return code
 
 
