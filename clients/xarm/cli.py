@@ -266,15 +266,61 @@ def _main(args: argparse.Namespace) -> int:
             return 4
 
 
+class _Refused(Exception):
+    """A run that ends before the arm moves: the message for the user and the exit status
+    (2: the request or the model does not fit; 3: the server, the arm or a camera is
+    unreachable)."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
 def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
-    from ..policy import noise_stream
+    log = _log(args)
+    try:
+        policy, spec = _connect(args)
+    except _Refused as exc:
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return exc.code
+    try:
+        config = _fit_model(spec, args, config, log)
+        backend, cameras = _open_arm(args, spec, limits)
+    except _Refused as exc:
+        policy.close()
+        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
+        return exc.code
+    except BaseException:  # Ctrl-C while connecting, a camera driver's own error: the server link goes too
+        policy.close()
+        raise
+    summaries, code = _run_episodes(args, policy=policy, spec=spec, backend=backend, cameras=cameras,
+                                    limits=limits, config=config, log=log)
+    totals = run_totals(summaries)
+    if summaries:
+        print(f"{totals['episodes']} episodes" + (f", {totals['successes']} succeeded" if "successes" in totals else "")
+              + f", {totals['stopped']} stopped; safety clips {totals['clipped'] or 'none'}, servo limits "
+              f"{totals['rate_limited'] or 'none'}, largest tracking error {totals['max_tracking_error_m']} m")
+    if args.out:
+        record = {"kind": "focuspool-xarm run", "task": args.task if args.backend == "sim" else None,
+                  "server": args.server, "backend": args.backend, "dry_run": args.dry_run,
+                  "model": spec.name, "rate_hz": config.rate_hz,
+                  # a success rate means little without the time each episode had
+                  "duration_s": args.duration,
+                  "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
+                  "controller": dict(getattr(backend, "controller", {})),
+                  "totals": totals, "episodes": summaries}
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(args.out), record, indent=2, default=str)
+    return code
+
+
+def _connect(args):
+    """The policy server's session and the model's spec (a server that cannot say what it
+    serves counts as unreachable)."""
     from ..remote import connect_policy
-    from .film import EpisodeFilm
-    from .robot import XArmRobot
-    from .run import Interrupted, run_policy
+    from .run import Interrupted
 
     token = args.token if args.token is not None else os.environ.get("FOCUSPOOL_TOKEN")
-    log = _log(args)
     try:
         policy = connect_policy(args.server, session_id=args.session, stream=args.stream, namespace=args.namespace,
                                 token=token, timeout=args.timeout, attention=args.videos is not None)
@@ -282,19 +328,26 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
     except Interrupted:  # Ctrl-C while connecting: the interruption, not an unreachable server
         raise
     except Exception as exc:
-        print(f"focuspool-xarm: error: cannot reach a policy server at {args.server}: {type(exc).__name__}: {exc}",
-              file=sys.stderr)
-        return 3
+        raise _Refused(3, f"cannot reach a policy server at {args.server}: {type(exc).__name__}: {exc}") from exc
+    return policy, spec
+
+
+def _fit_model(spec, args, config: ExecutorConfig, log) -> ExecutorConfig:
+    """Refuses a model made for another robot or frame, before anything is opened; the
+    executor's settings at the model's control rate."""
     if spec.trained is False:
         log(f"note: the server's model {spec.name!r} is an untrained placeholder")
     try:
         backend_class = _backend_class(args.backend)
         check_model_fits(spec, backend_class.robot, backend_class.frame)
-        config = dataclasses.replace(config, rate_hz=control_rate(spec, args.rate))
+        return dataclasses.replace(config, rate_hz=control_rate(spec, args.rate))
     except ValueError as exc:
-        policy.close()
-        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
-        return 2
+        raise _Refused(2, str(exc)) from exc
+
+
+def _open_arm(args, spec, limits: SafetyLimits):
+    """The arm's backend and the cameras the model reads, in its camera order; the
+    cameras file's others are closed."""
     sizes = {tuple(spec.image_hw[c]) for c in spec.cameras}
     try:
         if len(sizes) != 1:
@@ -306,18 +359,23 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
             raise ValueError(f"the model needs camera role(s) {missing}; the cameras file has {sorted(cameras)}")
         for role in set(cameras) - set(spec.cameras):  # opened by the file, not used by the model
             cameras.pop(role).close()
-        cameras = {c: cameras[c] for c in spec.cameras}
     except ValueError as exc:
-        policy.close()
-        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
-        return 2
+        raise _Refused(2, str(exc)) from exc
     except ArmError as exc:
-        policy.close()
-        print(f"focuspool-xarm: error: {exc}", file=sys.stderr)
-        return 3
-    except BaseException:  # Ctrl-C while connecting, a camera driver's own error: the server link goes too
-        policy.close()
-        raise
+        raise _Refused(3, str(exc)) from exc
+    return backend, {c: cameras[c] for c in spec.cameras}
+
+
+def _run_episodes(args, *, policy, spec, backend, cameras: dict, limits: SafetyLimits, config: ExecutorConfig,
+                  log) -> tuple[list[dict], int]:
+    """The episodes, each through a fresh safety layer and servo stream; the arm stopped
+    and everything released at the end, however it ends. Returns the episodes'
+    summaries and the exit status (4: an episode stopped early, or the arm failed)."""
+    from ..policy import noise_stream
+    from .film import EpisodeFilm
+    from .robot import XArmRobot
+    from .run import run_policy
+
     summaries, code = [], 0
     try:
         if not args.dry_run:
@@ -355,23 +413,7 @@ def _run(args, limits: SafetyLimits, config: ExecutorConfig) -> int:
             backend.stop()
         policy.close()
         _release(backend, cameras)
-    totals = run_totals(summaries)
-    if summaries:
-        print(f"{totals['episodes']} episodes" + (f", {totals['successes']} succeeded" if "successes" in totals else "")
-              + f", {totals['stopped']} stopped; safety clips {totals['clipped'] or 'none'}, servo limits "
-              f"{totals['rate_limited'] or 'none'}, largest tracking error {totals['max_tracking_error_m']} m")
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        record = {"kind": "focuspool-xarm run", "task": args.task if args.backend == "sim" else None,
-                  "server": args.server, "backend": args.backend, "dry_run": args.dry_run,
-                  "model": spec.name, "rate_hz": config.rate_hz,
-                  # a success rate means little without the time each episode had
-                  "duration_s": args.duration,
-                  "limits": limits.as_dict(), "arm_reported": list(getattr(backend, "reported", [])),
-                  "controller": dict(getattr(backend, "controller", {})),
-                  "totals": totals, "episodes": summaries}
-        write_json_atomic(Path(args.out), record, indent=2, default=str)
-    return code
+    return summaries, code
 
 
 def run_totals(summaries: list[dict]) -> dict:
