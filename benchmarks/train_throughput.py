@@ -23,8 +23,9 @@ their float32 step as the reference. One line per row:
 
 The ceiling is the reference step's time over the optimised step's convolution seconds
 (its best time times the convolutions' share of two profiled steps): what the row could
-reach if everything but the convolutions took no time. A target above it needs faster
-convolutions (bf16 units, or another convolution library), not a faster pooling.
+reach if everything but the convolutions took no time, with the convolutions' work (images,
+shapes, layout) as it is. A target above it needs faster convolutions (bf16 units, or
+another convolution library) or fewer of them, not a faster pooling.
 
     .venv/bin/python benchmarks/train_throughput.py --speedup --quick     # under 10 min on 2 cores
     .venv/bin/python benchmarks/train_throughput.py --speedup --methods focuspool afa avgpool --steps 5
@@ -112,8 +113,12 @@ def convolution_share(trainer: Trainer, batch: dict, steps: int = 2) -> float:
         wall = time.perf_counter() - start
     # Self time, so the wrappers (aten::convolution -> aten::_convolution -> the kernel)
     # are not counted twice; the names cover oneDNN's, the slow path's and conv1d's.
+    # Layout copies inside a convolution are filed under aten::copy_ and the like, so the
+    # share errs low and the ceiling high: still a bound, a loose one.
     conv = sum(e.self_cpu_time_total for e in prof.key_averages()
-               if e.key.startswith("aten::") and "conv" in e.key) / 1e6
+               if e.key.startswith("aten::") and "conv" in e.key and "convert" not in e.key) / 1e6
+    if conv <= 0:
+        raise RuntimeError("the profiled step ran no convolution: no ceiling to report")
     return conv / wall
 
 
@@ -137,10 +142,12 @@ def speedup_row(method: str, stage: str, data: str, out: Path, steps: int, preci
         with reference_pooling(trainer.model) if method in ("focuspool", "afa") else contextlib.nullcontext():
             ref.append(step_seconds(trainer, batch, steps))
     fast = fast or fp32
-    if precision == "bfloat16_encoder":
-        trainer.policy.encoder_autocast = torch.bfloat16
-    share = convolution_share(trainer, batch)
-    trainer.policy.encoder_autocast = None
+    try:
+        if precision == "bfloat16_encoder":
+            trainer.policy.encoder_autocast = torch.bfloat16
+        share = convolution_share(trainer, batch)
+    finally:
+        trainer.policy.encoder_autocast = None
     return {"method": method, "stage": stage, "precision": precision, "optimised_s": min(fast),
             "float32_s": min(fp32), "reference_s": min(ref), "rounds": [r / f for f, r in zip(fast, ref)],
             "x": min(ref) / min(fast), "x_float32": min(ref) / min(fp32),

@@ -33,28 +33,44 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
 
 
 def rate_ratio_interval(k_a: int, n_a: int, k_b: int, n_b: int, z: float = 1.96) -> tuple[float, float] | None:
-    """95% interval of (k_a/n_a) / (k_b/n_b) for two independent samples (Katz's log method:
-    the log ratio's variance is 1/k_a - 1/n_a + 1/k_b - 1/n_b). None where either side has
-    no success, as the log ratio is then unbounded."""
-    if min(k_a, k_b) <= 0 or k_a > n_a or k_b > n_b:
+    """The interval (95% at the default ``z``) of (k_a/n_a) / (k_b/n_b) for two independent
+    samples, by Katz's log method: the log ratio's variance is 1/k_a - 1/n_a + 1/k_b - 1/n_b.
+
+    A side that solved every episode would give that side no variance at all (both doing
+    so, an interval of width zero), so then 0.5 is added to every success and failure
+    count. None where either side has no success: the log ratio is unbounded."""
+    if min(k_a, k_b) < 0 or k_a > n_a or k_b > n_b:
+        raise ValueError(f"counts must satisfy 0 <= k <= n, got {k_a}/{n_a} and {k_b}/{n_b}")
+    if min(k_a, k_b) == 0:
         return None
-    log_ratio = math.log((k_a / n_a) / (k_b / n_b))
-    half = z * math.sqrt(1 / k_a - 1 / n_a + 1 / k_b - 1 / n_b)
+    ka, na, kb, nb = float(k_a), float(n_a), float(k_b), float(n_b)
+    if k_a == n_a or k_b == n_b:
+        ka, na, kb, nb = ka + 0.5, na + 1, kb + 0.5, nb + 1
+    log_ratio = math.log((ka / na) / (kb / nb))
+    half = z * math.sqrt(1 / ka - 1 / na + 1 / kb - 1 / nb)
     return math.exp(log_ratio - half), math.exp(log_ratio + half)
 
 
 def paired_rate_ratio_interval(both: int, only_a: int, only_b: int, z: float = 1.96
                                ) -> tuple[float, float] | None:
-    """95% interval of A's success rate over B's when both ran the same episodes: ``both``
-    solved by each, ``only_a`` by A alone, ``only_b`` by B alone (the episodes neither solved
-    cancel). The delta method on the multinomial counts gives the log ratio's variance as
-    (only_a + only_b) / ((both + only_a)(both + only_b)): agreement between the two narrows
-    the interval, which is what pairing buys. None where either side has no success."""
-    a, b = both + only_a, both + only_b
-    if min(a, b) <= 0:
+    """The interval (95% at the default ``z``) of A's success rate over B's when both ran
+    the same episodes: ``both`` solved by each, ``only_a`` by A alone, ``only_b`` by B alone
+    (the episodes neither solved cancel). The delta method on the multinomial counts gives
+    the log ratio's variance as (only_a + only_b) / ((both + only_a)(both + only_b)):
+    agreement between the two narrows the interval, which is what pairing buys.
+
+    With no discordant episode that variance is zero, which would claim the ratio exactly;
+    then 0.5 is added to each of the three counts. None where either side has no success."""
+    if min(both, only_a, only_b) < 0:
+        raise ValueError(f"counts must not be negative, got {both}, {only_a}, {only_b}")
+    if min(both + only_a, both + only_b) == 0:
         return None
+    c, x, y = float(both), float(only_a), float(only_b)
+    if x + y == 0:
+        c, x, y = c + 0.5, 0.5, 0.5
+    a, b = c + x, c + y
     log_ratio = math.log(a / b)
-    half = z * math.sqrt((only_a + only_b) / (a * b))
+    half = z * math.sqrt((x + y) / (a * b))
     return math.exp(log_ratio - half), math.exp(log_ratio + half)
 
 

@@ -18,7 +18,13 @@ def test_the_independent_interval_is_katz_log_interval():
     assert rate_ratio_interval(25, 50, 40, 50) == pytest.approx((1 / hi, 1 / lo))
     # no success on a side: no finite interval; more successes than episodes: refused
     assert rate_ratio_interval(0, 50, 25, 50) is None and rate_ratio_interval(25, 50, 0, 50) is None
-    assert rate_ratio_interval(51, 50, 25, 50) is None
+    with pytest.raises(ValueError, match="0 <= k <= n"):
+        rate_ratio_interval(51, 50, 25, 50)
+    # both solved every episode: not an interval of width zero (0.5 added to each count)
+    lo, hi = rate_ratio_interval(50, 50, 50, 50)
+    assert lo < 1 < hi and lo == pytest.approx(1 / hi)
+    assert (lo, hi) == pytest.approx((math.exp(-1.96 * math.sqrt(2 * (1 / 50.5 - 1 / 51))),
+                                      math.exp(1.96 * math.sqrt(2 * (1 / 50.5 - 1 / 51)))))
 
 
 def test_the_paired_interval_narrows_with_agreement():
@@ -35,9 +41,13 @@ def test_the_paired_interval_narrows_with_agreement():
     width = [math.log(hi / lo) for lo, hi in (agree, unpaired, disagree)]
     assert width[0] < width[1] < width[2]
     assert paired_rate_ratio_interval(24, 16, 6) == pytest.approx(unpaired, rel=0.05)
-    # identical outcomes: the ratio is exactly 1
-    assert paired_rate_ratio_interval(12, 0, 0) == (1.0, 1.0)
+    # identical outcomes: centred on 1, but not claiming it exactly (0.5 added to each count)
+    lo, hi = paired_rate_ratio_interval(12, 0, 0)
+    assert lo < 1 < hi and lo == pytest.approx(1 / hi)
+    assert hi == pytest.approx(math.exp(1.96 * math.sqrt(1 / 13 ** 2)))
     assert paired_rate_ratio_interval(0, 0, 5) is None
+    with pytest.raises(ValueError, match="negative"):
+        paired_rate_ratio_interval(3, -1, 2)
 
 
 @pytest.mark.parametrize("paired", [False, True])

@@ -371,13 +371,13 @@ def _run_episodes(args, *, policy, spec, backend, cameras: dict, limits: SafetyL
     """The episodes, each through a fresh safety layer and servo stream; the arm stopped
     and everything released at the end, however it ends. Returns the episodes'
     summaries and the exit status (4: an episode stopped early, or the arm failed)."""
-    from ..policy import noise_stream
-    from .film import EpisodeFilm
-    from .robot import XArmRobot
-    from .run import run_policy
-
     summaries, code = [], 0
-    try:
+    try:  # from the first statement: the arm and the cameras are open, whatever stops this
+        from ..policy import noise_stream
+        from .film import EpisodeFilm
+        from .robot import XArmRobot
+        from .run import run_policy
+
         if not args.dry_run:
             backend.enable()
         for episode in range(args.episodes):
