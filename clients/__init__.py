@@ -12,7 +12,8 @@ cheap; the submodules are imported on use:
 - ``clients.policy``        the one policy interface: ``reset()``, ``act(observation) -> Chunk``
 - ``clients.remote``        that interface over HTTP, Zenoh query and Zenoh stream
 - ``clients.executor``      ``ChunkExecutor``: fixed-rate control loop between a policy and a robot
-- ``clients.stats``         success intervals and percentiles for reports
+- ``clients.stats``         success intervals, rate-ratio intervals and percentiles for reports
+- ``clients.files``         files written whole or not at all (a temporary sibling, then a rename)
 - ``clients.lifetime``      worker processes that die with their parent
 - ``clients.sim``           the robosuite simulator (``sim`` extra) and ``focuspool-sim``
 """
