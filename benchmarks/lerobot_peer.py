@@ -37,7 +37,7 @@ import sys
 import time
 from pathlib import Path
 
-from percentiles import percentiles  # beside this script; stdlib only, so LeRobot's interpreter imports it too
+from percentiles import percentiles  # beside this script; numpy only, so LeRobot's interpreter imports it too
 
 REPO = Path(__file__).resolve().parents[1]
 CAMS = ("agentview", "robot0_eye_in_hand")

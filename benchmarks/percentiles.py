@@ -1,31 +1,28 @@
-"""Latency percentiles, the one definition every benchmark reports.
+"""Latency percentiles for the benchmarks: ``clients.stats``' definition (numpy's linear
+interpolation), with p50/p90/p99 as the benchmarks' default.
 
-Imports numpy only, so that it loads under any interpreter that runs a benchmark script,
-LeRobot's own virtualenv included (``benchmarks/lerobot_peer.py``).
+``clients/stats.py`` needs numpy alone, so this loads under any interpreter that runs a
+benchmark script, LeRobot's own virtualenv included (``benchmarks/lerobot_peer.py``),
+where the project is not installed: the checkout's root goes on the path for it.
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 
-import numpy as np
+try:
+    from clients import stats
+except ImportError:  # an interpreter without the project installed
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from clients import stats
 
-
-def percentile(values: Sequence[float], q: float) -> float:
-    """The ``q``-th percentile (0-100) of a non-empty sequence, numpy's linear interpolation."""
-    if len(values) == 0:  # len, not truth: numpy arrays are welcome
-        raise ValueError("percentile of no values")
-    if not 0 <= q <= 100:
-        raise ValueError(f"q must be within 0..100, got {q}")
-    return float(np.percentile(np.asarray(values, dtype=float), q))
+percentile = stats.percentile
 
 
 def percentiles(values: Sequence[float], ps: Iterable[float] = (50, 90, 99), digits: int | None = None
                 ) -> dict[str, float | None]:
     """``{"p50": ..., "p90": ..., "p99": ...}`` for ``ps``, rounded to ``digits`` if given;
-    None for each when there are no values (a run that measured nothing says so, not 0)."""
-    out: dict[str, float | None] = {}
-    for p in ps:
-        value = percentile(values, p) if len(values) else None
-        out[f"p{p:g}"] = value if value is None or digits is None else round(value, digits)
-    return out
+    None for each when there are no values."""
+    return stats.percentiles(values, ps, digits=digits)

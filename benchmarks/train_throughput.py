@@ -78,16 +78,21 @@ def measure(preset: str, data: str, out: Path, steps: int, skip: int, workers: i
     }
 
 
+def optimiser_step(trainer: Trainer, batch: dict) -> None:
+    """One training step on ``batch``: forward, backward, AdamW (no data loading)."""
+    losses = trainer.model(batch, prior_weight=0.0)
+    trainer.optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    trainer.optimizer.step()
+
+
 def step_seconds(trainer: Trainer, batch: dict, steps: int) -> float:
     """Median time of one optimiser step on ``batch`` over ``steps`` steps, the first
     left out as warm-up."""
     times = []
     for _ in range(steps):
         start = time.perf_counter()
-        losses = trainer.model(batch, prior_weight=0.0)
-        trainer.optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        trainer.optimizer.step()
+        optimiser_step(trainer, batch)
         times.append(time.perf_counter() - start)
     return statistics.median(times[1:])
 
@@ -106,10 +111,7 @@ def convolution_share(trainer: Trainer, batch: dict, steps: int = 2) -> float:
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         start = time.perf_counter()
         for _ in range(steps):
-            losses = trainer.model(batch, prior_weight=0.0)
-            trainer.optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            trainer.optimizer.step()
+            optimiser_step(trainer, batch)
         wall = time.perf_counter() - start
     # Self time, so the wrappers (aten::convolution -> aten::_convolution -> the kernel)
     # are not counted twice; the names cover oneDNN's, the slow path's and conv1d's.

@@ -5,7 +5,7 @@ rates (independent or paired), percentiles."""
 from __future__ import annotations
 
 import math
-from typing import Iterable
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -74,7 +74,22 @@ def paired_rate_ratio_interval(both: int, only_a: int, only_b: int, z: float = 1
     return math.exp(log_ratio - half), math.exp(log_ratio + half)
 
 
-def percentiles(values: Iterable[float], qs: Iterable[float] = (50, 99)) -> dict[str, float | None]:
-    """``{"p50": ..., "p99": ...}`` (None for no values)."""
+def percentile(values: Sequence[float], q: float) -> float:
+    """The ``q``-th percentile (0-100) of a non-empty sequence, numpy's linear interpolation."""
+    if len(values) == 0:  # len, not truth: numpy arrays are welcome
+        raise ValueError("percentile of no values")
+    if not 0 <= q <= 100:
+        raise ValueError(f"q must be within 0..100, got {q}")
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q))
+
+
+def percentiles(values: Iterable[float], qs: Iterable[float] = (50, 99), digits: int | None = None
+                ) -> dict[str, float | None]:
+    """``{"p50": ..., "p99": ...}`` for ``qs``, rounded to ``digits`` if given; None for
+    each when there are no values (a run that measured nothing says so, not 0)."""
     v = np.asarray(list(values), dtype=np.float64)
-    return {f"p{q:g}": (float(np.percentile(v, q)) if v.size else None) for q in qs}
+    out: dict[str, float | None] = {}
+    for q in qs:
+        value = percentile(v, q) if v.size else None
+        out[f"p{q:g}"] = value if value is None or digits is None else round(value, digits)
+    return out
